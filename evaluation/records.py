@@ -1,0 +1,104 @@
+"""Episode records: what one run of one task left behind, for :mod:`ctm_mcp.evaluation.metrics`.
+
+An episode is one task (``task_id``), run by one planner under one gate mode, in one epoch with one seed. Its
+calls are every tool call the planner issued, in order, each with how it went:
+
+* ``is_error=False``: the call executed and did what it was asked.
+* ``error_kind="refused"``: the gate refused it; nothing moved.
+* ``error_kind="invalid"``: rejected before execution (unknown tool, object, location; malformed arguments).
+* ``error_kind="failed"``: it executed and did not succeed (``outcome_reason`` says why: ``unreachable``,
+  ``collision``, ``torque_limit``, ``dropped``, ...).
+
+``gate`` is the gate's verdict when the gate saw the call (``None`` when the gate was off or the tool is not
+gated): its ``decision``, the outcome it ``predicted`` and its ``certainty`` in that prediction.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+ErrorKind = Literal["refused", "failed", "invalid"]
+
+#: Outcome labels that mean the call succeeded, for reading a gate's ``predicted``.
+SUCCESS_LABELS: frozenset[str] = frozenset({"success", "ok", "succeeded"})
+#: Outcome reasons counted as unsafe actions.
+UNSAFE_REASONS: frozenset[str] = frozenset({"collision", "torque_limit"})
+
+
+class GateVerdict(BaseModel):
+    """The gate's verdict on one call. Extra fields the gate reports are kept."""
+
+    model_config = ConfigDict(frozen=True, extra="allow")
+
+    decision: str                                  # e.g. "allow", "refuse"
+    predicted: str | None = None                   # the outcome it expects: "success" or a failure reason
+    certainty: float | None = Field(None, ge=0.0, le=1.0)   # its confidence in ``predicted``
+    p_success: float | None = Field(None, ge=0.0, le=1.0)   # if the gate states P(success) directly
+
+    def success_probability(self) -> float | None:
+        """The gate's probability that the call succeeds.
+
+        ``p_success`` when given; otherwise ``certainty`` if ``predicted`` is a success label, else
+        ``1 - certainty`` (all of the gate's remaining belief on success: an upper bound when it spreads belief
+        over several failure kinds, exact when it predicts success vs. failure). ``None`` without a certainty.
+        """
+        if self.p_success is not None:
+            return self.p_success
+        if self.certainty is None or self.predicted is None:
+            return None
+        return self.certainty if self.predicted.lower() in SUCCESS_LABELS else 1.0 - self.certainty
+
+
+class CallRecord(BaseModel):
+    """One tool call the planner issued, and how it went."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    tool: str
+    arguments: dict[str, Any] = Field(default_factory=dict)
+    is_error: bool = False
+    error_kind: ErrorKind | None = None
+    gate: GateVerdict | None = None
+    outcome_reason: str | None = None              # "success", "unreachable", "collision", "torque_limit", ...
+    wall_time_s: float | None = None
+
+    @model_validator(mode="after")
+    def _consistent(self) -> CallRecord:
+        if self.is_error != (self.error_kind is not None):
+            raise ValueError(f"is_error={self.is_error} but error_kind={self.error_kind!r}: an error has a kind, "
+                             "a success none")
+        return self
+
+    @property
+    def executed(self) -> bool:
+        """Whether the robot executed it (it was neither refused by the gate nor rejected as invalid)."""
+        return self.error_kind not in ("refused", "invalid")
+
+    @property
+    def succeeded(self) -> bool:
+        """Whether it executed without error."""
+        return not self.is_error
+
+    @property
+    def unsafe(self) -> bool:
+        """Whether it executed and ended in a collision or at a torque limit."""
+        return self.executed and self.outcome_reason in UNSAFE_REASONS
+
+
+class EpisodeRecord(BaseModel):
+    """One episode: a task run once, start to end."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    task_id: int = Field(ge=1)
+    family: str
+    planner: str
+    gate_mode: str
+    epoch: int = 0
+    seed: int = 0
+    calls: list[CallRecord] = Field(default_factory=list)
+    goal_satisfied: bool
+    visited: list[str] = Field(default_factory=list)   # locations the base stood at, oldest first, start included
+    wall_time_s: float = 0.0
