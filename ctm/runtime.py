@@ -1,0 +1,231 @@
+"""The gate at run time: halting over slabs, consensus, the persistent thought state, and the timeout safe-pass.
+
+One decision (``CTMGate.decide``):
+
+1. encode the sensors and the gated call into f; start K branches from the carried state (``branches.py``);
+2. tick in slabs of L ticks; after each slab read every branch's certainty c_k and the consensus
+   S_merged = Σ c_k s_k / Σ c_k, decode the affect e from S_merged and set ε = min(ε0(1 + α‖e‖), ε_cap);
+3. the first branch with c_k ≥ ε wins; one extra slab runs so the runner-up can finish; the verdict is read from
+   S_merged of that last slab. Without a winner the thinking stops at the slab limit (the extra slab counts against
+   the limit, which is hard);
+4. a wall-clock deadline is checked before every tick; on expiry the verdict comes from the last completed slab's
+   S_merged, or, if none completed, from the cache of the previous decision (seeded from the start state, so there
+   is always one), flagged ``timed_out`` and ``safe_pass``;
+5. with ``commit=True`` the gated carry advances the session's thought state in neuron space,
+   z ← β z + (1 − β) z_merged and H ← β H + (1 − β) H_merged, with the consensus weights of the verdict's slab.
+
+Synchrony restarts at zero each decision: it is the evidence for *this* call, and with r = 0.999 a carried
+accumulator would let the previous call's evidence outvote the current one. What persists is the neuron state and
+its history. ``commit=False`` (the SayCan affordance query) touches nothing, so asking is free of side effects; it
+draws the same branch noise the next committed decision will, so a query and the decision that follows agree.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from .affect import CertaintyModulator
+from .branches import ThoughtState
+from .config import OUTCOMES, CTMConfig
+from .consensus import consensus_merge
+from .model import ContinuousThoughtMachine
+from .sensors import GateInputs
+from .verdict import SlabTrace, Verdict
+
+
+@dataclass
+class _SlabRecord:
+    """The consensus of one completed slab for one example."""
+
+    slab: int
+    ticks: int
+    sync: torch.Tensor      # (P,) S_merged
+    logits: torch.Tensor    # (C,)
+    certainty: float
+    epsilon: float
+    affect: torch.Tensor    # (8,)
+    best_branch: int
+    z: torch.Tensor | None = None        # (D,) merged neuron state, kept when the decision may commit
+    history: torch.Tensor | None = None  # (D, M)
+
+
+class CTMGate:
+    """A session's thinking layer: one CTM, its persistent thought state and its timeout cache."""
+
+    def __init__(self, model: ContinuousThoughtMachine | None = None, config: CTMConfig | None = None) -> None:
+        """``model`` defaults to an untrained one built from ``config``. ``config`` may change the runtime fields
+        (ε0, α, ε_cap, γ, timeout) of the model's config, nothing else."""
+        if model is None:
+            model = ContinuousThoughtMachine(config or CTMConfig())
+        if config is not None:
+            differing = model.config.model_fields_differing(config)
+            if differing:
+                raise ValueError(f"config differs from the model's in model fields {differing}; only "
+                                 "ε0, α, ε_cap, γ and the timeout may change at run time")
+        self.model = model.eval()
+        self.config = config or model.config
+        self.modulator = CertaintyModulator(self.config)
+        self._warm_up()
+        self.reset()
+
+    @classmethod
+    def from_weights(cls, path: str | Path, config: CTMConfig | None = None) -> CTMGate:
+        """Load a weights file (``weights.load_weights``: refuses a missing, corrupted or mismatched file)."""
+        from .weights import load_weights
+
+        return cls(load_weights(path, config), config)
+
+    def _warm_up(self) -> None:
+        """One throw-away dry run: PyTorch's first call of each operator costs some 0.3 s of one-off setup, which
+        would otherwise make the session's first real decision miss its deadline."""
+        self.reset()
+        self.affordance(GateInputs.random(self.config, 1, torch.Generator().manual_seed(0)), deadline_s=float("inf"))
+
+    # --- persistent state -----------------------------------------------------------------------------------------
+    @torch.inference_mode()
+    def reset(self) -> None:
+        """Return to the learned start state (call when the scene resets)."""
+        self._state = self.model.start_state(1)                               # z (1, D), history (1, D, M)
+        self._cache_sync = self.model.synchrony.of_state(self._state.z[0])    # (P,)
+        self._committed = 0
+
+    @property
+    def state(self) -> ThoughtState:
+        """A copy of the carried thought state."""
+        return self._state.clone()
+
+    @property
+    def committed_decisions(self) -> int:
+        return self._committed
+
+    # --- decisions ------------------------------------------------------------------------------------------------
+    @torch.inference_mode()
+    def decide(self, inputs: GateInputs, deadline_s: float | None = None, commit: bool = True) -> Verdict:
+        """Decide one tool call (batch of 1). ``deadline_s`` defaults to the config's timeout (0.3 s);
+        ``commit=False`` is a dry run that leaves the session state untouched."""
+        if inputs.batch_size != 1:
+            raise ValueError(f"decide() takes one call (batch 1), got {inputs.batch_size}; use affordance() for a "
+                             "batch of dry runs")
+        return self._think(inputs, deadline_s, commit)[0]
+
+    @torch.inference_mode()
+    def affordance(self, inputs: GateInputs, deadline_s: float | None = None) -> list[Verdict]:
+        """Dry-run verdicts for a batch of candidate calls, all from the current session state (SayCan's "how likely
+        would this succeed"), without advancing anything. Each example halts on its own."""
+        return self._think(inputs, deadline_s, commit=False)
+
+    def _think(self, inputs: GateInputs, deadline_s: float | None, commit: bool) -> list[Verdict]:
+        t0 = time.perf_counter()
+        t_end = t0 + (self.config.timeout_s if deadline_s is None else deadline_s)
+        cfg, model = self.config, self.model
+        inputs.check(cfg)
+        n, k, length = inputs.batch_size, cfg.n_branches, cfg.ticks_per_slab
+        keep_state = commit  # only a committing decision needs the merged neuron state
+
+        f = model.encode(inputs)                                             # (B, 256)
+        ctx = model.context(f)
+        # Noise seeded by the count of committed decisions: reproducible, and shared by a dry run and the decision
+        # that follows it.
+        generator = torch.Generator().manual_seed(cfg.seed * 1_000_003 + self._committed)
+        z, history = model.starts(self._state, generator=generator)          # (1, K, D), (1, K, D, M)
+        if n > 1:
+            z, history = z.expand(n, -1, -1), history.expand(n, -1, -1, -1)  # (B, K, D), (B, K, D, M)
+        sync = model.synchrony.init_state(n, k)
+
+        traces: list[list[SlabTrace]] = [[] for _ in range(n)]
+        last: list[_SlabRecord | None] = [None] * n
+        final: list[_SlabRecord | None] = [None] * n
+        win_slab, winner = [-1] * n, [-1] * n
+        ticks, timed_out = 0, False
+
+        for slab in range(cfg.max_slabs):
+            for _ in range(length):
+                if time.perf_counter() >= t_end:
+                    timed_out = True
+                    break
+                z, history, sync = model.tick(z, history, sync, ctx)
+                ticks += 1
+            if timed_out:
+                break
+            s_branch = model.synchrony.read(sync)                            # (B, K, P)
+            _, c_branch = model.readout(s_branch)                            # (B, K)
+            s_merged = consensus_merge(s_branch, c_branch)                   # (B, P)
+            logits, c_merged = model.readout(s_merged)                       # (B, C), (B,)
+            affect = model.affect(s_merged)                                  # (B, 8)
+            epsilon = self.modulator(affect)                                 # (B,)
+            z_m = consensus_merge(z, c_branch) if keep_state else None       # (B, D)
+            h_m = consensus_merge(history, c_branch) if keep_state else None  # (B, D, M)
+            c_list, eps_list, cm_list = c_branch.tolist(), epsilon.tolist(), c_merged.tolist()
+            affect_norms = affect.norm(dim=-1).tolist()
+
+            for b in range(n):
+                if final[b] is not None:
+                    continue
+                cb, eps = c_list[b], eps_list[b]
+                traces[b].append(SlabTrace(slab=slab + 1, ticks=ticks, branch_certainty=cb,
+                                           consensus_certainty=cm_list[b], epsilon=eps, affect_norm=affect_norms[b]))
+                crossed = [i for i in range(k) if cb[i] >= eps]
+                if win_slab[b] < 0 and crossed:
+                    win_slab[b], winner[b] = slab, max(crossed, key=lambda i: cb[i])
+                record = _SlabRecord(slab=slab + 1, ticks=ticks, sync=s_merged[b], logits=logits[b],
+                                     certainty=cm_list[b], epsilon=eps, affect=affect[b],
+                                     best_branch=max(range(k), key=lambda i: cb[i]),
+                                     z=None if z_m is None else z_m[b], history=None if h_m is None else h_m[b])
+                last[b] = record
+                if (win_slab[b] >= 0 and slab >= win_slab[b] + 1) or slab == cfg.max_slabs - 1:
+                    final[b] = record
+            if all(r is not None for r in final):
+                break
+
+        latency_ms = (time.perf_counter() - t0) * 1e3
+        verdicts = [self._verdict(final[b], last[b], traces[b], win_slab[b], winner[b], ticks, latency_ms)
+                    for b in range(n)]
+        if commit:
+            self._commit(final[0] or last[0])
+            verdicts[0] = verdicts[0].model_copy(update={"committed": (final[0] or last[0]) is not None})
+        return verdicts
+
+    def _verdict(self, final: _SlabRecord | None, last: _SlabRecord | None, trace: list[SlabTrace],
+                 win_slab: int, winner: int, ticks_run: int, latency_ms: float) -> Verdict:
+        # An example that finished used its own slabs' ticks (in a batch others may have run on); a timed-out one
+        # used every tick run before the deadline.
+        ticks = final.ticks if final is not None else ticks_run
+        record = final or last
+        if record is not None:
+            source = "consensus" if final is not None else "slab_cache"
+            logits, certainty = record.logits, record.certainty
+            epsilon, affect, slabs = record.epsilon, record.affect, record.slab
+            chosen: int | None = winner if win_slab >= 0 else record.best_branch
+        else:
+            source = "previous_call_cache"
+            logits, c = self.model.readout(self._cache_sync)
+            certainty = float(c)
+            affect = self.model.affect(self._cache_sync)
+            epsilon, slabs, chosen = float(self.modulator(affect)), 0, None
+        probs = torch.softmax(logits, dim=-1).tolist()
+        timed_out = final is None
+        return Verdict(
+            predicted=OUTCOMES[int(torch.argmax(logits))],
+            probabilities=dict(zip(OUTCOMES, probs, strict=True)),
+            certainty=certainty, epsilon=epsilon, slabs=slabs, ticks=ticks, branches=self.config.n_branches,
+            winner=chosen, halted=win_slab >= 0, halt_slab=win_slab + 1 if win_slab >= 0 else None,
+            latency_ms=latency_ms, timed_out=timed_out, safe_pass=timed_out, source=source, committed=False,
+            affect=affect.tolist(), trace=trace,
+        )
+
+    def _commit(self, record: _SlabRecord | None) -> None:
+        """Gated carry z ← βz + (1 − β) z_merged (and the same for the history); cache S_merged for the safe-pass.
+        A decision that completed no slab has nothing to carry and leaves the state as it was."""
+        if record is None:
+            return
+        beta = self.config.carry_beta
+        self._state = ThoughtState(
+            z=beta * self._state.z + (1.0 - beta) * record.z.unsqueeze(0),
+            history=beta * self._state.history + (1.0 - beta) * record.history.unsqueeze(0),
+        )
+        self._cache_sync = record.sync.clone()
+        self._committed += 1
