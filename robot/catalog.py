@@ -18,7 +18,8 @@ class ObjectKind:
     """One kind of graspable object, as a single MuJoCo geom.
 
     ``size_m`` follows MuJoCo's convention for the shape: cylinder (radius, half-height), box (three half-extents),
-    sphere (radius,).
+    sphere (radius,). A box stands with its thin x axis along the direction the robot reaches in, which is the
+    axis the G1 hand squeezes (thumb behind, fingers curling round the front).
     """
 
     name: str
@@ -70,19 +71,19 @@ OBJECT_KINDS: dict[str, ObjectKind] = {
         ObjectKind("water bottle", "cylinder", (0.032, 0.095), 0.35, (0.6, 0.8, 0.95, 1.0), "drink",
                    ("water", "bottle of water", "water bottles")),
         ObjectKind("apple", "sphere", (0.037,), 0.18, (0.8, 0.1, 0.1, 1.0), "fruit", ("apples",)),
-        # A bar in its wrapper stands on its end: 45 x 20 x 125 mm, 52 g.
-        ObjectKind("energy bar", "box", (0.0225, 0.01, 0.0625), 0.052, (0.35, 0.2, 0.1, 1.0), "snack",
+        # A bar in its wrapper stands on its end: 20 mm thick, 45 mm wide, 125 mm tall, 52 g.
+        ObjectKind("energy bar", "box", (0.01, 0.0225, 0.0625), 0.052, (0.35, 0.2, 0.1, 1.0), "snack",
                    ("rxbar", "rxbar chocolate", "rxbar blueberry", "energy bars", "protein bar", "granola bar", "bar")),
-        # Single-serve chip bags, puffed, standing: 50 mm thick, 130 mm wide, 180 mm tall, 30-60 g.
-        ObjectKind("jalapeno chips", "box", (0.025, 0.065, 0.09), 0.06, (0.1, 0.55, 0.15, 1.0), "snack",
+        # Snack-size chip bags, puffed, standing: 50 mm thick, 90 mm wide, 150 mm tall, 28 g.
+        ObjectKind("jalapeno chips", "box", (0.025, 0.045, 0.075), 0.028, (0.1, 0.55, 0.15, 1.0), "snack",
                    ("jalapeno chip bag", "jalapeno chip", "jalapeno chips bag", "jalapeno")),
-        ObjectKind("multigrain chips", "box", (0.025, 0.065, 0.09), 0.06, (0.85, 0.65, 0.2, 1.0), "snack",
+        ObjectKind("multigrain chips", "box", (0.025, 0.045, 0.075), 0.028, (0.85, 0.65, 0.2, 1.0), "snack",
                    ("multgrain chips", "multigrain chip bag", "multigrain chip", "multigrain")),
-        ObjectKind("rice chips", "box", (0.025, 0.065, 0.09), 0.05, (0.95, 0.9, 0.75, 1.0), "snack",
+        ObjectKind("rice chips", "box", (0.025, 0.045, 0.075), 0.028, (0.95, 0.9, 0.75, 1.0), "snack",
                    ("rice chip bag", "rice chip", "rice crisps")),
-        ObjectKind("blue chip bag", "box", (0.025, 0.065, 0.09), 0.05, (0.1, 0.25, 0.85, 1.0), "snack",
+        ObjectKind("blue chip bag", "box", (0.025, 0.045, 0.075), 0.028, (0.1, 0.25, 0.85, 1.0), "snack",
                    ("blue chips", "blue chip", "blue bag", "blue chips bag")),
-        # A kitchen sponge on its side: 45 x 70 x 95 mm, 15 g.
+        # A kitchen sponge standing on its side: 45 x 70 x 95 mm, 15 g.
         ObjectKind("sponge", "box", (0.0225, 0.035, 0.0475), 0.015, (0.95, 0.85, 0.2, 1.0), "cleaning",
                    ("sponges", "kitchen sponge")),
     )
@@ -110,7 +111,7 @@ LOCATIONS: dict[str, Location] = {
                  ("near counter", "close counters", "near counters", "counter", "close cuonter", "closer counter")),
         Location("far counter", (2.4, -1.75), (0.8, 0.3), 0.80, -1.5707963267948966,
                  ("far counters", "far cuonter", "farther counter")),
-        Location("trash can", (-1.2, 1.6), (0.2, 0.2), 0.45, 2.356194490192345,
+        Location("trash can", (-1.5, 1.5), (0.2, 0.2), 0.45, 2.356194490192345,
                  ("trash", "trashcan", "trash bin", "bin", "garbage", "garbage can", "recycling bin"), is_bin=True),
         Location("user", (-1.35, -0.3), (0.2, 0.2), 0.80, 3.141592653589793,
                  ("me", "you", "operator", "human", "person", "the user", "user tray"), is_bin=False),

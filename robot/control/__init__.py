@@ -1,0 +1,1 @@
+"""Control: trajectories tracked by inverse dynamics under torque limits."""

@@ -1,0 +1,48 @@
+"""Compliance filter on the torque command."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class ComplianceFilter:
+    """τ_f[k] = (1/N) Σ_{i<N} τ[k−i]  +  κ (τ[k] − τ[k−1])
+
+    A moving average over the last N commands softens the step-to-step chatter of the QP; the forward-difference
+    term gives back part of the phase the average costs, so the loop keeps its damping. Holds its history so that
+    snapshots can save and restore it.
+    """
+
+    def __init__(self, n_joints: int, window: int = 4, lead_gain: float = 0.5) -> None:
+        if window < 1:
+            raise ValueError("window must be at least 1")
+        self.window = window
+        self.lead_gain = lead_gain
+        self.history = np.zeros((window, n_joints))
+        self._sum = np.zeros(n_joints)
+        self._index = 0
+        self._primed = False
+
+    def reset(self, tau: np.ndarray | None = None) -> None:
+        self.history[:] = 0.0 if tau is None else tau
+        self._sum[:] = self.history.sum(axis=0)
+        self._primed = tau is not None
+
+    def __call__(self, tau: np.ndarray) -> np.ndarray:
+        if not self._primed:
+            self.reset(tau)
+        previous = self.history[(self._index - 1) % self.window]
+        out = self.lead_gain * (tau - previous)
+        # A running sum: add the newest command, drop the oldest.
+        self._sum += tau - self.history[self._index]
+        self.history[self._index] = tau
+        self._index = (self._index + 1) % self.window
+        out += self._sum / self.window
+        return out
+
+    def state(self) -> tuple[np.ndarray, int, bool]:
+        return self.history.copy(), self._index, self._primed
+
+    def set_state(self, state: tuple[np.ndarray, int, bool]) -> None:
+        self.history[:], self._index, self._primed = state[0], state[1], state[2]
+        self._sum[:] = self.history.sum(axis=0)

@@ -1,0 +1,282 @@
+"""KitchenRobot: the one object the server talks to. Scene, simulation, skills, queries, snapshots.
+
+Every method that takes a name or a number validates it first and raises a named exception before anything in the
+simulation changes; motions return a :class:`SkillOutcome`. Calls are not thread-safe (MuJoCo's EGL rendering is
+bound to the thread that made it) except :meth:`request_stop`, which a second thread may call while a motion runs.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+
+from .assets import find_g1_files
+from .catalog import LOCATIONS
+from .exceptions import InvalidArgumentError, RobotError, UnknownTargetError
+from .kitchen import STANDOFF_M, Pose2D, standoff_pose
+from .model import HANDS, TOUCH_LINKS
+from .motion import Progress, location_of_base, surface_coords
+from .outcome import Reason, SkillOutcome
+from .scene import DEFAULT_SCENE, Scene
+from .sim import Simulation, Snapshot
+from .skills import grasp as grasp_skill
+from .skills import hold as hold_skill
+from .skills import navigate as navigate_skill
+from .skills import place as place_skill
+from .skills import reach as reach_skill
+from .skills import stop as stop_skill
+from .skills.common import free_hand, object_location
+from .skills.grasp import grasp_base_lateral
+from .skills.look import CAMERAS, CameraRig, LookResult
+
+HAND_CHOICES = ("left", "right", "auto")
+
+
+def _finite(name: str, value: Any) -> float:
+    try:
+        x = float(value)
+    except (TypeError, ValueError) as exc:
+        raise InvalidArgumentError(f"{name} must be a number, got {value!r}") from exc
+    if not math.isfinite(x):
+        raise InvalidArgumentError(f"{name} must be a finite number, got {value!r}")
+    return x
+
+
+class KitchenRobot:
+    """The G1 in the SayCan kitchen, built from a scene spec and a seed."""
+
+    def __init__(self, scene: str | None = None, seed: int = 0) -> None:
+        self._observers: list[tuple[float, Callable[[KitchenRobot], None]]] = []
+        self.sim: Simulation
+        self._build(scene, seed)
+
+    # --- scene ---------------------------------------------------------------------------------------------------
+
+    def _build(self, scene: str | None, seed: int) -> None:
+        seed = int(_finite("seed", seed)) if not isinstance(seed, int) else seed
+        built = Scene.from_text(scene, seed)          # raises SceneSpecError before anything changes
+        sim = Simulation(built)
+        sim.settle(0.4, monitor=False)                # objects come to rest on their surfaces
+        for held in built.spec.holding:
+            # Held-at-start objects are picked up for real, from the surface the robot stands at.
+            outcome = grasp_skill(sim, held.name, held.hand)
+            if not outcome.success:
+                raise RobotError(f"the scene starts with {held.name} in the {held.hand} hand, but picking it up "
+                                 f"failed: {outcome.message}")
+        sim.mark_good()
+        self.sim = sim
+        self.cameras = CameraRig(sim)
+        for period, fn in self._observers:
+            sim.add_observer(period, lambda _s, fn=fn: fn(self))
+
+    def reset(self, scene: str | None = None, seed: int = 0) -> None:
+        """Rebuild the world from ``scene`` (default kitchen when None) and ``seed``; on error the old one stays."""
+        previous = self.cameras
+        self._build(scene, seed)
+        previous.close()
+
+    @property
+    def scene_text(self) -> str:
+        return self.sim.scene.spec.canonical()
+
+    @property
+    def scene_source(self) -> str:
+        return self.sim.scene.text
+
+    @property
+    def seed(self) -> int:
+        return self.sim.scene.seed
+
+    @property
+    def sim_time_s(self) -> float:
+        return self.sim.time_s
+
+    @staticmethod
+    def default_scene() -> str:
+        return DEFAULT_SCENE
+
+    # --- validation ----------------------------------------------------------------------------------------------
+
+    def _known(self) -> str:
+        objs = ", ".join(self.sim.object_names) or "(none)"
+        return f"objects: {objs}; locations: {', '.join(LOCATIONS)}"
+
+    def _object(self, name: Any) -> str:
+        if not isinstance(name, str) or name not in self.sim.object_names:
+            close = difflib.get_close_matches(str(name), self.sim.object_names, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise UnknownTargetError(f"unknown object {name!r}{hint}; {self._known()}")
+        return name
+
+    def _location(self, name: Any) -> str:
+        if not isinstance(name, str) or name not in LOCATIONS:
+            close = difflib.get_close_matches(str(name), list(LOCATIONS), n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise UnknownTargetError(f"unknown location {name!r}{hint}; {self._known()}")
+        return name
+
+    @staticmethod
+    def _hand(hand: Any) -> str:
+        if hand not in HAND_CHOICES:
+            raise InvalidArgumentError(f"hand must be one of {', '.join(HAND_CHOICES)}, got {hand!r}")
+        return str(hand)
+
+    # --- motions -------------------------------------------------------------------------------------------------
+
+    def resolve_navigation_goal(self, target: str | None = None, x: Any = None, y: Any = None, yaw: Any = None
+                                ) -> Pose2D | SkillOutcome:
+        """The base pose a move_to means, or the outcome that refuses it (validates first, moves nothing)."""
+        if target is not None and (x is not None or y is not None):
+            raise InvalidArgumentError("give either a target or x and y, not both")
+        if target is None:
+            if x is None or y is None:
+                raise InvalidArgumentError("move_to needs a target name, or x and y (and optionally yaw)")
+            gx, gy = _finite("x", x), _finite("y", y)
+            gyaw = float(self.sim.base_pose()[2]) if yaw is None else _finite("yaw", yaw)
+            return Pose2D(gx, gy, math.atan2(math.sin(gyaw), math.cos(gyaw)))
+        if yaw is not None:
+            _finite("yaw", yaw)
+        if target in LOCATIONS:
+            pose = standoff_pose(LOCATIONS[target])
+        elif target in self.sim.object_names:
+            obj = target
+            if obj in self.sim.held.values():
+                hand = next(h for h, o in self.sim.held.items() if o == obj)
+                return SkillOutcome("navigate", False, Reason.ALREADY_HELD, f"{obj} is in the {hand} hand already")
+            where = object_location(self.sim, obj)
+            if where is None or LOCATIONS[where].is_bin:
+                return SkillOutcome("navigate", False, Reason.UNREACHABLE,
+                                    f"{obj} is not on a surface the robot can stand at")
+            loc = LOCATIONS[where]
+            hand = free_hand(self.sim, "auto") or "right"
+            lateral = grasp_base_lateral(hand, surface_coords(loc, self.sim.object_position(obj)).lateral_m)
+            pose = standoff_pose(loc, lateral, STANDOFF_M)
+        else:
+            names = [*self.sim.object_names, *LOCATIONS]
+            close = difflib.get_close_matches(str(target), names, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise UnknownTargetError(f"unknown target {target!r}{hint}; {self._known()}")
+        if yaw is not None:
+            pose = Pose2D(pose.x_m, pose.y_m, _finite("yaw", yaw))
+        return pose
+
+    def navigate(self, target: str | None = None, x: Any = None, y: Any = None, yaw: Any = None, *,
+                 progress: Progress | None = None) -> SkillOutcome:
+        goal = self.resolve_navigation_goal(target, x, y, yaw)
+        if isinstance(goal, SkillOutcome):
+            return goal
+        return navigate_skill(self.sim, goal, progress)
+
+    def grasp(self, object: str, hand: str = "auto", *, progress: Progress | None = None) -> SkillOutcome:  # noqa: A002
+        return grasp_skill(self.sim, self._object(object), self._hand(hand), progress)
+
+    def place(self, location: str, hand: str = "auto", *, progress: Progress | None = None) -> SkillOutcome:
+        return place_skill(self.sim, self._location(location), self._hand(hand), progress)
+
+    def reach(self, hand: str, position: Any, rpy: Any = (0.0, 0.0, 0.0), *,
+              progress: Progress | None = None) -> SkillOutcome:
+        if hand not in HANDS:
+            raise InvalidArgumentError(f"hand must be left or right, got {hand!r}")
+        p = np.array([_finite(f"position[{i}]", v) for i, v in enumerate(position)])
+        r = np.array([_finite(f"rpy[{i}]", v) for i, v in enumerate(rpy)])
+        if p.shape != (3,) or r.shape != (3,):
+            raise InvalidArgumentError("position and rpy need three numbers each")
+        return reach_skill(self.sim, hand, pin.SE3(pin.rpy.rpyToMatrix(r), p), progress)
+
+    def look(self, camera: str = "head", width: int = 320, height: int = 240) -> LookResult:
+        if camera not in CAMERAS:
+            raise InvalidArgumentError(f"unknown camera {camera!r}; cameras: {', '.join(CAMERAS)}")
+        for name, v in (("width", width), ("height", height)):
+            if not isinstance(v, int) or not 16 <= v <= 1280:
+                raise InvalidArgumentError(f"{name} must be an integer from 16 to 1280, got {v!r}")
+        return self.cameras.render(camera, width, height)
+
+    def hold(self) -> SkillOutcome:
+        return hold_skill(self.sim)
+
+    def stop(self) -> SkillOutcome:
+        """Emergency stop of a robot at rest or just halted: damp it to rest where it is."""
+        return stop_skill(self.sim)
+
+    def request_stop(self) -> None:
+        """Thread-safe: halt the running motion within one control step."""
+        self.sim.request_stop()
+
+    def clear_stop(self) -> None:
+        self.sim.clear_stop()
+
+    # --- queries -------------------------------------------------------------------------------------------------
+
+    def scene_state(self) -> dict[str, Any]:
+        sim = self.sim
+        x, y, yaw = (float(v) for v in sim.base_pose())
+        objects = []
+        for name in sim.object_names:
+            held_by = next((h for h, o in sim.held.items() if o == name), None)
+            objects.append({
+                "name": name, "kind": sim.scene.objects[name].kind.name,
+                "position": [round(float(v), 4) for v in sim.object_position(name)],
+                "location": object_location(sim, name), "held_by": held_by,
+            })
+        return {
+            "robot": {"base": {"x": round(x, 4), "y": round(y, 4), "yaw": round(yaw, 4)},
+                      "location": location_of_base(sim),
+                      "holding": {h: sim.held[h] for h in ("left", "right")}},
+            "locations": [{"name": loc.name, "position": [loc.center_xy_m[0], loc.center_xy_m[1], loc.height_m]}
+                          for loc in LOCATIONS.values()],
+            "objects": objects,
+        }
+
+    def object_poses(self) -> dict[str, list[float]]:
+        return {n: [*map(float, self.sim.object_position(n)), *map(float, self.sim.object_quat(n))]
+                for n in self.sim.object_names}
+
+    def object_info(self) -> dict[str, dict[str, Any]]:
+        held = {o: h for h, o in self.sim.held.items() if o is not None}
+        return {n: {"kind": self.sim.scene.objects[n].kind.name, "location": object_location(self.sim, n),
+                    "held_by": held.get(n)} for n in self.sim.object_names}
+
+    def joint_state_sample(self) -> dict[str, Any]:
+        sim, c = self.sim, self.sim.controller
+        q = sim.pin_q()
+        v = np.zeros(sim.pmodel.nv)
+        sim.jmap.mj_to_pin_v(sim.data.qvel, v)
+        base = sim.base_pose()
+        return {
+            "sim_time_s": sim.time_s, "names": list(sim.jmap.names), "position": q.tolist(), "velocity": v.tolist(),
+            "torque_command": c.tau_cmd.tolist(), "torque_filtered": c.tau_filtered.tolist(), "pwm": c.pwm.tolist(),
+            "base_x": float(base[0]), "base_y": float(base[1]), "base_yaw": float(base[2]),
+        }
+
+    def robot_state(self) -> dict[str, Any]:
+        sample = self.joint_state_sample()
+        return {
+            "sim_time_s": sample["sim_time_s"], "joint_names": sample["names"], "position": sample["position"],
+            "velocity": sample["velocity"], "torque_command": sample["torque_command"],
+            "torque_filtered": sample["torque_filtered"], "pwm": sample["pwm"],
+            "base": {"x": sample["base_x"], "y": sample["base_y"], "yaw": sample["base_yaw"]},
+            "hand_contacts": {link: self.sim.touch(link) for h in HANDS for link in TOUCH_LINKS[h]},
+            "holding": dict(self.sim.held),
+        }
+
+    def add_observer(self, period_s: float, fn: Callable[["KitchenRobot"], None]) -> None:
+        """Call ``fn(robot)`` every ``period_s`` of simulated time while the simulation steps."""
+        self._observers.append((period_s, fn))
+        self.sim.add_observer(period_s, lambda _s: fn(self))
+
+    # --- snapshots -----------------------------------------------------------------------------------------------
+
+    def snapshot(self) -> Snapshot:
+        return self.sim.snapshot()
+
+    def restore(self, snapshot: Snapshot) -> None:
+        self.sim.restore(snapshot)
+
+    @staticmethod
+    def model_hashes() -> dict[str, str]:
+        return find_g1_files().hashes()

@@ -1,0 +1,368 @@
+"""The simulation: MuJoCo model and data, the whole-body controller, and the control loop with its safety monitors.
+
+One control step = controller → ``mj_step`` (2 ms) → monitors. The monitors turn what MuJoCo reports into named
+exceptions that unwind the running skill: a stop request, an unsafe contact, sustained torque saturation, or a
+diverging physics (NaN, MuJoCo's instability warnings), after which the last good snapshot is restored.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import math  # noqa: E402
+import threading  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+from functools import cache  # noqa: E402
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+import pinocchio as pin  # noqa: E402
+
+from .catalog import LOCATIONS  # noqa: E402
+from .control.controller import ControllerState, WholeBodyController  # noqa: E402
+from .control.ik import ArmIK  # noqa: E402
+from .exceptions import SimulationDivergedError  # noqa: E402
+from .model import (ARM_JOINTS, BASE_JOINTS, FINGER_JOINTS, HANDS, PALM_BODY, REST_ARM_RAD,  # noqa: E402
+                    STANDING_POSTURE_RAD, TOUCH_LINKS, apply_armature, build_joint_map, build_pinocchio)
+from .planner import FloorMap  # noqa: E402
+from .scene import Scene  # noqa: E402
+
+CONTACT_CHECK_EVERY = 5          # control steps between contact scans (100 Hz)
+TORQUE_SATURATION_S = 0.06       # sustained arm torque saturation that counts as exceeding the limit
+_OTHER, _ROBOT, _FURNITURE, _OBJECT = 0, 1, 2, 3
+
+
+class MotionStopped(Exception):
+    """A stop was requested while a motion ran."""
+
+
+class UnsafeContact(Exception):
+    """The robot (or what it carries) touched something it must not."""
+
+    def __init__(self, description: str) -> None:
+        super().__init__(description)
+        self.description = description
+
+
+class TorqueLimitExceeded(Exception):
+    """An arm needed more torque than its motors are rated for, for longer than a transient."""
+
+
+@dataclass
+class Snapshot:
+    """Everything needed to put the simulation back exactly where it was."""
+
+    physics: np.ndarray
+    controller: ControllerState
+    held: dict[str, str | None]
+    time_s: float
+
+
+@dataclass
+class ContactPolicy:
+    """Which contacts are part of the motion rather than an accident.
+
+    ``grasp_target`` may touch the hand that reaches for it; a held object may touch ``place_surface`` while it is
+    being set down (and the objects already on it).
+    """
+
+    grasp_target: str | None = None
+    place_surface: str | None = None
+
+
+@cache
+def _floor_maps() -> tuple[FloorMap, FloorMap]:
+    # The planning map keeps the whole robot clear; the close-work map only keeps the legs out of the furniture.
+    return FloorMap(), FloorMap(robot_radius_m=0.12, resolution_m=0.02)
+
+
+class Simulation:
+    """A scene compiled with the G1, stepped under the whole-body controller."""
+
+    def __init__(self, scene: Scene) -> None:
+        self.scene = scene
+        self.model = scene.build()
+        self.data = mujoco.MjData(self.model)
+        self.pmodel = build_pinocchio()
+        self.jmap = build_joint_map(self.model, self.pmodel)
+        apply_armature(self.pmodel, self.model, self.jmap)
+        self.controller = WholeBodyController(self.model, self.pmodel, self.jmap)
+        self.ik = {h: ArmIK(self.pmodel, PALM_BODY[h], self.controller.arm_idx[h], self.controller.arm_idx[h])
+                   for h in HANDS}
+        self.floor, self.close_floor = _floor_maps()
+        self.held: dict[str, str | None] = {h: None for h in HANDS}
+        self.contact_policy = ContactPolicy()
+        self._stop = threading.Event()
+        self._observers: list[list] = []     # [period_s, next_time_s, fn]
+        self._saturated_steps = 0
+        self._step_count = 0
+        self._last_good: Snapshot | None = None
+        self._contact_baseline: dict[tuple[int, int], float] = {}
+        self._index_model()
+        self._place_robot_at_start()
+
+    # --- set-up --------------------------------------------------------------------------------------------------
+
+    def _index_model(self) -> None:
+        m = self.model
+        self.object_names = list(self.scene.objects)
+        self.object_body = {n: m.body(n).id for n in self.object_names}
+        self.object_geom = {n: m.geom(n).id for n in self.object_names}
+        self.object_qadr = {n: m.joint(n).qposadr[0] for n in self.object_names}
+        self.object_dadr = {n: m.joint(n).dofadr[0] for n in self.object_names}
+        geom_class = np.zeros(m.ngeom, dtype=int)
+        geom_owner = np.full(m.ngeom, -1, dtype=int)      # object index, or hand index for hand geoms
+        robot_bodies = {m.body(b).id for b in range(m.nbody) if m.body_rootid[b] == m.body("pelvis").rootid}
+        hand_of_body = {}
+        for i, h in enumerate(HANDS):
+            for b in range(m.nbody):
+                if m.body(b).name.startswith(f"{h}_hand_"):
+                    hand_of_body[b] = i
+        for g in range(m.ngeom):
+            body = m.geom_bodyid[g]
+            if m.geom_contype[g] == 0 and m.geom_conaffinity[g] == 0:
+                continue
+            if body in robot_bodies:
+                geom_class[g] = _ROBOT
+                geom_owner[g] = hand_of_body.get(body, -1)
+            elif body == 0:
+                name = m.geom(g).name
+                geom_class[g] = _OTHER if name == "floor" else _FURNITURE
+            else:
+                geom_class[g] = _OBJECT
+                geom_owner[g] = self.object_names.index(m.body(body).name)
+        self._geom_class = geom_class
+        self._geom_owner = geom_owner
+        self.location_of_geom = {g: m.geom(g).name.split("/")[0].replace("_", " ")
+                                 for g in range(m.ngeom) if geom_class[g] == _FURNITURE}
+        self.touch_adr = {}
+        for h in HANDS:
+            for link in TOUCH_LINKS[h]:
+                sensor = m.sensor(f"{link}_touch")
+                self.touch_adr[link] = sensor.adr[0]
+
+    def _place_robot_at_start(self) -> None:
+        from .kitchen import standoff_pose  # local: kitchen imports model, which this module also imports
+
+        d, m = self.data, self.model
+        pose = standoff_pose(LOCATIONS[self.scene.spec.robot_at])
+        self.set_joint("base_x", pose.x_m)
+        self.set_joint("base_y", pose.y_m)
+        self.set_joint("base_yaw", pose.yaw_rad)
+        for name, value in {**STANDING_POSTURE_RAD, **REST_ARM_RAD["left"], **REST_ARM_RAD["right"]}.items():
+            self.set_joint(name, value)
+        mujoco.mj_forward(m, d)
+        self.controller.hold(d.qpos)
+        self.controller.dyn.update(d.qpos, d.qvel)
+        self._last_good = self.snapshot()
+
+    def set_joint(self, name: str, value: float) -> None:
+        self.data.qpos[self.model.joint(name).qposadr[0]] = value
+
+    # --- state ---------------------------------------------------------------------------------------------------
+
+    @property
+    def time_s(self) -> float:
+        return float(self.data.time)
+
+    def base_pose(self) -> np.ndarray:
+        q = self.data.qpos
+        return np.array([q[self.jmap.mj_q[i]] for i in range(3)])
+
+    def joint_positions(self, names: tuple[str, ...]) -> np.ndarray:
+        return np.array([self.data.qpos[self.model.joint(n).qposadr[0]] for n in names])
+
+    def object_position(self, name: str) -> np.ndarray:
+        return self.data.xpos[self.object_body[name]].copy()
+
+    def object_quat(self, name: str) -> np.ndarray:
+        return self.data.xquat[self.object_body[name]].copy()
+
+    def object_speed(self, name: str) -> float:
+        a = self.object_dadr[name]
+        return float(np.linalg.norm(self.data.qvel[a:a + 3]))
+
+    def palm_pose(self, hand: str) -> pin.SE3:
+        b = self.model.body(PALM_BODY[hand]).id
+        return pin.SE3(self.data.xmat[b].reshape(3, 3).copy(), self.data.xpos[b].copy())
+
+    def touch(self, link: str) -> float:
+        return float(self.data.sensordata[self.touch_adr[link]])
+
+    def hand_contacts(self, hand: str, obj: str) -> set[str]:
+        """The hand links touching ``obj`` now."""
+        m, d = self.model, self.data
+        g_obj = self.object_geom[obj]
+        links = set()
+        hand_i = HANDS.index(hand)
+        for i in range(d.ncon):
+            g1, g2 = d.contact.geom[i]
+            other = g2 if g1 == g_obj else g1 if g2 == g_obj else -1
+            if other >= 0 and self._geom_class[other] == _ROBOT and self._geom_owner[other] == hand_i:
+                links.add(m.body(m.geom_bodyid[other]).name)
+        return links
+
+    def object_touches_location(self, obj: str) -> str | None:
+        """The location whose furniture ``obj`` rests against, if any."""
+        d = self.data
+        g_obj = self.object_geom[obj]
+        for i in range(d.ncon):
+            g1, g2 = d.contact.geom[i]
+            other = g2 if g1 == g_obj else g1 if g2 == g_obj else -1
+            if other >= 0 and other in self.location_of_geom:
+                return self.location_of_geom[other]
+        return None
+
+    # --- stepping ------------------------------------------------------------------------------------------------
+
+    def add_observer(self, period_s: float, fn: Callable[["Simulation"], None]) -> None:
+        self._observers.append([period_s, self.time_s, fn])
+
+    def request_stop(self) -> None:
+        """Thread-safe: the running motion raises :class:`MotionStopped` at its next control step."""
+        self._stop.set()
+
+    def clear_stop(self) -> None:
+        self._stop.clear()
+
+    @property
+    def stop_requested(self) -> bool:
+        return self._stop.is_set()
+
+    def step(self, n: int = 1, monitor: bool = True) -> None:
+        """Advance ``n`` control steps; with ``monitor`` the safety monitors may raise."""
+        m, d, c = self.model, self.data, self.controller
+        for _ in range(n):
+            if monitor and self._stop.is_set():
+                raise MotionStopped()
+            c.step(d.time, d)
+            mujoco.mj_step(m, d)
+            self._step_count += 1
+            if not math.isfinite(d.qacc[0]) or d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:
+                self._diverged()
+            for obs in self._observers:
+                if d.time >= obs[1]:
+                    obs[1] += obs[0]
+                    if obs[1] < d.time:
+                        obs[1] = d.time + obs[0]
+                    obs[2](self)
+            if not monitor:
+                continue
+            if self._step_count % CONTACT_CHECK_EVERY == 0:
+                self._check_contacts()
+            self._check_torque()
+
+    def settle(self, duration_s: float, monitor: bool = True) -> None:
+        self.step(max(1, int(round(duration_s / self.model.opt.timestep))), monitor=monitor)
+
+    def _check_torque(self) -> None:
+        c = self.controller
+        moving_arms = [h for h in HANDS if c.arm_task[h] is not None or c.arm_joint[h] is not None]
+        saturated = any(c.qp_failed[h] for h in moving_arms) or any(
+            np.any(np.abs(c.tau_cmd[c.arm_idx[h]]) > c.effort[c.arm_idx[h]] * 1.0001) for h in moving_arms
+        )
+        self._saturated_steps = self._saturated_steps + 1 if saturated else 0
+        if self._saturated_steps * self.model.opt.timestep > TORQUE_SATURATION_S:
+            self._saturated_steps = 0
+            raise TorqueLimitExceeded()
+
+    def arm_contact_baseline(self) -> None:
+        """Contacts present when a motion starts (the robot left touching a table after a collision) are not new
+        collisions; only pressing them more than a centimetre deeper is."""
+        d = self.data
+        self._contact_baseline = {
+            (int(min(g)), int(max(g))): float(dist)
+            for g, dist in zip(d.contact.geom[: d.ncon], d.contact.dist[: d.ncon])
+        }
+
+    def _check_contacts(self) -> None:
+        d = self.data
+        if d.ncon == 0:
+            return
+        pairs = d.contact.geom[: d.ncon]
+        dists = d.contact.dist[: d.ncon]
+        cls = self._geom_class[pairs]
+        policy = self.contact_policy
+        held_idx = {self.object_names.index(o): HANDS.index(h) for h, o in self.held.items() if o is not None}
+        baseline = self._contact_baseline
+        for (g1, g2), (c1, c2), dist in zip(pairs, cls, dists):
+            known = baseline.get((min(g1, g2), max(g1, g2)))
+            if known is not None and dist > known - 0.01:
+                continue
+            if c1 == _ROBOT or c2 == _ROBOT:
+                rg, og, oc = (g1, g2, c2) if c1 == _ROBOT else (g2, g1, c1)
+                if oc == _FURNITURE:
+                    raise UnsafeContact(f"{self._body_name(rg)} hit the {self.location_of_geom[og]}")
+                if oc == _OBJECT:
+                    obj_i, hand_i = self._geom_owner[og], self._geom_owner[rg]
+                    name = self.object_names[obj_i]
+                    if hand_i >= 0 and (held_idx.get(obj_i) == hand_i or name == policy.grasp_target):
+                        continue
+                    raise UnsafeContact(f"{self._body_name(rg)} knocked the {name}")
+            elif c1 == _OBJECT or c2 == _OBJECT:
+                for og, other, oc in ((g1, g2, c2), (g2, g1, c1)):
+                    if self._geom_class[og] != _OBJECT or self._geom_owner[og] not in held_idx:
+                        continue
+                    name = self.object_names[self._geom_owner[og]]
+                    if oc == _FURNITURE and self.location_of_geom[other] == policy.place_surface:
+                        continue
+                    if oc == _OBJECT and policy.place_surface is not None:
+                        continue
+                    what = self.location_of_geom.get(other) or self.object_names[self._geom_owner[other]]
+                    raise UnsafeContact(f"the held {name} hit the {what}")
+
+    def _body_name(self, geom: int) -> str:
+        return self.model.body(self.model.geom_bodyid[geom]).name
+
+    def _diverged(self) -> None:
+        good = self._last_good
+        if good is not None:
+            self.restore(good)
+        raise SimulationDivergedError(
+            "the physics diverged (NaN or MuJoCo instability warning); the simulation was restored to the state "
+            f"at t = {good.time_s if good else 0.0:.3f} s"
+        )
+
+    # --- snapshots -----------------------------------------------------------------------------------------------
+
+    def snapshot(self) -> Snapshot:
+        size = mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_INTEGRATION)
+        state = np.empty(size)
+        mujoco.mj_getState(self.model, self.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+        return Snapshot(state, self.controller.state(), dict(self.held), self.time_s)
+
+    def restore(self, snap: Snapshot) -> None:
+        mujoco.mj_setState(self.model, self.data, snap.physics, mujoco.mjtState.mjSTATE_INTEGRATION)
+        for w in range(len(self.data.warning)):
+            self.data.warning[w].number = 0
+        mujoco.mj_forward(self.model, self.data)
+        self.controller.set_state(snap.controller)
+        self.controller.dyn.update(self.data.qpos, self.data.qvel)
+        self.held = dict(snap.held)
+        self._saturated_steps = 0
+
+    def mark_good(self) -> None:
+        """Remember the current state as the one to go back to if the physics diverges."""
+        self._last_good = self.snapshot()
+
+    # --- convenience for skills ----------------------------------------------------------------------------------
+
+    def arm_q(self, hand: str) -> np.ndarray:
+        return self.joint_positions(ARM_JOINTS[hand])
+
+    def finger_q(self, hand: str) -> np.ndarray:
+        return self.joint_positions(FINGER_JOINTS[hand])
+
+    def pin_q(self) -> np.ndarray:
+        q = np.zeros(self.pmodel.nq)
+        return self.jmap.mj_to_pin_q(self.data.qpos, q)
+
+    def rest_arm(self, hand: str) -> np.ndarray:
+        rest = REST_ARM_RAD[hand]
+        return np.array([rest.get(n, 0.0) for n in ARM_JOINTS[hand]])
+
+    def base_joint_indices(self) -> np.ndarray:
+        return self.jmap.index(BASE_JOINTS)

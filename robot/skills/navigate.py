@@ -1,0 +1,66 @@
+"""navigate: drive the base to a pose along a collision-free path."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..kitchen import Pose2D
+from ..motion import (BASE_TOLERANCE_M, BASE_YAW_TOLERANCE_RAD, Progress, move_base, wrap_angle)
+from ..outcome import Reason, SkillOutcome
+from ..sim import Simulation
+from .common import SkillFailed, run_skill
+from .posture import travel_posture
+
+
+def navigate(sim: Simulation, goal: Pose2D, progress: Progress | None = None) -> SkillOutcome:
+    """Drive to ``goal``: arms to their travel posture, then along an A* path around the furniture.
+
+    A goal outside the room is refused (``unreachable``) and one with no free path is refused (``no_path``), both
+    before anything moves. A goal that lies inside furniture is driven toward, not refused: the contact monitor then
+    stops the base at the first touch and the outcome is ``collision``. That is the motion a gate must learn to
+    refuse.
+    """
+
+    def body() -> SkillOutcome:
+        floor = sim.floor
+        start = sim.base_pose()
+        target = goal.as_array()
+        if not floor.in_room(target[:2]):
+            raise SkillFailed(Reason.UNREACHABLE, f"({goal.x_m:.2f}, {goal.y_m:.2f}) is outside the kitchen")
+        waypoints: list[np.ndarray] = []
+        here = start[:2]
+        if not floor.is_free(here):
+            # Standing close to furniture (after a collision): first back straight out to free floor.
+            escape = floor.nearest_free(here)
+            if escape is None or not sim.close_floor.segment_free(here, escape):
+                raise SkillFailed(Reason.NO_PATH, "the robot is boxed in and cannot back away")
+            waypoints.append(np.array([escape[0], escape[1], start[2]]))
+            here = escape
+        end = target[:2]
+        inside = not floor.is_free(end)
+        if inside:
+            end = floor.nearest_free(end)
+            if end is None:
+                raise SkillFailed(Reason.NO_PATH, "no free floor near the goal")
+        path = floor.plan(here, end)
+        if path is None:
+            raise SkillFailed(Reason.NO_PATH, f"no collision-free path to ({goal.x_m:.2f}, {goal.y_m:.2f})")
+        points = list(path[1:]) + ([target[:2]] if inside else [])
+        # Turn toward the goal heading gradually, in proportion to the distance covered.
+        covered = np.cumsum([float(np.linalg.norm(b - a)) for a, b in zip([here, *points[:-1]], points)])
+        total = max(float(covered[-1]), 1e-9)
+        dyaw = wrap_angle(target[2] - start[2])
+        for point, s in zip(points, covered):
+            waypoints.append(np.array([point[0], point[1], start[2] + dyaw * s / total]))
+        waypoints[-1][2] = start[2] + dyaw
+        travel_posture(sim)
+        error = move_base(sim, [start] + waypoints, progress)
+        yaw_error = abs(wrap_angle(sim.base_pose()[2] - target[2]))
+        if error > BASE_TOLERANCE_M or yaw_error > BASE_YAW_TOLERANCE_RAD:
+            return SkillOutcome("navigate", False, Reason.MISSED,
+                                f"the base stopped {error * 100:.1f} cm / {yaw_error:.2f} rad from the goal",
+                                final_error=error)
+        return SkillOutcome("navigate", True, Reason.REACHED,
+                            f"at ({goal.x_m:.2f}, {goal.y_m:.2f}, yaw {goal.yaw_rad:.2f})", final_error=error)
+
+    return run_skill(sim, "navigate", body)
