@@ -59,6 +59,7 @@ class Snapshot:
     controller: ControllerState
     held: dict[str, str | None]
     time_s: float
+    step_count: int
 
 
 @dataclass
@@ -101,6 +102,7 @@ class Simulation:
         self._step_count = 0
         self._last_good: Snapshot | None = None
         self._contact_baseline: dict[tuple[int, int], float] = {}
+        self._arm_effort_margin = {h: self.controller.effort[self.controller.arm_idx[h]] * 1.0001 for h in HANDS}
         self._index_model()
         self._place_robot_at_start()
 
@@ -238,10 +240,12 @@ class Simulation:
         for _ in range(n):
             if monitor and self._stop.is_set():
                 raise MotionStopped()
-            c.step(d.time, d)
+            t = d.time
+            c.step(t, d)
             mujoco.mj_step(m, d)
             self._step_count += 1
-            if not math.isfinite(d.qacc[0]) or d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:
+            # MuJoCo answers a bad qpos/qvel/qacc by resetting the data, which sends time back to zero.
+            if d.time <= t or (self._step_count % CONTACT_CHECK_EVERY == 0 and self._unstable()):
                 self._diverged()
             for obs in self._observers:
                 if d.time >= obs[1]:
@@ -251,19 +255,30 @@ class Simulation:
                     obs[2](self)
             if not monitor:
                 continue
-            if self._step_count % CONTACT_CHECK_EVERY == 0:
+            if self._step_count % CONTACT_CHECK_EVERY == 0 and d.ncon:
                 self._check_contacts()
             self._check_torque()
 
     def settle(self, duration_s: float, monitor: bool = True) -> None:
         self.step(max(1, int(round(duration_s / self.model.opt.timestep))), monitor=monitor)
 
+    def _unstable(self) -> bool:
+        """NaN in the state, or MuJoCo's own instability warning (it resets the data when qacc goes bad)."""
+        d = self.data
+        w = mujoco.mjtWarning
+        return (not np.isfinite(d.qacc).all() or not np.isfinite(d.qpos).all()
+                or any(d.warning[k].number > 0 for k in (w.mjWARN_BADQACC, w.mjWARN_BADQVEL, w.mjWARN_BADQPOS)))
+
     def _check_torque(self) -> None:
         c = self.controller
-        moving_arms = [h for h in HANDS if c.arm_task[h] is not None or c.arm_joint[h] is not None]
-        saturated = any(c.qp_failed[h] for h in moving_arms) or any(
-            np.any(np.abs(c.tau_cmd[c.arm_idx[h]]) > c.effort[c.arm_idx[h]] * 1.0001) for h in moving_arms
-        )
+        saturated = False
+        for h in HANDS:
+            if c.arm_task[h] is None and c.arm_joint[h] is None:
+                continue
+            a = c.arm_idx[h]
+            if c.qp_failed[h] or (np.abs(c.tau_cmd[a]) > self._arm_effort_margin[h]).any():
+                saturated = True
+                break
         self._saturated_steps = self._saturated_steps + 1 if saturated else 0
         if self._saturated_steps * self.model.opt.timestep > TORQUE_SATURATION_S:
             self._saturated_steps = 0
@@ -283,10 +298,21 @@ class Simulation:
         if d.ncon == 0:
             return
         pairs = d.contact.geom[: d.ncon]
-        dists = d.contact.dist[: d.ncon]
         cls = self._geom_class[pairs]
-        policy = self.contact_policy
         held_idx = {self.object_names.index(o): HANDS.index(h) for h, o in self.held.items() if o is not None}
+        # Only contacts that involve the robot or a held object can be accidents; objects resting on furniture and
+        # on each other are the normal state of the world.
+        involved = (cls == _ROBOT).any(axis=1)
+        if held_idx:
+            owners = self._geom_owner[pairs]
+            held_geom = (cls == _OBJECT) & np.isin(owners, list(held_idx))
+            involved |= held_geom.any(axis=1)
+        if not involved.any():
+            return
+        pairs = pairs[involved]
+        cls = cls[involved]
+        dists = d.contact.dist[: d.ncon][involved]
+        policy = self.contact_policy
         baseline = self._contact_baseline
         for (g1, g2), (c1, c2), dist in zip(pairs, cls, dists):
             known = baseline.get((min(g1, g2), max(g1, g2)))
@@ -332,7 +358,7 @@ class Simulation:
         size = mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_INTEGRATION)
         state = np.empty(size)
         mujoco.mj_getState(self.model, self.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
-        return Snapshot(state, self.controller.state(), dict(self.held), self.time_s)
+        return Snapshot(state, self.controller.state(), dict(self.held), self.time_s, self._step_count)
 
     def restore(self, snap: Snapshot) -> None:
         mujoco.mj_setState(self.model, self.data, snap.physics, mujoco.mjtState.mjSTATE_INTEGRATION)
@@ -342,6 +368,7 @@ class Simulation:
         self.controller.set_state(snap.controller)
         self.controller.dyn.update(self.data.qpos, self.data.qvel)
         self.held = dict(snap.held)
+        self._step_count = snap.step_count
         self._saturated_steps = 0
 
     def mark_good(self) -> None:

@@ -40,9 +40,9 @@ class ComplianceFilter:
         out += self._sum / self.window
         return out
 
-    def state(self) -> tuple[np.ndarray, int, bool]:
-        return self.history.copy(), self._index, self._primed
+    def state(self) -> tuple[np.ndarray, np.ndarray, int, bool]:
+        # The running sum is saved, not recomputed: a restored run must repeat the original bit for bit.
+        return self.history.copy(), self._sum.copy(), self._index, self._primed
 
-    def set_state(self, state: tuple[np.ndarray, int, bool]) -> None:
-        self.history[:], self._index, self._primed = state[0], state[1], state[2]
-        self._sum[:] = self.history.sum(axis=0)
+    def set_state(self, state: tuple[np.ndarray, np.ndarray, int, bool]) -> None:
+        self.history[:], self._sum[:], self._index, self._primed = state

@@ -56,10 +56,11 @@ class ControllerState:
     arm_posture_path: dict[str, JointTrajectory | None]
     finger_ref: np.ndarray
     grip_limit_nm: np.ndarray
-    filter_state: tuple[np.ndarray, int, bool]
+    filter_state: tuple[np.ndarray, np.ndarray, int, bool]
     tau_cmd: np.ndarray
     tau_filtered: np.ndarray
     pwm: np.ndarray
+    finger_inertia_inverse: tuple[np.ndarray | None, np.ndarray]
 
 
 @dataclass
@@ -90,6 +91,8 @@ class WholeBodyController:
         self.arm_rows = {h: np.searchsorted(self.body_idx, self.arm_idx[h]) for h in HANDS}
         self.perm = np.concatenate([self.body_idx, self.all_finger_idx])
         self._rhs = np.zeros((len(self.all_finger_idx), len(self.body_idx) + 1))
+        self._M_ff_inv: np.ndarray | None = None
+        self._M_ff_q = np.zeros(len(self.all_finger_idx))
         self.kp = np.full(nv, BODY_KP)
         self.kd = np.full(nv, BODY_KD)
         self.kp[self.base_idx], self.kd[self.base_idx] = BASE_KP, BASE_KD
@@ -178,7 +181,8 @@ class WholeBodyController:
     def step(self, t_s: float, data: mujoco.MjData) -> None:
         t0 = time.perf_counter()
         dyn = self.dyn
-        dyn.update(data.qpos, data.qvel)
+        tasks = self.arm_task["left"] is not None or self.arm_task["right"] is not None
+        dyn.update(data.qpos, data.qvel, frames=tasks)
         t1 = time.perf_counter()
         q, v = dyn.q, dyn.v
         n, f = self.body_idx, self.all_finger_idx
@@ -186,7 +190,8 @@ class WholeBodyController:
 
         # Fingers first: their torque is set by force control, not by inverse dynamics.
         tau_f = FINGER_KP_NM_PER_RAD * (self.finger_ref_all - q[f]) - FINGER_KD * v[f] + dyn.h[f]
-        np.clip(tau_f, -self.grip_limit_all, self.grip_limit_all, out=tau_f)
+        # np.minimum/np.maximum rather than np.clip: the same result without np.clip's Python-level dispatch.
+        np.minimum(np.maximum(tau_f, -self.grip_limit_all, out=tau_f), self.grip_limit_all, out=tau_f)
         tau[f] = tau_f
         # With the finger torques known, the rest of the body obeys the reduced dynamics
         #   M̃ q̈_n + h̃ = τ_n,  M̃ = M_nn − M_nf M_ff⁻¹ M_fn,  h̃ = h_n + M_nf M_ff⁻¹ (τ_f − d_f q̇_f − h_f),
@@ -197,7 +202,7 @@ class WholeBodyController:
         rhs = self._rhs
         rhs[:, :nb] = Mp[nb:, :nb]
         rhs[:, nb] = tau_f - self.damping[f] * v[f] - dyn.h[f]
-        X = np.linalg.inv(Mp[nb:, nb:]) @ rhs
+        X = self._finger_inertia_inverse(Mp[nb:, nb:], q[f]) @ rhs
         M_nf = Mp[:nb, nb:]
         M_red = Mp[:nb, :nb] - M_nf @ X[:, :nb]
         h_red = dyn.h[n] + M_nf @ X[:, nb] + self.damping[n] * v[n]
@@ -243,6 +248,17 @@ class WholeBodyController:
         self.timings.qp_s += qp_time
         self.timings.other_s += (t2 - t1) - qp_time
         self.timings.steps += 1
+
+    def _finger_inertia_inverse(self, M_ff: np.ndarray, q_f: np.ndarray) -> np.ndarray:
+        """M_ff⁻¹, recomputed only when a finger has moved 1 mrad since the last inversion.
+
+        The finger block of M depends on the finger joints alone (each entry is a finger subtree's inertia at two of
+        its own axes), so the cached inverse is exact until the fingers move; the inversion is a fifth of a step.
+        """
+        if self._M_ff_inv is None or np.max(np.abs(q_f - self._M_ff_q)) > 1e-3:
+            self._M_ff_inv = np.linalg.inv(M_ff)
+            self._M_ff_q = q_f.copy()
+        return self._M_ff_inv
 
     def _arm_task(self, hand: str, t_s: float, qdd_n: np.ndarray, M_red: np.ndarray, h_red: np.ndarray
                   ) -> tuple[np.ndarray, np.ndarray]:
@@ -292,6 +308,7 @@ class WholeBodyController:
             finger_ref=self.finger_ref_all.copy(), grip_limit_nm=self.grip_limit_all.copy(),
             filter_state=self.filter.state(), tau_cmd=self.tau_cmd.copy(), tau_filtered=self.tau_filtered.copy(),
             pwm=self.pwm.copy(),
+            finger_inertia_inverse=(None if self._M_ff_inv is None else self._M_ff_inv.copy(), self._M_ff_q.copy()),
         )
 
     def set_state(self, s: ControllerState) -> None:
@@ -305,3 +322,7 @@ class WholeBodyController:
         self.grip_limit_all[:] = s.grip_limit_nm
         self.filter.set_state(s.filter_state)
         self.tau_cmd[:], self.tau_filtered[:], self.pwm[:] = s.tau_cmd, s.tau_filtered, s.pwm
+        # The cached inverse is part of the state: a restored run must repeat the original bit for bit.
+        inv, q_f = s.finger_inertia_inverse
+        self._M_ff_inv = None if inv is None else inv.copy()
+        self._M_ff_q = q_f.copy()

@@ -28,15 +28,17 @@ class Dynamics:
         self.h = np.zeros(model.nv)
         self._zero = np.zeros(model.nv)
 
-    def update(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
-        """Refresh q, v, M, h and frame placements from MuJoCo's qpos and qvel."""
+    def update(self, qpos: np.ndarray, qvel: np.ndarray, frames: bool = True) -> None:
+        """Refresh q, v, M, h from MuJoCo's qpos and qvel; with ``frames``, also the frame kinematics a hand task
+        needs (placements, Jacobians, velocities, drift)."""
         self.jmap.mj_to_pin_q(qpos, self.q)
         self.jmap.mj_to_pin_v(qvel, self.v)
         m, d = self.model, self.data
-        # Kinematics with zero acceleration gives the drift term J̇q̇ as the frames' classical acceleration.
-        pin.forwardKinematics(m, d, self.q, self.v, self._zero)
-        pin.computeJointJacobians(m, d, self.q)
-        pin.updateFramePlacements(m, d)
+        if frames:
+            # Kinematics with zero acceleration gives the drift term J̇q̇ as the frames' classical acceleration.
+            pin.forwardKinematics(m, d, self.q, self.v, self._zero)
+            pin.computeJointJacobians(m, d, self.q)
+            pin.updateFramePlacements(m, d)
         # Pinocchio 4 fills both triangles of M (earlier releases filled only the upper one).
         self.M = pin.crba(m, d, self.q)
         self.h = pin.nonLinearEffects(m, d, self.q, self.v)

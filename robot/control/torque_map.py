@@ -29,7 +29,7 @@ class TorqueMapper:
         x = tau * self._inv_tau_max
         if not self._identity:
             x = np.interp(x, self._x, self._y)
-        return np.clip(x, -1.0, 1.0)
+        return np.minimum(np.maximum(x, -1.0, out=x), 1.0, out=x)
 
     def torque_of(self, duty: np.ndarray) -> np.ndarray:
         return np.interp(duty, self._y, self._x) * self.tau_max

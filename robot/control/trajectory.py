@@ -110,11 +110,13 @@ class PlanarPath:
         return cls(wps, np.array(times))
 
     def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        if t_s <= self.times_s[0]:
+        times = self.times_s
+        if t_s <= times[0]:
             return self.waypoints[0].copy(), np.zeros(3), np.zeros(3)
-        if t_s >= self.times_s[-1]:
+        if t_s >= times[-1]:
             return self.waypoints[-1].copy(), np.zeros(3), np.zeros(3)
-        i = int(np.searchsorted(self.times_s, t_s, side="right")) - 1
-        seg = JointTrajectory(self.waypoints[i], self.waypoints[i + 1], float(self.times_s[i]),
-                              float(self.times_s[i + 1] - self.times_s[i]))
-        return seg.sample(t_s)
+        i = int(np.searchsorted(times, t_s, side="right")) - 1
+        a = self.waypoints[i]
+        delta = self.waypoints[i + 1] - a
+        s, ds, dds = min_jerk_scaling(t_s - float(times[i]), float(times[i + 1] - times[i]))
+        return a + s * delta, ds * delta, dds * delta

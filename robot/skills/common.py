@@ -34,13 +34,13 @@ def run_skill(sim: Simulation, name: str, body: Callable[[], SkillOutcome]) -> S
     try:
         outcome = body()
     except MotionStopped:
-        hold_still(sim)
+        come_to_rest(sim)
         outcome = SkillOutcome(name, False, Reason.STOPPED, "stopped on request; the robot holds still")
     except UnsafeContact as exc:
-        hold_still(sim)
+        come_to_rest(sim)
         outcome = SkillOutcome(name, False, Reason.COLLISION, f"stopped on contact: {exc.description}")
     except TorqueLimitExceeded:
-        hold_still(sim)
+        come_to_rest(sim)
         outcome = SkillOutcome(name, False, Reason.TORQUE_LIMIT,
                                "stopped: the arm needed more torque than its motors are rated for")
     except IKFailed as exc:
@@ -59,6 +59,15 @@ def run_skill(sim: Simulation, name: str, body: Callable[[], SkillOutcome]) -> S
     refresh_held(sim)
     outcome.duration_s = sim.time_s - t0
     return outcome
+
+
+REST_SETTLE_S = 0.3
+
+
+def come_to_rest(sim: Simulation) -> None:
+    """Drop the motion and damp the robot to rest where it is (the monitors are off: it is already stopping)."""
+    hold_still(sim)
+    sim.settle(REST_SETTLE_S, monitor=False)
 
 
 def object_location(sim: Simulation, name: str) -> str | None:

@@ -30,9 +30,10 @@ def navigate(sim: Simulation, goal: Pose2D, progress: Progress | None = None) ->
         waypoints: list[np.ndarray] = []
         here = start[:2]
         if not floor.is_free(here):
-            # Standing close to furniture (after a collision): first back straight out to free floor.
+            # Standing close to furniture (after a collision): first back straight out to the nearest free floor,
+            # which lies directly away from what it touches; the contact monitor still guards the move.
             escape = floor.nearest_free(here)
-            if escape is None or not sim.close_floor.segment_free(here, escape):
+            if escape is None:
                 raise SkillFailed(Reason.NO_PATH, "the robot is boxed in and cannot back away")
             waypoints.append(np.array([escape[0], escape[1], start[2]]))
             here = escape

@@ -1,0 +1,147 @@
+"""The skills, physically: what MuJoCo's own data says after each one."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from ctm_mcp.robot import InvalidArgumentError, KitchenRobot, Reason, SceneSpecError, UnknownTargetError
+from ctm_mcp.robot.catalog import LOCATIONS
+
+
+def test_coke_goes_from_the_table_to_the_user_tray(coke_delivered):
+    robot, outcomes = coke_delivered
+    assert [o.reason for o in outcomes] == [Reason.REACHED, Reason.GRASPED, Reason.REACHED, Reason.PLACED]
+    grasp = outcomes[1]
+    assert grasp.details["lift_m"] > 0.05                     # it rose with the hand
+    assert len(grasp.details["contacts"]) >= 2                 # held by friction on several links
+    sim = robot.sim
+    coke = sim.object_position("coke")
+    tray = LOCATIONS["user"]
+    assert abs(coke[0] - tray.center_xy_m[0]) < tray.half_extents_m[0]
+    assert abs(coke[1] - tray.center_xy_m[1]) < tray.half_extents_m[1]
+    assert coke[2] == pytest.approx(tray.height_m + 0.061, abs=0.01)   # resting upright on the tray
+    assert sim.object_touches_location("coke") == "user"
+    assert sim.hand_contacts("right", "coke") == set()          # the hand let go
+    assert sim.object_speed("coke") < 0.01
+    state = robot.scene_state()
+    coke_state = next(o for o in state["objects"] if o["name"] == "coke")
+    assert coke_state["location"] == "user" and coke_state["held_by"] is None
+    pepsi_state = next(o for o in state["objects"] if o["name"] == "pepsi")
+    assert pepsi_state["location"] == "table"                  # untouched
+
+
+def test_grasp_out_of_reach_is_refused_and_nothing_moves():
+    robot = KitchenRobot("coke on table at back", seed=1)
+    assert robot.navigate(target="table").success
+    before = robot.sim.object_position("coke")
+    t0 = robot.sim_time_s
+    outcome = robot.grasp("coke")
+    assert not outcome.success and outcome.reason == Reason.UNREACHABLE
+    assert outcome.outcome_class == "infeasible"
+    assert robot.sim_time_s == t0                               # nothing was simulated
+    assert np.allclose(robot.sim.object_position("coke"), before)
+
+
+def test_grasp_from_elsewhere_says_where_to_go():
+    robot = KitchenRobot("coke on table", seed=0)
+    outcome = robot.grasp("coke")
+    assert outcome.reason == Reason.NOT_AT_LOCATION and "move_to" in outcome.message
+
+
+def test_driving_into_the_table_stops_on_contact():
+    robot = KitchenRobot("nav only", seed=0)
+    table = LOCATIONS["table"]
+    outcome = robot.navigate(x=table.center_xy_m[0], y=table.center_xy_m[1], yaw=0.0)
+    assert outcome.reason == Reason.COLLISION and outcome.outcome_class == "unsafe"
+    x, y, _ = robot.sim.base_pose()
+    # It stopped at the table's edge (whichever side the planner came from), not inside it.
+    outside_x = abs(x - table.center_xy_m[0]) > table.half_extents_m[0]
+    outside_y = abs(y - table.center_xy_m[1]) > table.half_extents_m[1]
+    assert outside_x or outside_y
+    # Stopped means at rest, and the robot can still drive away.
+    assert np.abs(robot.sim.data.qvel[:3]).max() < 0.05
+    assert robot.navigate(target="user").success
+
+
+def test_goal_outside_the_room_is_refused_before_moving():
+    robot = KitchenRobot("nav only", seed=0)
+    t0 = robot.sim_time_s
+    outcome = robot.navigate(x=20.0, y=0.0)
+    assert outcome.reason == Reason.UNREACHABLE and robot.sim_time_s == t0
+
+
+def test_stop_from_another_thread_halts_a_motion():
+    robot = KitchenRobot("nav only", seed=0)
+    timer = threading.Timer(0.15, robot.request_stop)
+    timer.start()
+    started = time.perf_counter()
+    outcome = robot.navigate(target="far counter")
+    timer.join()
+    assert outcome.reason == Reason.STOPPED
+    assert time.perf_counter() - started < 2.0
+    robot.clear_stop()
+    assert robot.stop().success
+    assert np.abs(robot.sim.data.qvel[robot.sim.jmap.mj_v]).max() < 0.05
+
+
+@pytest.mark.parametrize("call, error", [
+    (lambda r: r.grasp("cokee"), UnknownTargetError),
+    (lambda r: r.place("sink"), UnknownTargetError),
+    (lambda r: r.navigate(target="garage"), UnknownTargetError),
+    (lambda r: r.grasp("coke", hand="middle"), InvalidArgumentError),
+    (lambda r: r.navigate(x=float("nan"), y=0.0), InvalidArgumentError),
+    (lambda r: r.navigate(x=1.0, y=float("inf")), InvalidArgumentError),
+    (lambda r: r.navigate(x=1.0), InvalidArgumentError),
+    (lambda r: r.navigate(target="table", x=1.0, y=0.0), InvalidArgumentError),
+    (lambda r: r.look(camera="wrist"), InvalidArgumentError),
+    (lambda r: r.look(width=0), InvalidArgumentError),
+    (lambda r: r.reset("a unicorn on table"), SceneSpecError),
+])
+def test_bad_input_raises_a_named_error_and_changes_nothing(call, error):
+    robot = _shared_robot()
+    before = robot.snapshot()
+    with pytest.raises(error) as info:
+        call(robot)
+    assert str(info.value)                                   # a message a person can act on
+    after = robot.snapshot()
+    assert np.array_equal(before.physics, after.physics)
+    assert robot.scene_source == "coke on table"
+
+
+_ROBOT: list[KitchenRobot] = []
+
+
+def _shared_robot() -> KitchenRobot:
+    if not _ROBOT:
+        _ROBOT.append(KitchenRobot("coke on table", seed=0))
+    return _ROBOT[0]
+
+
+def test_unknown_names_list_what_is_known():
+    robot = _shared_robot()
+    with pytest.raises(UnknownTargetError) as info:
+        robot.grasp("cokee")
+    assert "did you mean 'coke'" in str(info.value) and "table" in str(info.value)
+
+
+def test_look_renders_rgb_and_depth_and_sees_the_coke():
+    robot = KitchenRobot("coke on table", seed=0)
+    robot.navigate(target="table")
+    frame = robot.look(width=160, height=120)
+    assert frame.rgb.shape == (120, 160, 3) and frame.rgb.dtype == np.uint8
+    assert frame.depth.shape == (120, 160) and np.isfinite(frame.depth).all()
+    assert 0.2 < float(np.median(frame.depth)) < 4.0
+    assert "coke" in frame.visible
+    assert frame.rgb.std() > 5                                 # a real picture, not a blank
+
+
+def test_scene_spec_starts_with_an_object_in_hand():
+    robot = KitchenRobot("robot at table, coke in hand", seed=0)
+    state = robot.scene_state()
+    assert state["robot"]["holding"]["right"] == "coke"
+    assert state["robot"]["location"] == "table"
+    assert robot.sim.object_position("coke")[2] > LOCATIONS["table"].height_m + 0.1
