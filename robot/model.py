@@ -242,6 +242,9 @@ def set_physics_options(spec: mujoco.MjSpec) -> None:
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     spec.option.impratio = 10.0
+    # Sparse constraint Jacobians: MuJoCo's automatic choice picks dense below 60 dofs, but with a grasp's contacts
+    # the sparse path measured ~20 % faster per step here.
+    spec.option.jacobian = mujoco.mjtJacobian.mjJAC_SPARSE
 
 
 def build_pinocchio(files: G1Files | None = None) -> pin.Model:

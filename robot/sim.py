@@ -13,6 +13,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import math  # noqa: E402
 import threading  # noqa: E402
+import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from functools import cache  # noqa: E402
@@ -102,7 +103,6 @@ class Simulation:
         self._step_count = 0
         self._last_good: Snapshot | None = None
         self._contact_baseline: dict[tuple[int, int], float] = {}
-        self._arm_effort_margin = {h: self.controller.effort[self.controller.arm_idx[h]] * 1.0001 for h in HANDS}
         self._index_model()
         self._place_robot_at_start()
 
@@ -242,7 +242,9 @@ class Simulation:
                 raise MotionStopped()
             t = d.time
             c.step(t, d)
+            w0 = time.perf_counter()
             mujoco.mj_step(m, d)
+            c.timings.mujoco_s += time.perf_counter() - w0
             self._step_count += 1
             # MuJoCo answers a bad qpos/qvel/qacc by resetting the data, which sends time back to zero.
             if d.time <= t or (self._step_count % CONTACT_CHECK_EVERY == 0 and self._unstable()):
@@ -270,16 +272,7 @@ class Simulation:
                 or any(d.warning[k].number > 0 for k in (w.mjWARN_BADQACC, w.mjWARN_BADQVEL, w.mjWARN_BADQPOS)))
 
     def _check_torque(self) -> None:
-        c = self.controller
-        saturated = False
-        for h in HANDS:
-            if c.arm_task[h] is None and c.arm_joint[h] is None:
-                continue
-            a = c.arm_idx[h]
-            if c.qp_failed[h] or (np.abs(c.tau_cmd[a]) > self._arm_effort_margin[h]).any():
-                saturated = True
-                break
-        self._saturated_steps = self._saturated_steps + 1 if saturated else 0
+        self._saturated_steps = self._saturated_steps + 1 if self.controller.arm_saturated else 0
         if self._saturated_steps * self.model.opt.timestep > TORQUE_SATURATION_S:
             self._saturated_steps = 0
             raise TorqueLimitExceeded()

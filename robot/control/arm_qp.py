@@ -9,11 +9,12 @@ import daqp
 import numpy as np
 from qpsolvers import Problem, available_solvers, solve_problem
 
-# Solvers that can be named: "daqp" calls DAQP's own binding with constraint arrays prepared once; any other name is
-# passed to qpsolvers ("qpsolvers:daqp" runs the same solver through the qpsolvers wrapper). The direct path exists
-# because the wrapper's per-call set-up (problem checks, array packing) cost about 45 µs against DAQP's 17 µs solve
-# on this 14-variable problem (bench/bench_robot.py prints both), and the QP runs at 500 Hz.
-DIRECT_DAQP = "daqp"
+# Solvers are named as qpsolvers names them ("daqp", "proxqp", ...) and solved through qpsolvers. "daqp-direct"
+# calls DAQP's own binding with the constraint arrays prepared once, skipping qpsolvers' per-call checks and
+# packing; bench/bench_robot.py prints what each costs (on this 14-variable problem the wrapper adds about 10 µs to
+# an 18 µs solve, which is why qpsolvers is the default).
+DIRECT_DAQP = "daqp-direct"
+DEFAULT_SOLVER = "daqp"
 
 
 @dataclass
@@ -35,15 +36,14 @@ class ArmInverseDynamicsQP:
     a least-squares fit clipped afterwards.
     """
 
-    def __init__(self, effort_limits: np.ndarray, solver: str = DIRECT_DAQP, task_weight: np.ndarray | None = None,
+    def __init__(self, effort_limits: np.ndarray, solver: str = DEFAULT_SOLVER, task_weight: np.ndarray | None = None,
                  posture_weight: float = 1e-3, torque_weight: float = 1e-5, qdd_limit: float = 400.0) -> None:
         self.n = len(effort_limits)
         self.tau_max = np.asarray(effort_limits, dtype=float)
-        wrapped = solver.removeprefix("qpsolvers:")
-        if solver != DIRECT_DAQP and wrapped not in available_solvers:
-            raise ValueError(f"QP solver {solver!r} is not installed; available: {DIRECT_DAQP}, {available_solvers}")
+        if solver != DIRECT_DAQP and solver not in available_solvers:
+            raise ValueError(f"QP solver {solver!r} is not installed; available: {DIRECT_DAQP}, "
+                             f"{', '.join(available_solvers)}")
         self.solver = solver
-        self._wrapped = wrapped
         self.W = np.diag(task_weight if task_weight is not None else [1.0, 1.0, 1.0, 0.3, 0.3, 0.3])
         self.w_post = posture_weight
         self.w_tau = torque_weight
@@ -85,7 +85,7 @@ class ArmInverseDynamicsQP:
             found = exitflag > 0
         else:
             problem = Problem(self._P, self._q, A=self._A, b=-h_eff, lb=self._lb, ub=self._ub)
-            solution = solve_problem(problem, solver=self._wrapped)
+            solution = solve_problem(problem, solver=self.solver)
             x, found = solution.x, solution.found and solution.x is not None
         if not found:
             # Infeasible: the torque the arm needs exceeds its limits. Fall back to gravity-only torque, saturated.

@@ -40,6 +40,7 @@ class ControlTimings:
     pinocchio_s: float = 0.0
     qp_s: float = 0.0
     other_s: float = 0.0
+    mujoco_s: float = 0.0        # mj_step, accumulated by the simulation loop
     steps: int = 0
     qp_solves: int = 0
 
@@ -125,6 +126,8 @@ class WholeBodyController:
         self.tau_filtered = np.zeros(nv)
         self.pwm = np.zeros(nv)
         self.qp_failed = {h: False for h in HANDS}
+        self.arm_saturated = False
+        self._arm_limit = {h: self.effort[self.arm_idx[h]] * 1.0001 for h in HANDS}
         self._qdd = np.zeros(nv)
 
     # --- targets -------------------------------------------------------------------------------------------------
@@ -239,6 +242,11 @@ class WholeBodyController:
         tau[n] = M_red @ qdd_n + h_red
         for rows, tau_a in task_rows:
             tau[n[rows]] = tau_a
+        # Torque saturation of a moving arm, for the simulation's torque-limit monitor.
+        self.arm_saturated = any(
+            self.qp_failed[h] or (np.abs(tau[self.arm_idx[h]]) > self._arm_limit[h]).any()
+            for h in HANDS if self.arm_task[h] is not None or self.arm_joint[h] is not None
+        )
 
         self.tau_filtered[:] = self.filter(tau)
         self.pwm[:] = self.mapper(self.tau_filtered)

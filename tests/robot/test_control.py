@@ -67,7 +67,7 @@ def test_torque_mapper_is_piecewise_linear_and_saturates():
         TorqueMapper(np.array([1.0]), ((-1, 1), (1, -1)))
 
 
-@pytest.mark.parametrize("solver", ["daqp", "qpsolvers:daqp", "proxqp"])
+@pytest.mark.parametrize("solver", ["daqp", "proxqp", "daqp-direct"])
 def test_arm_qp_satisfies_the_dynamics_and_the_torque_bounds(solver):
     rng = np.random.default_rng(0)
     n = 7
@@ -94,8 +94,8 @@ def test_direct_daqp_and_qpsolvers_agree():
     n = 7
     args = (rng.normal(size=(6, n)) * 0.3, rng.normal(size=6), rng.normal(size=6), rng.normal(size=n),
             np.eye(n) * 0.2, rng.normal(size=n), np.full(n, -50.0), np.full(n, 50.0))
-    a = ArmInverseDynamicsQP(np.full(n, 25.0), solver="daqp").solve(*args)
-    b = ArmInverseDynamicsQP(np.full(n, 25.0), solver="qpsolvers:daqp").solve(*args)
+    a = ArmInverseDynamicsQP(np.full(n, 25.0), solver="daqp-direct").solve(*args)
+    b = ArmInverseDynamicsQP(np.full(n, 25.0), solver="daqp").solve(*args)
     assert np.allclose(a.tau, b.tau, atol=1e-8) and np.allclose(a.qdd, b.qdd, atol=1e-8)
 
 

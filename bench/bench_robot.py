@@ -1,0 +1,99 @@
+"""Real-time factor of a full navigate–grasp–place sequence, and where each control step's time goes.
+
+    python bench/bench_robot.py [--repeats 3] [--solver daqp|proxqp|daqp-direct]
+
+Prints the simulated and wall time of each skill, the real-time factor of the whole sequence (best of the
+repeats), and the mean time per control step spent in MuJoCo's step, in Pinocchio, in the arm QP (per solve and
+per step) and in the rest of the controller and monitors. Runs on one core (the thread pools of NumPy's BLAS are
+limited to one thread before NumPy loads).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(var, "1")
+
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from ctm_mcp.robot import KitchenRobot  # noqa: E402
+from ctm_mcp.robot.control.arm_qp import ArmInverseDynamicsQP  # noqa: E402
+
+SEQUENCE = (("navigate", {"target": "table"}), ("grasp", {"object": "coke"}),
+            ("navigate", {"target": "user"}), ("place", {"location": "user"}))
+
+
+def run_once(solver: str) -> dict:
+    robot = KitchenRobot("coke on table, pepsi on table", seed=0)
+    for qp in robot.sim.controller.qp.values():
+        qp.__init__(qp.tau_max, solver=solver)
+    timings = robot.sim.controller.timings
+    skills = []
+    wall0, sim0 = time.perf_counter(), robot.sim_time_s
+    for name, kwargs in SEQUENCE:
+        w, s = time.perf_counter(), robot.sim_time_s
+        outcome = getattr(robot, name)(**kwargs)
+        skills.append((name, kwargs, outcome.reason.value, robot.sim_time_s - s, time.perf_counter() - w))
+    wall, sim = time.perf_counter() - wall0, robot.sim_time_s - sim0
+    steps = timings.steps
+    return {
+        "skills": skills, "wall_s": wall, "sim_s": sim, "steps": steps,
+        "mujoco_us": timings.mujoco_s / steps * 1e6, "pinocchio_us": timings.pinocchio_s / steps * 1e6,
+        "qp_us_per_solve": timings.qp_s / max(1, timings.qp_solves) * 1e6, "qp_us_per_step": timings.qp_s / steps * 1e6,
+        "qp_share": timings.qp_solves / steps, "controller_other_us": timings.other_s / steps * 1e6,
+        "total_us": wall / steps * 1e6,
+    }
+
+
+def qp_wrapper_cost(repeats: int = 3000) -> dict[str, float]:
+    """One arm QP solved through qpsolvers (daqp, proxqp) and through DAQP's own binding, µs per solve."""
+    rng = np.random.default_rng(0)
+    n = 7
+    args = (rng.normal(size=(6, n)) * 0.3, np.zeros(6), rng.normal(size=6), np.zeros(n),
+            np.eye(n) * 0.1 + 0.01, rng.normal(size=n), np.full(n, -100.0), np.full(n, 100.0))
+    out = {}
+    for solver in ("daqp", "proxqp", "daqp-direct"):
+        qp = ArmInverseDynamicsQP(np.full(n, 25.0), solver=solver)
+        qp.solve(*args)
+        t = time.perf_counter()
+        for _ in range(repeats):
+            qp.solve(*args)
+        out[solver] = (time.perf_counter() - t) / repeats * 1e6
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--solver", default="daqp")
+    args = parser.parse_args()
+    runs = [run_once(args.solver) for _ in range(args.repeats)]
+    best = min(runs, key=lambda r: r["wall_s"])
+    print(f"navigate–grasp–place, QP solver {args.solver}, best of {args.repeats} (wall s: "
+          + ", ".join(f"{r['wall_s']:.2f}" for r in runs) + ")")
+    print(f"{'skill':<10} {'argument':<22} {'outcome':<9} {'sim s':>7} {'wall s':>7} {'× real time':>11}")
+    for name, kwargs, reason, sim_s, wall_s in best["skills"]:
+        arg = ", ".join(f"{k}={v}" for k, v in kwargs.items())
+        print(f"{name:<10} {arg:<22} {reason:<9} {sim_s:7.2f} {wall_s:7.2f} {sim_s / wall_s:11.1f}")
+    print(f"{'total':<43}{best['sim_s']:7.2f} {best['wall_s']:7.2f} {best['sim_s'] / best['wall_s']:11.1f}")
+    print(f"\nper control step (500 Hz, {best['steps']} steps), µs:")
+    print(f"  MuJoCo mj_step         {best['mujoco_us']:7.1f}")
+    print(f"  Pinocchio dynamics     {best['pinocchio_us']:7.1f}")
+    print(f"  arm QP                 {best['qp_us_per_step']:7.1f}   ({best['qp_us_per_solve']:.1f} per solve, "
+          f"solved in {best['qp_share'] * 100:.0f}% of steps)")
+    print(f"  rest of the controller {best['controller_other_us']:7.1f}")
+    rest = best["total_us"] - best["mujoco_us"] - best["pinocchio_us"] - best["qp_us_per_step"] \
+        - best["controller_other_us"]
+    print(f"  monitors and skill loop{rest:7.1f}")
+    print(f"  total                  {best['total_us']:7.1f}")
+    print("\none arm QP (14 variables), µs per solve:")
+    for solver, us in qp_wrapper_cost().items():
+        print(f"  {solver:<16} {us:6.1f}")
+
+
+if __name__ == "__main__":
+    main()
