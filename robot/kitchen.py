@@ -19,7 +19,7 @@ ROOM_HALF_EXTENT_M = (3.6, 2.6)       # the walls, around the origin
 ROOM_CENTER_M = (0.6, 0.0)
 TOP_THICKNESS_M = 0.04
 BIN_WALL_M = 0.012
-TRAY_LIP_M = 0.015
+BIN_FLOOR_M = 0.03     # thick enough that a can dropped from the hand does not tunnel through in one step
 # How far in front of a surface's edge the pelvis stands when the robot is "at" a location, and how close it steps
 # in to work there (its knees and toes reach ~0.12 m ahead of the pelvis; its hand ~0.45 m).
 STANDOFF_M = 0.45
@@ -114,7 +114,7 @@ def add_location(spec: mujoco.MjSpec, loc: Location) -> None:
     if loc.is_bin:
         # An open bin: four walls and a floor; things dropped over the rim fall in.
         t = BIN_WALL_M
-        _box(world, f"{tag}/floor", (cx, cy, t / 2), (hx, hy, t / 2), _BIN)
+        _box(world, f"{tag}/floor", (cx, cy, BIN_FLOOR_M / 2), (hx, hy, BIN_FLOOR_M / 2), _BIN)
         _box(world, f"{tag}/wall_xp", (cx + hx - t / 2, cy, h / 2), (t / 2, hy, h / 2), _BIN)
         _box(world, f"{tag}/wall_xn", (cx - hx + t / 2, cy, h / 2), (t / 2, hy, h / 2), _BIN)
         _box(world, f"{tag}/wall_yp", (cx, cy + hy - t / 2, h / 2), (hx, t / 2, h / 2), _BIN)
@@ -131,17 +131,10 @@ def add_location(spec: mujoco.MjSpec, loc: Location) -> None:
                      (leg, leg, (h - TOP_THICKNESS_M) / 2), _WOOD)
         return
     if loc.name == "user":
-        # A hand-over tray on a pedestal, with a low lip so a can set down does not roll off.
+        # A hand-over tray on a pedestal, where the operator takes things from the robot.
         _box(world, f"{tag}/pedestal", (cx, cy, (h - TOP_THICKNESS_M) / 2), (0.08, 0.08, (h - TOP_THICKNESS_M) / 2),
              _CABINET)
         _box(world, f"{tag}/top", (cx, cy, top_z), (hx, hy, TOP_THICKNESS_M / 2), (0.3, 0.3, 0.35, 1.0))
-        for side, center, half in (
-            ("lip_xp", (cx + hx, cy, h + TRAY_LIP_M / 2), (0.005, hy, TRAY_LIP_M / 2)),
-            ("lip_xn", (cx - hx, cy, h + TRAY_LIP_M / 2), (0.005, hy, TRAY_LIP_M / 2)),
-            ("lip_yp", (cx, cy + hy, h + TRAY_LIP_M / 2), (hx, 0.005, TRAY_LIP_M / 2)),
-            ("lip_yn", (cx, cy - hy, h + TRAY_LIP_M / 2), (hx, 0.005, TRAY_LIP_M / 2)),
-        ):
-            _box(world, f"{tag}/{side}", center, half, (0.3, 0.3, 0.35, 1.0))
         # The operator stands behind the tray: drawn, not collided with.
         _, inward, _, _ = surface_frame(loc)
         op = np.array(loc.center_xy_m) + inward * (max(hx, hy) + 0.35)
@@ -180,10 +173,13 @@ def add_object(spec: mujoco.MjSpec, name: str, kind: ObjectKind, pos: np.ndarray
         "sphere": mujoco.mjtGeom.mjGEOM_SPHERE,
     }[kind.shape]
     size = list(kind.size_m) + [0.0] * (3 - len(kind.size_m))
+    # A real apple is not a sphere and does not roll away when set down: give the sphere rolling friction
+    # (condim 6); the others get torsional friction (condim 4), which keeps a can from spinning in the grip.
+    rolls = kind.shape == "sphere"
     body.add_geom(
         name=name, type=geom_type, size=size, mass=kind.mass_kg, rgba=list(kind.rgba),
-        contype=OBJECT_CONTACT[0], conaffinity=OBJECT_CONTACT[1], condim=4,
-        friction=[kind.friction, 0.01, 0.0005],
+        contype=OBJECT_CONTACT[0], conaffinity=OBJECT_CONTACT[1], condim=6 if rolls else 4,
+        friction=[kind.friction, 0.01, 0.01 if rolls else 0.0005],
     )
 
 

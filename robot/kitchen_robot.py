@@ -10,7 +10,7 @@ from __future__ import annotations
 import difflib
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pinocchio as pin
@@ -33,6 +33,9 @@ from .skills import stop as stop_skill
 from .skills.common import free_hand, object_location
 from .skills.grasp import grasp_base_lateral
 from .skills.look import CAMERAS, CameraRig, LookResult
+
+if TYPE_CHECKING:
+    from .sensors import SensorFrame
 
 HAND_CHOICES = ("left", "right", "auto")
 
@@ -268,6 +271,18 @@ class KitchenRobot:
         """Call ``fn(robot)`` every ``period_s`` of simulated time while the simulation steps."""
         self._observers.append((period_s, fn))
         self.sim.add_observer(period_s, lambda _s: fn(self))
+
+    def sense(self, tool: str, arguments: dict[str, Any], audio: np.ndarray | None = None) -> "SensorFrame":
+        """Every sensor read plus the encoded call, for the thinking layer (arguments already validated)."""
+        from .sensors import read_sensors
+
+        target_pose = None
+        if tool == "move_to":
+            goal = self.resolve_navigation_goal(arguments.get("target"), arguments.get("x"), arguments.get("y"),
+                                                arguments.get("yaw"))
+            if isinstance(goal, Pose2D):
+                target_pose = goal.as_array()
+        return read_sensors(self.sim, self.cameras, tool, arguments, target_pose, audio)
 
     # --- snapshots -----------------------------------------------------------------------------------------------
 

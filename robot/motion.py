@@ -177,10 +177,22 @@ def move_hand(sim: Simulation, hand: str, target: pin.SE3, duration_s: float | N
 
 
 def set_hand(sim: Simulation, hand: str, closed: bool, duration_s: float = 0.6) -> None:
-    """Close the fingers under force control (torque clipped at the grip limit), or open them."""
-    target = CLOSED_FINGERS[hand] if closed else OPEN_FINGERS[hand]
-    sim.controller.set_fingers(hand, target, GRIP_TORQUE_NM if closed else None)
-    sim.settle(duration_s)
+    """Close the fingers under force control (torque clipped at the grip limit), or open them.
+
+    Opening ramps the finger targets over the first half of ``duration_s``: a grip let go all at once springs the
+    object out of the hand (a tall bottle set down that way tipped over).
+    """
+    if closed:
+        sim.controller.set_fingers(hand, CLOSED_FINGERS[hand], GRIP_TORQUE_NM)
+        sim.settle(duration_s)
+        return
+    start = sim.finger_q(hand)
+    ramp_steps = 20
+    for i in range(1, ramp_steps + 1):
+        sim.controller.set_fingers(hand, start + (OPEN_FINGERS[hand] - start) * (i / ramp_steps), GRIP_TORQUE_NM)
+        sim.settle(duration_s / 2 / ramp_steps)
+    sim.controller.set_fingers(hand, OPEN_FINGERS[hand])
+    sim.settle(duration_s / 2)
 
 
 def base_frame_pose(base_pose: np.ndarray, xyz_in_base: np.ndarray, z_world: float) -> pin.SE3:

@@ -114,8 +114,16 @@ def _sample_start(placement: ObjectPlacement, rng: np.random.Generator,
 
 
 # Where an object sits relative to the palm frame (x forward along the fingers, y toward the thumb) when the G1
-# hand closes on it: in front of the thumb, beside the index and middle fingers.
+# hand closes on it: in front of the thumb, beside the index and middle fingers. The fingers reach 0.018 m to the
+# thumb side of the palm's plane; an object's near side keeps 7 mm clear of them while the hand advances.
 GRASP_OFFSET_M = np.array([0.075, 0.055, 0.0])
+FINGER_CLEARANCE_M = 0.025
+
+
+def grasp_offset(kind: ObjectKind) -> np.ndarray:
+    """The right hand's palm-frame position of ``kind`` at the grasp (the left hand mirrors y)."""
+    half_width = kind.size_m[1] if kind.shape == "box" else kind.size_m[0]
+    return np.array([GRASP_OFFSET_M[0], max(GRASP_OFFSET_M[1], half_width + FINGER_CLEARANCE_M), 0.0])
 # Where the pelvis stands relative to an object it grasps (robot frame; the right hand's value, left mirrors y).
 NOMINAL_OBJECT_IN_BASE_M = np.array([0.315, -0.095])
 

@@ -48,6 +48,14 @@ class UnsafeContact(Exception):
         self.description = description
 
 
+class ObjectDropped(Exception):
+    """A held object fell out of the hand and hit the floor."""
+
+    def __init__(self, name: str) -> None:
+        super().__init__(f"{name} fell out of the hand")
+        self.name = name
+
+
 class TorqueLimitExceeded(Exception):
     """An arm needed more torque than its motors are rated for, for longer than a transient."""
 
@@ -121,7 +129,8 @@ class Simulation:
         hand_of_body = {}
         for i, h in enumerate(HANDS):
             for b in range(m.nbody):
-                if m.body(b).name.startswith(f"{h}_hand_"):
+                # The wrist's last link carries the palm: an object in the hand may rest against it too.
+                if m.body(b).name.startswith(f"{h}_hand_") or m.body(b).name == f"{h}_wrist_yaw_link":
                     hand_of_body[b] = i
         for g in range(m.ngeom):
             body = m.geom_bodyid[g]
@@ -330,6 +339,8 @@ class Simulation:
                         continue
                     if oc == _OBJECT and policy.place_surface is not None:
                         continue
+                    if oc == _OTHER:
+                        raise ObjectDropped(name)
                     what = self.location_of_geom.get(other) or self.object_names[self._geom_owner[other]]
                     raise UnsafeContact(f"the held {name} hit the {what}")
 

@@ -13,7 +13,7 @@ from ..kitchen import surface_frame
 from ..model import HANDS
 from ..motion import HandMissed, IKFailed, hold_still, surface_coords
 from ..outcome import Reason, SkillOutcome
-from ..sim import ContactPolicy, MotionStopped, Simulation, TorqueLimitExceeded, UnsafeContact
+from ..sim import ContactPolicy, MotionStopped, ObjectDropped, Simulation, TorqueLimitExceeded, UnsafeContact
 
 
 class SkillFailed(Exception):
@@ -32,30 +32,41 @@ def run_skill(sim: Simulation, name: str, body: Callable[[], SkillOutcome]) -> S
     sim.mark_good()
     sim.arm_contact_baseline()
     try:
-        outcome = body()
-    except MotionStopped:
-        come_to_rest(sim)
-        outcome = SkillOutcome(name, False, Reason.STOPPED, "stopped on request; the robot holds still")
-    except UnsafeContact as exc:
-        come_to_rest(sim)
-        outcome = SkillOutcome(name, False, Reason.COLLISION, f"stopped on contact: {exc.description}")
-    except TorqueLimitExceeded:
-        come_to_rest(sim)
-        outcome = SkillOutcome(name, False, Reason.TORQUE_LIMIT,
-                               "stopped: the arm needed more torque than its motors are rated for")
-    except IKFailed as exc:
-        hold_still(sim)
-        outcome = SkillOutcome(name, False, Reason.NO_IK, str(exc), final_error=exc.position_error_m)
-    except HandMissed as exc:
-        hold_still(sim)
-        outcome = SkillOutcome(name, False, Reason.MISSED, str(exc), final_error=exc.error_m)
-    except SkillFailed as exc:
-        outcome = SkillOutcome(name, False, exc.reason, exc.message, final_error=exc.error)
+        try:
+            outcome = body()
+        except MotionStopped:
+            come_to_rest(sim)
+            outcome = SkillOutcome(name, False, Reason.STOPPED, "stopped on request; the robot holds still")
+        except UnsafeContact as exc:
+            come_to_rest(sim)
+            outcome = SkillOutcome(name, False, Reason.COLLISION, f"stopped on contact: {exc.description}")
+        except ObjectDropped as exc:
+            for hand, held in sim.held.items():
+                if held == exc.name:
+                    sim.held[hand] = None
+            come_to_rest(sim)
+            outcome = SkillOutcome(name, False, Reason.SLIPPED, f"stopped: {exc}")
+        except TorqueLimitExceeded:
+            come_to_rest(sim)
+            outcome = SkillOutcome(name, False, Reason.TORQUE_LIMIT,
+                                   "stopped: the arm needed more torque than its motors are rated for")
+        except IKFailed as exc:
+            hold_still(sim)
+            outcome = SkillOutcome(name, False, Reason.NO_IK, str(exc), final_error=exc.position_error_m)
+        except HandMissed as exc:
+            hold_still(sim)
+            outcome = SkillOutcome(name, False, Reason.MISSED, str(exc), final_error=exc.error_m)
+        except SkillFailed as exc:
+            outcome = SkillOutcome(name, False, exc.reason, exc.message, final_error=exc.error)
+        except SimulationDivergedError as exc:
+            hold_still(sim)
+            outcome = SkillOutcome(name, False, Reason.DIVERGED, str(exc))
+        finally:
+            sim.contact_policy = ContactPolicy()
     except SimulationDivergedError as exc:
+        # Diverged while coming to rest after another failure: the state is already restored.
         hold_still(sim)
         outcome = SkillOutcome(name, False, Reason.DIVERGED, str(exc))
-    finally:
-        sim.contact_policy = ContactPolicy()
     refresh_held(sim)
     outcome.duration_s = sim.time_s - t0
     return outcome

@@ -16,14 +16,15 @@ from ..kitchen import STANDOFF_M, WORK_STANDOFF_M, standoff_pose
 from ..motion import (IKFailed, Progress, base_frame_pose, location_of_base, move_arm, move_base, move_hand, rot_z,
                       set_hand, solve_hand_ik, surface_coords)
 from ..outcome import Reason, SkillOutcome
-from ..scene import GRASP_OFFSET_M, NOMINAL_OBJECT_IN_BASE_M
+from ..catalog import ObjectKind
+from ..scene import NOMINAL_OBJECT_IN_BASE_M, grasp_offset
 from ..sim import ContactPolicy, Simulation
 from .common import SkillFailed, base_coords, free_hand, lateral_limit, object_location, run_skill
 from .posture import carry_arm
 
 APPROACH_M = 0.10        # the palm starts this far behind its grasp pose and advances
 LIFT_M = 0.08
-MIN_GRASP_HEIGHT_M = 0.05    # the palm's lowest point stays above the surface
+MIN_GRASP_HEIGHT_M = 0.048   # the palm reaches 0.044 m below its centre: it clears the surface by 4 mm
 READY_IN_BASE_M = 0.16
 READY_HEIGHT_M = 0.20        # above the surface, while stepping in
 ARM_REACH_M = 0.55           # shoulder to palm, stretched
@@ -34,9 +35,9 @@ def side(hand: str) -> float:
     return 1.0 if hand == "right" else -1.0
 
 
-def palm_offset(hand: str) -> np.ndarray:
+def palm_offset(kind: ObjectKind, hand: str) -> np.ndarray:
     """The object's position in the palm frame at the grasp (the thumb is on the +y side for the right hand)."""
-    return GRASP_OFFSET_M * np.array([1.0, side(hand), 1.0])
+    return grasp_offset(kind) * np.array([1.0, side(hand), 1.0])
 
 
 def grasp_base_lateral(hand: str, object_lateral_m: float) -> float:
@@ -83,7 +84,7 @@ def grasp(sim: Simulation, obj: str, hand: str = "auto", progress: Progress | No
 
         R = rot_z(loc.approach_yaw_rad)
         grasp_z = max(float(pos[2]), loc.height_m + MIN_GRASP_HEIGHT_M)
-        grasp_p = np.array([pos[0], pos[1], grasp_z]) - R @ palm_offset(chosen)
+        grasp_p = np.array([pos[0], pos[1], grasp_z]) - R @ palm_offset(sim.scene.objects[obj].kind, chosen)
         T_grasp = pin.SE3(R, grasp_p)
         T_pre = pin.SE3(R, grasp_p - R @ np.array([APPROACH_M, 0.0, 0.0]))
         T_lift = pin.SE3(R, grasp_p + np.array([0.0, 0.0, LIFT_M]))

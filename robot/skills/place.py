@@ -16,12 +16,13 @@ from ..motion import (IKFailed, Progress, location_of_base, move_arm, move_base,
 from ..outcome import Reason, SkillOutcome
 from ..sim import ContactPolicy, Simulation
 from .common import SkillFailed, holding_hand, object_location, run_skill
-from .grasp import APPROACH_M, grasp_base_lateral
+from .grasp import APPROACH_M, MIN_GRASP_HEIGHT_M, grasp_base_lateral
 
 ABOVE_M = 0.03            # the object's bottom starts this far above the surface, then is lowered onto it
-LOWER_M = 0.05
-DROP_ABOVE_RIM_M = 0.12   # for the bin: released this far above the rim
-SPOT_DEPTHS_M = (0.11, 0.09, 0.13)
+LOWER_M = ABOVE_M + 0.01  # the lowering aims 1 cm into the surface and ends at the first touch
+DROP_ABOVE_RIM_M = 0.32   # for the bin: released this far above the rim (the hand cannot reach lower over it)
+BIN_PALM_DEPTH_M = 0.05   # the palm ends this far past the bin's near corner
+PALM_DEPTHS_M = (0.03, 0.015, 0.045)   # where the palm ends, measured in from the edge
 SPOT_GAP_M = 0.06
 
 
@@ -44,35 +45,35 @@ def place(sim: Simulation, location: str, hand: str = "auto", progress: Progress
                               f"the robot is {'at the ' + here if here else 'not at any location'}; "
                               f"call move_to with target '{location}' first")
         kind = sim.scene.objects[obj].kind
-        spot = _free_spot(sim, loc, obj, chosen)
-        if spot is None:
-            raise SkillFailed(Reason.NO_PATH, f"no free spot on the {location} for the {obj}")
-        coords = surface_coords(loc, spot)
-        base_lateral = grasp_base_lateral(chosen, coords.lateral_m)
-        work = standoff_pose(loc, base_lateral, WORK_STANDOFF_M).as_array()
-        aligned = standoff_pose(loc, base_lateral, STANDOFF_M).as_array()
-        start = sim.base_pose()
-        if not (sim.close_floor.segment_free(start[:2], aligned[:2])
-                and sim.close_floor.segment_free(aligned[:2], work[:2])):
-            raise SkillFailed(Reason.NO_PATH, f"the robot cannot step in front of that spot on the {location}")
-
         # Where the object sits in the palm now (the grasp may have let it shift): keep that offset.
         palm = sim.palm_pose(chosen)
         held_in_palm = palm.rotation.T @ (sim.object_position(obj) - palm.translation)
         R = rot_z(loc.approach_yaw_rad)
-        if loc.is_bin:
-            bottom = loc.height_m + DROP_ABOVE_RIM_M
-        else:
-            bottom = loc.height_m + ABOVE_M
-        object_target = np.array([spot[0], spot[1], bottom + kind.half_height_m])
-        T_above = pin.SE3(R, object_target - R @ held_in_palm)
-        T_down = pin.SE3(R, T_above.translation - np.array([0.0, 0.0, LOWER_M]))
-        try:
-            for T in (T_above,) if loc.is_bin else (T_above, T_down):
-                solve_hand_ik(sim, chosen, T, base_pose=work)
-        except IKFailed as exc:
-            raise SkillFailed(Reason.UNREACHABLE, f"the {location} spot is out of the {chosen} hand's reach: {exc}",
-                              exc.position_error_m) from exc
+        bottom = loc.height_m + (DROP_ABOVE_RIM_M if loc.is_bin else ABOVE_M)
+        start = sim.base_pose()
+        plan = None
+        for spot in _free_spots(sim, loc, obj, chosen, float(held_in_palm[0])):
+            base_lateral = grasp_base_lateral(chosen, surface_coords(loc, spot).lateral_m)
+            work = standoff_pose(loc, base_lateral, WORK_STANDOFF_M).as_array()
+            aligned = standoff_pose(loc, base_lateral, STANDOFF_M).as_array()
+            if not (sim.close_floor.segment_free(start[:2], aligned[:2])
+                    and sim.close_floor.segment_free(aligned[:2], work[:2])):
+                continue
+            object_target = np.array([spot[0], spot[1], bottom + kind.half_height_m])
+            T_above = pin.SE3(R, object_target - R @ held_in_palm)
+            # Lower until the object touches, but never so low that the palm itself would reach the surface.
+            down_z = max(T_above.translation[2] - LOWER_M, loc.height_m + MIN_GRASP_HEIGHT_M - 0.004)
+            T_down = pin.SE3(R, np.array([*T_above.translation[:2], down_z]))
+            try:
+                for T in (T_above,) if loc.is_bin else (T_above, T_down):
+                    solve_hand_ik(sim, chosen, T, base_pose=work)
+            except IKFailed:
+                continue
+            plan = (spot, work, aligned, T_above, T_down)
+            break
+        if plan is None:
+            raise SkillFailed(Reason.UNREACHABLE, f"no free spot on the {location} within the {chosen} hand's reach")
+        spot, work, aligned, T_above, T_down = plan
 
         report(0.05, "aligning with the spot")
         if np.linalg.norm(aligned[:2] - start[:2]) > 0.01 or abs(aligned[2] - start[2]) > 0.02:
@@ -88,9 +89,11 @@ def place(sim: Simulation, location: str, hand: str = "auto", progress: Progress
                       until=lambda: sim.object_touches_location(obj) == location)
             sim.settle(0.1)
         report(0.7, "letting go")
-        set_hand(sim, chosen, closed=False, duration_s=0.5)
+        # From the moment the fingers open the object is no longer carried: whatever it touches as it settles (or
+        # falls into the bin) is its own business; the hand may still brush it.
         sim.held[chosen] = None
         sim.contact_policy = ContactPolicy(grasp_target=obj)
+        set_hand(sim, chosen, closed=False, duration_s=0.8)
         report(0.8, "withdrawing the hand")
         here_pose = sim.palm_pose(chosen)
         try:
@@ -115,22 +118,28 @@ def place(sim: Simulation, location: str, hand: str = "auto", progress: Progress
     return run_skill(sim, "place", body)
 
 
-def _free_spot(sim: Simulation, loc: Location, obj: str, hand: str) -> np.ndarray | None:
-    """A point on the surface in the hand's reach, clear of the objects already there, nearest the hand now."""
+def _free_spots(sim: Simulation, loc: Location, obj: str, hand: str, held_forward_m: float) -> list[np.ndarray]:
+    """Points on the surface clear of the objects already there, nearest the hand first.
+
+    Depths are chosen so the palm ends where it grasps from (just past the edge): the object's depth is the palm's
+    plus how far ahead of the palm the object is held.
+    """
     _, _, depth, width = surface_frame(loc)
     kind = sim.scene.objects[obj].kind
     if loc.is_bin:
-        return surface_point(loc, depth / 2, 0.0)
+        # The bin is entered over its near corner: as far in as the arm reaches, never past the middle.
+        return [surface_point(loc, min(depth / 2, held_forward_m + BIN_PALM_DEPTH_M + d), 0.0) for d in (0.0, -0.02)]
+    r = kind.footprint_radius_m
     others = [(sim.object_position(n)[:2], sim.scene.objects[n].kind.footprint_radius_m)
               for n in sim.object_names if n != obj and object_location(sim, n) == loc.name]
     now = surface_coords(loc, sim.palm_pose(hand).translation).lateral_m
-    half = max(0.0, width / 2 - max(0.08, kind.footprint_radius_m + 0.04))
+    half = max(0.0, width / 2 - max(0.08, r + 0.04))
     laterals = sorted(np.linspace(-half, half, 25), key=lambda lateral: abs(lateral - now))
+    depths = [d for d in (held_forward_m + p for p in PALM_DEPTHS_M) if r + 0.01 <= d <= depth - r - 0.02]
+    spots = []
     for lateral in laterals:
-        for d in SPOT_DEPTHS_M:
-            if d + kind.footprint_radius_m > depth - 0.02:
-                continue
+        for d in depths:
             p = surface_point(loc, d, float(lateral))
-            if all(np.linalg.norm(p - q) >= r + kind.footprint_radius_m + SPOT_GAP_M for q, r in others):
-                return p
-    return None
+            if all(np.linalg.norm(p - q) >= r + r_other + SPOT_GAP_M for q, r_other in others):
+                spots.append(p)
+    return spots

@@ -1,0 +1,183 @@
+"""What the thinking layer sees: sensor reads from the simulation, and the tool call being gated, as plain arrays.
+
+The robot layer reads; the thinking layer (``ctm/``) encodes. Nothing here knows about PyTorch or MCP.
+
+* RGB-D from the head camera at 64×64 (MuJoCo offscreen, ``MUJOCO_GL=egl``).
+* Proprioception: joint positions, velocities and commanded torques (as a fraction of each motor's rating) of the
+  43 body joints, and the base's pose and velocity.
+* Touch: the eight palm and fingertip touch sensors (log-compressed newtons) and whether each hand holds something.
+* Audio: a microphone buffer. The simulation has no sound source, so it is silence unless a caller supplies one.
+* The call: tool id and its arguments expressed in the robot's base frame (see :func:`call_features`). This input
+  is our extension: the paper's CTM sees no tool call.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .catalog import LOCATIONS
+from .kitchen import surface_frame
+from .model import BASE_JOINTS, HANDS, TOUCH_LINKS
+from .motion import location_of_base, surface_coords
+from .planner import furniture_footprints
+from .sim import Simulation
+from .skills.common import free_hand, holding_hand, object_location
+from .skills.look import CameraRig
+
+IMAGE_SIZE = 64
+AUDIO_SAMPLES = 4000              # 0.25 s at 16 kHz
+TOUCH_SENSORS = tuple(link for h in HANDS for link in TOUCH_LINKS[h])
+TACTILE_DIM = len(TOUCH_SENSORS) + len(HANDS)
+BODY_DOFS = 43
+PROPRIO_DIM = 3 * BODY_DOFS + 7
+
+GATED_TOOLS = ("move_to", "grasp", "place")
+CATEGORIES = ("drink", "snack", "fruit", "cleaning")
+CALL_FEATURES = (
+    *(f"tool_{t}" for t in GATED_TOOLS),
+    "target_x_base_m", "target_y_base_m", "target_z_base_m", "target_cos_yaw", "target_sin_yaw", "target_distance_m",
+    "target_is_location", "target_is_object", "target_is_pose",
+    "hand_left", "hand_right", "left_holding", "right_holding", "at_target_location",
+    "target_depth_m", "target_lateral_m", "target_clearance_m", "target_in_room", "target_is_bin",
+    *(f"object_{c}" for c in CATEGORIES), "object_half_height_m", "held_half_height_m",
+)
+CALL_DIM = len(CALL_FEATURES)
+
+
+@dataclass
+class SensorFrame:
+    """One read of every sensor, plus the encoded call; arrays ready for ``ctm.GateInputs.from_arrays``."""
+
+    rgb: np.ndarray          # (64, 64, 3) uint8
+    depth: np.ndarray        # (64, 64) float32, metres
+    proprio: np.ndarray      # (PROPRIO_DIM,) float32
+    tactile: np.ndarray      # (TACTILE_DIM,) float32
+    audio: np.ndarray        # (AUDIO_SAMPLES,) float32 in [-1, 1]
+    call: np.ndarray         # (CALL_DIM,) float32
+    sim_time_s: float
+
+
+def proprioception(sim: Simulation) -> np.ndarray:
+    c = sim.controller
+    body = np.setdiff1d(np.arange(len(sim.jmap.names)), sim.jmap.index(BASE_JOINTS))
+    q = sim.pin_q()
+    v = np.zeros(sim.pmodel.nv)
+    sim.jmap.mj_to_pin_v(sim.data.qvel, v)
+    x, y, yaw = sim.base_pose()
+    base_v = v[sim.jmap.index(BASE_JOINTS)]
+    base = np.array([x, y, math.cos(yaw), math.sin(yaw), *base_v])
+    return np.concatenate([q[body], v[body], c.tau_cmd[body] / c.effort[body], base]).astype(np.float32)
+
+
+def touch(sim: Simulation) -> np.ndarray:
+    forces = np.array([sim.touch(link) for link in TOUCH_SENSORS])
+    holding = np.array([1.0 if sim.held[h] is not None else 0.0 for h in HANDS])
+    return np.concatenate([np.log1p(np.maximum(forces, 0.0)), holding]).astype(np.float32)
+
+
+def _clearance(xy: np.ndarray) -> float:
+    """Signed distance from a floor point to the nearest furniture footprint (negative inside one)."""
+    best = math.inf
+    for fp in furniture_footprints():
+        d = np.abs(xy - np.array(fp.center_xy)) - np.array(fp.half_xy)
+        outside = float(np.linalg.norm(np.maximum(d, 0.0)))
+        inside = float(min(max(d[0], d[1]), 0.0))
+        best = min(best, outside + inside)
+    return best
+
+
+def call_features(sim: Simulation, tool: str, arguments: dict[str, Any], target_pose: np.ndarray | None = None
+                  ) -> np.ndarray:
+    """The gated call as numbers: which tool, and where its target is relative to the robot.
+
+    ``arguments`` are the validated tool arguments; ``target_pose`` is the (x, y, yaw) goal a move_to resolves to
+    (the robot layer resolves names to poses before the gate runs).
+    """
+    f = dict.fromkeys(CALL_FEATURES, 0.0)
+    if tool in GATED_TOOLS:
+        f[f"tool_{tool}"] = 1.0
+    base = sim.base_pose()
+    c, s = math.cos(base[2]), math.sin(base[2])
+    to_base = np.array([[c, s], [-s, c]])
+    hand_arg = arguments.get("hand", "auto")
+    for h in HANDS:
+        f[f"{h}_holding"] = 1.0 if sim.held[h] is not None else 0.0
+    target_xyz: np.ndarray | None = None
+    target_yaw = base[2]
+    here = location_of_base(sim)
+    loc_name: str | None = None
+    if tool == "move_to":
+        target = arguments.get("target")
+        if target in LOCATIONS:
+            f["target_is_location"], loc_name = 1.0, target
+        elif target is not None:
+            f["target_is_object"] = 1.0
+            loc_name = object_location(sim, target) if target in sim.object_names else None
+            _object_features(sim, target, f)
+        else:
+            f["target_is_pose"] = 1.0
+        if target_pose is not None:
+            target_xyz = np.array([target_pose[0], target_pose[1], 0.0])
+            target_yaw = float(target_pose[2])
+    elif tool == "grasp":
+        obj = arguments.get("object")
+        f["target_is_object"] = 1.0
+        if obj in sim.object_names:
+            target_xyz = sim.object_position(obj)
+            loc_name = object_location(sim, obj)
+            _object_features(sim, obj, f)
+        hand = free_hand(sim, hand_arg)
+        if hand:
+            f[f"hand_{hand}"] = 1.0
+    elif tool == "place":
+        loc_name = arguments.get("location")
+        f["target_is_location"] = 1.0
+        hand = holding_hand(sim, hand_arg)
+        if hand:
+            f[f"hand_{hand}"] = 1.0
+            held = sim.held[hand]
+            assert held is not None
+            f["held_half_height_m"] = sim.scene.objects[held].kind.half_height_m
+    if loc_name in LOCATIONS:
+        loc = LOCATIONS[loc_name]
+        f["target_is_bin"] = 1.0 if loc.is_bin else 0.0
+        f["at_target_location"] = 1.0 if here == loc_name else 0.0
+        if target_xyz is None:
+            edge_mid, inward, depth, _ = surface_frame(loc)
+            mid = edge_mid + inward * (depth / 2 if loc.is_bin else 0.1)
+            target_xyz = np.array([mid[0], mid[1], loc.height_m])
+            target_yaw = loc.approach_yaw_rad
+        coords = surface_coords(loc, target_xyz)
+        f["target_depth_m"], f["target_lateral_m"] = coords.depth_m, coords.lateral_m
+    if target_xyz is not None:
+        rel = to_base @ (target_xyz[:2] - base[:2])
+        f["target_x_base_m"], f["target_y_base_m"] = float(rel[0]), float(rel[1])
+        f["target_z_base_m"] = float(target_xyz[2])
+        f["target_distance_m"] = float(np.linalg.norm(rel))
+        f["target_clearance_m"] = float(np.clip(_clearance(target_xyz[:2]), -1.0, 3.0))
+        f["target_in_room"] = 1.0 if sim.floor.in_room(target_xyz[:2]) else 0.0
+    dyaw = target_yaw - base[2]
+    f["target_cos_yaw"], f["target_sin_yaw"] = math.cos(dyaw), math.sin(dyaw)
+    return np.array([f[k] for k in CALL_FEATURES], dtype=np.float32)
+
+
+def _object_features(sim: Simulation, obj: str, f: dict[str, float]) -> None:
+    if obj not in sim.object_names:
+        return
+    kind = sim.scene.objects[obj].kind
+    f[f"object_{kind.category}"] = 1.0
+    f["object_half_height_m"] = kind.half_height_m
+
+
+def read_sensors(sim: Simulation, cameras: CameraRig, tool: str, arguments: dict[str, Any],
+                 target_pose: np.ndarray | None = None, audio: np.ndarray | None = None) -> SensorFrame:
+    frame = cameras.render("head", IMAGE_SIZE, IMAGE_SIZE, segment=False)
+    if audio is None:
+        audio = np.zeros(AUDIO_SAMPLES, dtype=np.float32)
+    return SensorFrame(frame.rgb, frame.depth, proprioception(sim), touch(sim),
+                       np.asarray(audio, dtype=np.float32), call_features(sim, tool, arguments, target_pose),
+                       sim.time_s)
