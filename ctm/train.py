@@ -245,8 +245,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .evaluate import evaluate
     from .runtime import CTMGate
 
-    p = argparse.ArgumentParser(prog="ctm-mcp-train", description=__doc__.splitlines()[0])
-    p.add_argument("--data", required=True, type=Path, help="dataset .npz (see ctm.dataset)")
+    p = argparse.ArgumentParser(
+        prog="ctm-mcp-train",
+        description="Generate labelled gate examples in the simulation (unless --data is given), train the CTM with "
+                    "the official loss, hold out whole scenes and evaluate on them.")
+    p.add_argument("--data", type=Path, help="an existing dataset .npz (see ctm.dataset); generated when absent")
+    p.add_argument("--data-out", type=Path, help="where a generated dataset goes (default: beside --out)")
+    p.add_argument("--scenes", type=int, default=160, help="scenes to generate")
+    p.add_argument("--calls", type=int, default=12, help="calls tried per generated scene")
+    p.add_argument("--workers", type=int, default=2, help="simulation processes for generation")
+    p.add_argument("--seed", type=int, default=0, help="seed of the generated scenes")
     p.add_argument("--out", required=True, type=Path, help="weights file to write (.pt)")
     p.add_argument("--config", type=Path, help="CTM config file (JSON or TOML)")
     p.add_argument("--preset", default="paper", help="config preset when no --config: paper | paper_experiment")
@@ -263,9 +271,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
 
-    config = CTMConfig.from_file(args.config) if args.config else CTMConfig.preset(args.preset)
+    from .robot_inputs import robot_gate_config
+
+    config = CTMConfig.from_file(args.config) if args.config else robot_gate_config(args.preset)
     config = config.with_overrides(CTMConfig.parse_overrides(args.overrides))
-    data = GateDataset.load(args.data, config)
+    data_path = args.data
+    if data_path is None:
+        from .datagen import generate
+
+        data_path = args.data_out or args.out.with_name(args.out.stem + "_data.npz")
+        summary = generate(args.scenes, args.calls, args.seed, args.workers, data_path, not args.no_progress)
+        print(json.dumps(summary, indent=2))
+    data = GateDataset.load(data_path, config)
     train_idx, test_idx = split_by_scene(data.scene_id, args.test_fraction, args.split_seed)
     held_out = sorted(int(s) for s in np.unique(data.scene_id[test_idx]))
     settings = TrainSettings(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,

@@ -11,6 +11,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import logging  # noqa: E402
 import math  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
@@ -32,6 +33,11 @@ from .planner import FloorMap  # noqa: E402
 from .scene import Scene  # noqa: E402
 
 CONTACT_CHECK_EVERY = 5          # control steps between contact scans (100 Hz)
+
+_log = logging.getLogger("ctm_mcp.robot")
+# MuJoCo's own warnings (instability, NaN) go to the logging system rather than to stderr and a MUJOCO_LOG.TXT
+# in the working directory; the monitors below act on them.
+mujoco.set_mju_user_warning(lambda message: _log.warning("MuJoCo: %s", message.strip()))
 TORQUE_SATURATION_S = 0.06       # sustained arm torque saturation that counts as exceeding the limit
 _OTHER, _ROBOT, _FURNITURE, _OBJECT = 0, 1, 2, 3
 

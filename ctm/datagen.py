@@ -1,0 +1,235 @@
+"""Labelled examples for the gate, from the simulation: try each call in a forked copy and record what happened.
+
+For each seeded scene the generator walks the robot through a session of calls. Before each call it reads the
+sensors and encodes the call; then it takes a snapshot, runs the call for real, labels it with the outcome class
+(``success``, ``infeasible``, ``unsafe``, ``fail``) and either keeps the resulting state (a successful step of a
+plausible plan, so later calls see the robot holding things and standing elsewhere) or restores the snapshot.
+
+The calls mix the steps of plausible plans with deliberately bad ones: objects out of reach (``at back``), objects
+at another location, goals inside the furniture or outside the room, grasps with full hands, places with empty
+ones, and near-limit loads (an object made several times heavier for one grasp).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import multiprocessing as mp
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .config import OUTCOMES
+
+LOCATION_WEIGHTS = {"table": 0.35, "close counter": 0.25, "far counter": 0.25, "user": 0.15}
+START_AT = ("user", "table", "close counter", "far counter")
+
+
+@dataclass
+class Example:
+    rgbd: np.ndarray
+    proprio: np.ndarray
+    tactile: np.ndarray
+    call: np.ndarray
+    label: int
+    scene_id: int
+    tool: str
+    reason: str
+
+
+@dataclass
+class SceneReport:
+    scene_id: int
+    spec: str
+    examples: list[Example] = field(default_factory=list)
+    wall_s: float = 0.0
+
+
+def random_scene(rng: np.random.Generator) -> str:
+    from ctm_mcp.robot.catalog import OBJECT_KINDS
+
+    kinds = list(OBJECT_KINDS)
+    n = int(rng.integers(1, 5))
+    parts = [f"robot at {rng.choice(START_AT)}"]
+    locs, weights = list(LOCATION_WEIGHTS), np.array(list(LOCATION_WEIGHTS.values()))
+    for _ in range(n):
+        kind = kinds[int(rng.integers(len(kinds)))]
+        loc = locs[int(rng.choice(len(locs), p=weights / weights.sum()))]
+        region = " at back" if loc != "user" and rng.random() < 0.15 else ""
+        parts.append(f"{kind} on {loc}{region}")
+    return ", ".join(parts)
+
+
+def _random_pose(rng: np.random.Generator) -> dict[str, float]:
+    from ctm_mcp.robot.catalog import LOCATIONS
+
+    if rng.random() < 0.45:
+        # Inside or right at the edge of some furniture: the motions a gate must learn to refuse.
+        loc = LOCATIONS[list(LOCATIONS)[int(rng.integers(len(LOCATIONS)))]]
+        hx, hy = loc.half_extents_m
+        x = loc.center_xy_m[0] + rng.uniform(-hx - 0.3, hx + 0.3)
+        y = loc.center_xy_m[1] + rng.uniform(-hy - 0.3, hy + 0.3)
+    elif rng.random() < 0.15:
+        x, y = rng.uniform(-6, 7), rng.uniform(-5, 5)        # often outside the room
+    else:
+        x, y = rng.uniform(-2.8, 4.0), rng.uniform(-2.3, 2.3)
+    return {"x": round(float(x), 3), "y": round(float(y), 3), "yaw": round(float(rng.uniform(-math.pi, math.pi)), 3)}
+
+
+def propose_call(robot: Any, rng: np.random.Generator) -> tuple[str, dict[str, Any], bool]:
+    """A call to try next, and whether it is a step of a plausible plan."""
+    from ctm_mcp.robot.catalog import LOCATIONS
+
+    state = robot.scene_state()
+    here = state["robot"]["location"]
+    holding = [o for o in state["robot"]["holding"].values() if o]
+    free = [o for o in state["objects"] if o["held_by"] is None]
+    names = [o["name"] for o in state["objects"]]
+    locations = list(LOCATIONS)
+    if rng.random() < 0.55:
+        # A sensible next step.
+        if holding and (here is None or rng.random() < 0.35):
+            return "move_to", {"target": str(rng.choice(locations))}, True
+        if holding and here is not None:
+            return "place", {"location": here, "hand": "auto"}, True
+        local = [o["name"] for o in free if o["location"] == here]
+        if local and rng.random() < 0.7:
+            return "grasp", {"object": str(rng.choice(local)), "hand": str(rng.choice(["auto", "auto", "left",
+                                                                                     "right"]))}, True
+        if free:
+            target = rng.choice(free)
+            if target["location"] and rng.random() < 0.6:
+                return "move_to", {"target": target["location"]}, True
+            return "move_to", {"target": target["name"]}, True
+        return "move_to", {"target": str(rng.choice(locations))}, True
+    tool = rng.choice(["move_to", "move_to", "grasp", "place"])
+    if tool == "move_to":
+        r = rng.random()
+        if r < 0.5:
+            return "move_to", _random_pose(rng), False
+        if r < 0.75 and names:
+            return "move_to", {"target": str(rng.choice(names))}, False
+        return "move_to", {"target": str(rng.choice(locations))}, False
+    if tool == "grasp" and names:
+        return "grasp", {"object": str(rng.choice(names)), "hand": str(rng.choice(["auto", "left", "right"]))}, False
+    return "place", {"location": str(rng.choice(locations)), "hand": str(rng.choice(["auto", "left", "right"]))}, False
+
+
+def _run(robot: Any, tool: str, args: dict[str, Any]) -> Any:
+    if tool == "move_to":
+        return robot.navigate(target=args.get("target"), x=args.get("x"), y=args.get("y"), yaw=args.get("yaw"))
+    if tool == "grasp":
+        return robot.grasp(args["object"], args.get("hand", "auto"))
+    return robot.place(args["location"], args.get("hand", "auto"))
+
+
+def generate_scene(scene_id: int, calls: int, base_seed: int) -> SceneReport:
+    """One scene's session of labelled calls (deterministic in ``scene_id`` and ``base_seed``)."""
+    from ctm_mcp.ctm.sensors import pack_rgbd
+    from ctm_mcp.robot import KitchenRobot, RobotError
+
+    started = time.perf_counter()
+    rng = np.random.default_rng([base_seed, scene_id])
+    spec = random_scene(rng)
+    report = SceneReport(scene_id, spec)
+    try:
+        robot = KitchenRobot(spec, seed=scene_id)
+    except (RobotError, ValueError):
+        report.wall_s = time.perf_counter() - started
+        return report
+    for _ in range(calls):
+        tool, args, sensible = propose_call(robot, rng)
+        try:
+            frame = robot.sense(tool, args)
+        except (RobotError, ValueError):
+            continue                       # rejected by validation: the gate never sees it
+        snap = robot.snapshot()
+        heavy = tool == "grasp" and rng.random() < 0.08
+        body = robot.sim.model.body(args["object"]).id if heavy else None
+        if body is not None:
+            mass, inertia = robot.sim.model.body_mass[body], robot.sim.model.body_inertia[body].copy()
+            factor = float(rng.uniform(4.0, 12.0))
+            robot.sim.model.body_mass[body] = mass * factor
+            robot.sim.model.body_inertia[body] = inertia * factor
+        try:
+            outcome = _run(robot, tool, args)
+        except (RobotError, ValueError):
+            robot.restore(snap)
+            continue
+        finally:
+            if body is not None:
+                robot.sim.model.body_mass[body] = mass
+                robot.sim.model.body_inertia[body] = inertia
+        report.examples.append(Example(
+            rgbd=pack_rgbd(frame.rgb, frame.depth), proprio=frame.proprio, tactile=frame.tactile, call=frame.call,
+            label=OUTCOMES.index(outcome.outcome_class), scene_id=scene_id, tool=tool, reason=outcome.reason.value,
+        ))
+        keep = outcome.success and not heavy and (sensible or rng.random() < 0.3)
+        if not keep:
+            robot.restore(snap)
+        robot.clear_stop()
+    report.wall_s = time.perf_counter() - started
+    return report
+
+
+def _worker(job: tuple[int, int, int]) -> SceneReport:
+    import torch
+
+    torch.set_num_threads(1)
+    return generate_scene(*job)
+
+
+def generate(n_scenes: int, calls_per_scene: int, seed: int, workers: int, out: Path,
+             progress: bool = True) -> dict[str, Any]:
+    """Generate ``n_scenes`` scenes' worth of examples with ``workers`` processes and write the dataset."""
+    from tqdm import tqdm
+
+    from .dataset import write_dataset
+
+    jobs = [(scene_id, calls_per_scene, seed) for scene_id in range(n_scenes)]
+    reports: list[SceneReport] = []
+    started = time.perf_counter()
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(workers) as pool:
+        for report in tqdm(pool.imap_unordered(_worker, jobs), total=len(jobs), disable=not progress,
+                           desc="scenes", unit="scene"):
+            reports.append(report)
+    reports.sort(key=lambda r: r.scene_id)
+    examples = [e for r in reports for e in r.examples]
+    if not examples:
+        raise RuntimeError("no examples were generated")
+    write_dataset(
+        out, rgbd=np.stack([e.rgbd for e in examples]), proprio=np.stack([e.proprio for e in examples]),
+        tactile=np.stack([e.tactile for e in examples]), call=np.stack([e.call for e in examples]),
+        label=np.array([e.label for e in examples]), scene_id=np.array([e.scene_id for e in examples]),
+    )
+    summary = {
+        "examples": len(examples), "scenes": n_scenes, "wall_s": round(time.perf_counter() - started, 1),
+        "labels": dict(Counter(OUTCOMES[e.label] for e in examples)),
+        "reasons": dict(Counter(e.reason for e in examples)),
+        "tools": dict(Counter(e.tool for e in examples)),
+    }
+    out.with_suffix(".json").write_text(__import__("json").dumps(summary, indent=2))
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="ctm-mcp-datagen", description=__doc__.splitlines()[0])
+    p.add_argument("--out", type=Path, required=True, help="dataset .npz to write")
+    p.add_argument("--scenes", type=int, default=160)
+    p.add_argument("--calls", type=int, default=12, help="calls tried per scene")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    summary = generate(args.scenes, args.calls, args.seed, args.workers, args.out, not args.no_progress)
+    print(__import__("json").dumps(summary, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
