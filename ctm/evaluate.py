@@ -215,12 +215,12 @@ def evaluate(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``ctm-mcp-eval``: evaluate a weights file on a dataset (by default on the scenes it held out)."""
+    """``ctm-mcp-gate-eval``: evaluate a weights file on a dataset (by default on the scenes it held out)."""
     import torch
 
     from .weights import weights_metadata
 
-    p = argparse.ArgumentParser(prog="ctm-mcp-eval", description="Evaluate a CTM gate on held-out scenes.")
+    p = argparse.ArgumentParser(prog="ctm-mcp-gate-eval", description="Evaluate a CTM gate on held-out scenes.")
     p.add_argument("--weights", required=True, type=Path)
     p.add_argument("--data", required=True, type=Path)
     p.add_argument("--all", action="store_true", help="every example, not just the scenes held out in training")
