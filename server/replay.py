@@ -1,8 +1,8 @@
-"""``ctm-mcp-replay``: read a session log back: a summary, a joint-trajectory plot, and (the lead's part) a re-run.
+"""``ctm-mcp-replay``: read a session log back: a summary, a joint-trajectory plot, and a deterministic re-run.
 
     ctm-mcp-replay runs/logs/session-....mcap                 # summary
     ctm-mcp-replay runs/logs/session-....mcap --plot out.png  # and a plot of the moving joints over sim time
-    ctm-mcp-replay runs/logs/session-....mcap --rerun         # rebuild the scene and re-issue the calls
+    ctm-mcp-replay runs/logs/session-....mcap --rerun         # rebuild the scene, re-issue the calls, compare
 
 Files left by a killed server (no summary, no footer) are read up to the torn tail; the summary says so.
 :func:`read_session` is the reading API the tests and other tools use.
@@ -438,21 +438,158 @@ def _interp(x: float, pts: Sequence[tuple[int, float]]) -> float:
 
 
 # ---------------------------------------------------------------------------------------------------------------------
-# Re-run (the lead implements it)
+# Re-run
 # ---------------------------------------------------------------------------------------------------------------------
 
 
-def rerun(path: Path | str) -> float:
-    """Rebuild the logged scene and re-issue the logged calls through the robot; returns a score of how closely
-    the re-run reproduced the log (the lead's part).
+class RerunError(RuntimeError):
+    """The log cannot be re-run (no session metadata, a scene spec the robot cannot build, ...)."""
 
-    Hook: ``read_session(path)`` gives ``session`` metadata (seed, scene spec, gate mode, model hashes) and
-    ``calls`` (tool, arguments, result, is_error, sim times) to re-issue in ``call_id`` order.
-    """
-    raise NotImplementedError(
-        "ctm-mcp-replay --rerun is not implemented yet: it will rebuild the scene from the session metadata and "
-        "re-issue the logged calls through the robot layer"
-    )
+
+#: Failures that mean the call never reached the robot's motion code: a re-run skips them.
+_NOT_RUN_ERRORS = frozenset({"busy", "estop_latched", "invalid_arguments", "refused_by_gate", "unknown_target",
+                             "not_available", "internal"})
+_MOTION_TOOLS = ("move_to", "grasp", "place")
+
+
+@dataclass
+class RerunReport:
+    """What :func:`rerun_session` did and how far the result is from the log."""
+
+    calls: int  # calls re-issued
+    skipped: int  # calls that did not reach the robot in the recording (refused, invalid, busy, ...)
+    differences_m: dict[str, float]  # object -> distance between logged and re-run final positions
+    missing: list[str]  # objects in only one of the two
+
+    @property
+    def max_difference_m(self) -> float:
+        return max(self.differences_m.values(), default=0.0) if not self.missing else math.inf
+
+
+def _motion_report(call: dict[str, Any]) -> dict[str, Any] | None:
+    """The MotionReport a logged motion call produced: the result, or the failure's ``motion`` (stopped, ...)."""
+    result = call.get("result")
+    if not isinstance(result, dict):
+        return None
+    if "skill" in result and "reason" in result:
+        return result
+    motion = result.get("motion")
+    return motion if isinstance(motion, dict) else None
+
+
+def _reissued(call: dict[str, Any]) -> bool:
+    """Whether the recorded call changed the world, so the re-run must issue it too."""
+    tool = call.get("tool")
+    if tool not in (*_MOTION_TOOLS, "reset_scene"):
+        return False
+    result = call.get("result") if isinstance(call.get("result"), dict) else {}
+    if call.get("is_error"):
+        if tool == "reset_scene":  # a reset that failed left the world as it was; a cancelled one still completed
+            return "scene" in result and "seed" in result and "error" not in result
+        if result.get("error") in _NOT_RUN_ERRORS:
+            return False
+        return _motion_report(call) is not None  # ran (stopped, slipped, ...): its report says how far
+    return True
+
+
+def _final_positions(rec: SessionRecording) -> dict[str, list[float]]:
+    objects = rec.topic(S.TOPIC_OBJECTS)
+    if not objects:
+        raise RerunError(f"{rec.path}: no {S.TOPIC_OBJECTS} message to compare with")
+    out = {}
+    for tf in objects[-1].get("transforms") or []:
+        child = tf.get("child_frame_id")
+        t = tf.get("translation") or {}
+        if child and child != S.ROBOT_BASE_FRAME:
+            out[str(child)] = [float(t.get(k) if _num(t.get(k)) else math.nan) for k in ("x", "y", "z")]
+    return out
+
+
+def rerun_session(rec: SessionRecording, *, out: TextIO | None = None) -> RerunReport:
+    """Rebuild the recorded scene and seed with ``KitchenRobot``, re-issue the recorded calls that changed the world
+    in ``call_id`` order (a motion that was halted is halted again at the same sim time, then damped like the
+    server does), and compare the final object positions with the last logged ``/scene/objects``."""
+    from ctm_mcp.robot import KitchenRobot, RobotError
+    from ctm_mcp.robot.scene_spec import SceneSpecError
+    from ctm_mcp.server.dispatch import damp_if_halted
+
+    say = (lambda *a: print(*a, file=out)) if out is not None else (lambda *a: None)
+    meta = _session_metadata(rec)
+    scene, seed = meta.get("scene"), meta.get("seed")
+    if not scene or seed is None:
+        raise RerunError(f"{rec.path}: the session metadata has no scene and seed to rebuild")
+    try:
+        robot = KitchenRobot(scene, int(seed))
+    except (SceneSpecError, RobotError, ValueError) as exc:
+        raise RerunError(f"cannot rebuild the recorded scene {scene!r} (seed {seed}): {exc}") from None
+    halt_at: list[float | None] = [None]
+
+    def halt(r: Any) -> None:
+        if halt_at[0] is not None and r.sim_time_s >= halt_at[0] - 1e-9:
+            r.request_stop()
+            halt_at[0] = None
+
+    robot.add_observer(1e-6, halt)  # every control step
+    calls = rec.calls
+    issued = skipped = 0
+    for call in calls:
+        tool, args = call.get("tool"), call.get("arguments") or {}
+        if not _reissued(call):
+            skipped += tool in (*_MOTION_TOOLS, "reset_scene")
+            continue
+        issued += 1
+        if tool == "reset_scene":  # the result holds the scene and seed as resolved (arguments may leave them out)
+            result = call.get("result") or {}
+            robot.reset(result.get("scene") or args.get("scene") or robot.scene_text,
+                        int(result.get("seed", args.get("seed", robot.seed))))
+            say(f"  #{call.get('call_id')} reset_scene -> {robot.scene_text} (seed {robot.seed})")
+            continue
+        report = _motion_report(call) or {}
+        robot.clear_stop()
+        halt_at[0] = None
+        if report.get("reason") == "stopped":
+            duration_s = float(report.get("duration_s") or 0.0)
+            if duration_s > 0.0:
+                halt_at[0] = robot.sim_time_s + duration_s
+            else:  # stopped before its first control step
+                robot.request_stop()
+        if tool == "move_to":
+            outcome = robot.navigate(target=args.get("target"), x=args.get("x"), y=args.get("y"), yaw=args.get("yaw"))
+        elif tool == "grasp":
+            outcome = robot.grasp(args["object"], args.get("hand", "auto"))
+        else:
+            outcome = robot.place(args["location"], args.get("hand", "auto"))
+        halt_at[0] = None
+        damp_if_halted(robot, outcome)
+        logged_reason = report.get("reason", "?")
+        mark = "" if outcome.reason.value == logged_reason else f"  (logged: {logged_reason})"
+        shown = json.dumps(args, separators=(",", ":"))
+        say(f"  #{call.get('call_id')} {tool} {shown} -> {outcome.reason.value}{mark}")
+    logged = _final_positions(rec)
+    now = {name: pose[:3] for name, pose in robot.object_poses().items()}
+    diffs = {n: math.dist(logged[n], now[n]) for n in sorted(set(logged) & set(now))}
+    missing = sorted(set(logged) ^ set(now))
+    return RerunReport(issued, skipped, diffs, missing)
+
+
+def _session_metadata(rec: SessionRecording) -> dict[str, Any]:
+    """The ``session`` metadata with its JSON values decoded."""
+    return S.SessionMetadata.from_mcap(rec.session).model_dump()
+
+
+def rerun(path: Path | str) -> float:
+    """Re-run a session log (see :func:`rerun_session`), print what was re-issued and the per-object differences,
+    and return the largest difference in final object position (m; ``inf`` if the objects differ). The simulation
+    is deterministic, so expect 0 within 1e-6 m."""
+    rec = read_session(path)
+    print(f"rerun of {rec.path}:")
+    report = rerun_session(rec, out=sys.stdout)
+    print(f"re-issued {report.calls} calls, skipped {report.skipped} that never reached the robot")
+    for name, d in report.differences_m.items():
+        print(f"  {name}: {d:.3e} m")
+    if report.missing:
+        print(f"  objects in only one of log and re-run: {', '.join(report.missing)}")
+    return report.max_difference_m
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -473,7 +610,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--plot", type=Path, metavar="OUT.png",
                         help="also write a plot of the moving joints' positions over sim time, with tool-call markers")
     parser.add_argument("--rerun", action="store_true",
-                        help="rebuild the scene and re-issue the logged calls through the robot (not implemented yet)")
+                        help="rebuild the logged scene and seed, re-issue the logged motion and reset calls through "
+                        "the robot, and print the largest difference in final object positions (expect 0)")
     parser.add_argument("--quiet", action="store_true", help="do not print the summary")
     return parser
 
@@ -496,10 +634,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.rerun:
         try:
             score = rerun(args.file)
-        except NotImplementedError as exc:
+        except RerunError as exc:
             print(f"ctm-mcp-replay: --rerun: {exc}", file=sys.stderr)
             return 3
-        print(f"rerun: {score}")
+        print(f"rerun: largest difference in final object positions: {score:.3e} m")
     return 0
 
 

@@ -125,8 +125,10 @@ def test_truncated_file_summary(tmp_path: Path, capsys):
     assert not rec.finalised and len(rec.calls) == 3 and len(rec.joint_states) == 100
 
 
-def test_rerun_hook_and_help(session: Path, capsys):
-    with pytest.raises(NotImplementedError):
+def test_rerun_of_an_unbuildable_scene_and_help(session: Path, capsys):
+    # the synthetic session's scene ("kitchen-1") is no scene spec: the re-run says so (tests/server/test_rerun.py
+    # re-runs real sessions)
+    with pytest.raises(replay.RerunError, match="kitchen-1"):
         replay.rerun(session)
     assert replay.main([str(session), "--rerun", "--quiet"]) == 3
     assert "--rerun" in capsys.readouterr().err

@@ -1,0 +1,415 @@
+"""The contract of the MCP tools: one pydantic model for each tool's arguments and one for its result.
+
+These models *are* the schemas the server publishes (``inputSchema`` / ``outputSchema`` in ``tools/list``); nothing
+here is hand-written JSON Schema. Every argument model forbids unknown fields and every float argument must be
+finite, so a malformed call is rejected before anything moves.
+
+===================  =======================  =========================  ==============================================
+tool                 arguments                result                     what it does
+===================  =======================  =========================  ==============================================
+``query_scene``      :class:`QuerySceneArgs`  :class:`SceneReport`       robot, locations and objects
+``move_to``          :class:`MoveToArgs`      :class:`MotionReport`      walk to a location, an object, or x, y, yaw
+``grasp``            :class:`GraspArgs`       :class:`MotionReport`      pick an object up
+``place``            :class:`PlaceArgs`       :class:`MotionReport`      put the held object down on a location
+``look``             :class:`LookArgs`        :class:`LookReport`        render a camera (the PNG is image content)
+``get_robot_state``  :class:`RobotStateArgs`  :class:`RobotStateReport`  joints, torques, PWM, base, contacts
+``stop``             :class:`StopArgs`        :class:`StopReport`        latch the emergency stop, halting any motion
+``resume``           :class:`ResumeArgs`      :class:`ResumeReport`      release the emergency stop
+``reset_scene``      :class:`ResetSceneArgs`  :class:`ResetReport`       rebuild the world from a scene spec and a seed
+===================  =======================  =========================  ==============================================
+
+A call that fails (unknown name, unreachable, e-stop latched, busy, ...) returns a result flagged ``isError`` whose
+text says what went wrong and what to try; its structured content is a :class:`ToolFailure` (clients do not check
+error results against the output schema).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Names
+# ---------------------------------------------------------------------------------------------------------------------
+
+TOOL_QUERY_SCENE = "query_scene"
+TOOL_MOVE_TO = "move_to"
+TOOL_GRASP = "grasp"
+TOOL_PLACE = "place"
+TOOL_LOOK = "look"
+TOOL_GET_ROBOT_STATE = "get_robot_state"
+TOOL_STOP = "stop"
+TOOL_RESUME = "resume"
+TOOL_RESET_SCENE = "reset_scene"
+
+#: Every tool, in the order ``tools/list`` gives them.
+TOOL_NAMES: tuple[str, ...] = (TOOL_QUERY_SCENE, TOOL_MOVE_TO, TOOL_GRASP, TOOL_PLACE, TOOL_LOOK,
+                               TOOL_GET_ROBOT_STATE, TOOL_STOP, TOOL_RESUME, TOOL_RESET_SCENE)
+#: The tools that move the robot (one at a time; refused while the e-stop is latched; what the gate decides on).
+MOTION_TOOLS: tuple[str, ...] = (TOOL_MOVE_TO, TOOL_GRASP, TOOL_PLACE)
+#: The tools that need the simulation to themselves (a motion, a render, a rebuild): "busy" while another runs.
+EXCLUSIVE_TOOLS: tuple[str, ...] = (*MOTION_TOOLS, TOOL_LOOK, TOOL_RESET_SCENE)
+
+RESOURCE_ROBOT_STATE = "robot://state"
+RESOURCE_SCENE_OBJECTS = "scene://objects"
+RESOURCE_LOG_CURRENT = "log://current"
+
+Hand = Literal["left", "right", "auto"]
+HeldBy = Literal["left", "right"]
+OutcomeClass = Literal["success", "infeasible", "unsafe", "fail"]
+
+#: A float that must be a real number: NaN and +-infinity are rejected (also when sent as the strings "nan"/"inf").
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+
+_WAIT_DESCRIPTION = (
+    "If another motion, render or reset is running: false (default) returns a 'busy' error at once; true waits "
+    "for it to finish and then runs (still refused if the emergency stop is latched by then)."
+)
+
+
+class _Args(BaseModel):
+    """Base of every argument model: unknown fields are an error, not silently dropped."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+def _name(value: str | None) -> str | None:
+    if value is None:
+        return None
+    text = " ".join(value.split())
+    if not text:
+        raise ValueError("must not be empty or blank")
+    return text
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Arguments
+# ---------------------------------------------------------------------------------------------------------------------
+
+
+class QuerySceneArgs(_Args):
+    """query_scene takes no arguments."""
+
+
+class MoveToArgs(_Args):
+    """Where to drive the base: a named 'target' (a location such as 'table' or 'user', or an object such as
+    'coke'), or a pose 'x', 'y' (metres, world frame) with an optional heading 'yaw' (radians). Not both."""
+
+    target: str | None = Field(
+        default=None, max_length=200,
+        description="A location name (close counter, far counter, table, trash can, user) or an object name "
+        "(coke, coke_2, water_bottle, ...; see query_scene). Leave out when giving x and y.")
+    x: FiniteFloat | None = Field(default=None, description="World x of the base in metres (needs y).")
+    y: FiniteFloat | None = Field(default=None, description="World y of the base in metres (needs x).")
+    yaw: FiniteFloat | None = Field(default=None, description="Heading in radians (only with x, y; default: keep).")
+    wait: bool = Field(default=False, description=_WAIT_DESCRIPTION)
+
+    _target = field_validator("target")(lambda v: _name(v))
+
+    @model_validator(mode="after")
+    def _target_or_pose(self) -> MoveToArgs:
+        pose = [v is not None for v in (self.x, self.y)]
+        if self.target is not None and (any(pose) or self.yaw is not None):
+            raise ValueError("give either 'target' or 'x' and 'y' (with an optional 'yaw'), not both")
+        if self.target is None:
+            if not all(pose):
+                raise ValueError("give a 'target' name, or both 'x' and 'y' (metres)")
+        return self
+
+
+class GraspArgs(_Args):
+    """Which object to pick up, and with which hand."""
+
+    object: str = Field(max_length=200,
+                        description="The object's name, e.g. coke, coke_2, water_bottle (see query_scene).")
+    hand: Hand = Field(default="auto", description="left, right, or auto (the free hand nearer the object).")
+    wait: bool = Field(default=False, description=_WAIT_DESCRIPTION)
+
+    _object = field_validator("object")(lambda v: _name(v))
+
+
+class PlaceArgs(_Args):
+    """Where to put the held object down, and from which hand."""
+
+    location: str = Field(max_length=200,
+                          description="A location name: close counter, far counter, table, trash can, user.")
+    hand: Hand = Field(default="auto", description="left, right, or auto (the hand that holds something).")
+    wait: bool = Field(default=False, description=_WAIT_DESCRIPTION)
+
+    _location = field_validator("location")(lambda v: _name(v))
+
+
+class LookArgs(_Args):
+    """Which camera to render, at what size."""
+
+    camera: str = Field(default="head", max_length=100, description="The camera to render (the robot's 'head').")
+    width: int = Field(default=320, ge=16, le=1280, description="Image width in pixels.")
+    height: int = Field(default=240, ge=16, le=960, description="Image height in pixels.")
+    wait: bool = Field(default=False, description=_WAIT_DESCRIPTION)
+
+    _camera = field_validator("camera")(lambda v: _name(v))
+
+
+class RobotStateArgs(_Args):
+    """get_robot_state takes no arguments."""
+
+
+class StopArgs(_Args):
+    """stop takes no arguments."""
+
+
+class ResumeArgs(_Args):
+    """resume takes no arguments."""
+
+
+class ResetSceneArgs(_Args):
+    """The world to rebuild. Left out, 'scene' and 'seed' keep their current values (so reset_scene with no
+    arguments restarts the current scene)."""
+
+    scene: str | None = Field(
+        default=None, max_length=4000,
+        description="A scene spec such as 'coke on table, sponge on far counter, robot at user' (objects on "
+        "locations, optional 'robot at L', 'X in right hand'; 'nav only' is an empty kitchen).")
+    seed: int | None = Field(default=None, ge=0, le=2**32 - 1, description="Seed of the object placement.")
+    wait: bool = Field(default=False, description=_WAIT_DESCRIPTION)
+
+
+#: The argument model of each tool.
+TOOL_ARGS: dict[str, type[_Args]] = {
+    TOOL_QUERY_SCENE: QuerySceneArgs, TOOL_MOVE_TO: MoveToArgs, TOOL_GRASP: GraspArgs, TOOL_PLACE: PlaceArgs,
+    TOOL_LOOK: LookArgs, TOOL_GET_ROBOT_STATE: RobotStateArgs, TOOL_STOP: StopArgs, TOOL_RESUME: ResumeArgs,
+    TOOL_RESET_SCENE: ResetSceneArgs,
+}
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Results
+# ---------------------------------------------------------------------------------------------------------------------
+
+
+class _Report(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+def _finite_or_none(v: Any) -> Any:
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def _finite_list(values: Any) -> Any:
+    """Numbers from numpy arrays, tuples or lists, with NaN and infinity as null (JSON has neither)."""
+    if values is None:
+        return []
+    if hasattr(values, "tolist"):
+        values = values.tolist()
+    if not isinstance(values, (list, tuple)):
+        return values
+    return [None if v is None else _finite_or_none(float(v)) if isinstance(v, (int, float)) else v for v in values]
+
+
+class BasePose(_Report):
+    """The floating base in the world: x, y in metres, yaw in radians."""
+
+    x: float
+    y: float
+    yaw: float
+
+
+class Holding(_Report):
+    """What each hand holds (an object name, or null)."""
+
+    left: str | None = None
+    right: str | None = None
+
+
+class RobotSummary(_Report):
+    """Where the robot is, what it holds, and what the server is doing with it."""
+
+    base: BasePose
+    location: str | None = Field(default=None, description="The named location the robot stands at, if any.")
+    holding: Holding
+    estop_latched: bool = Field(description="The emergency stop is latched: motions refuse until 'resume'.")
+    busy: str | None = Field(default=None, description="The tool running on the robot now (e.g. 'move_to'), or null.")
+
+
+class LocationReport(_Report):
+    name: str
+    position: list[float] = Field(description="World x, y, z of the location's surface centre (m).")
+
+
+class ObjectReport(_Report):
+    name: str = Field(description="Instance name to use in grasp / move_to (coke, coke_2, water_bottle, ...).")
+    kind: str | None = Field(default=None, description="Catalog kind (coke, water bottle, ...).")
+    position: list[float | None] = Field(description="World x, y, z of the object (m).")
+    location: str | None = Field(default=None, description="The location it rests on or in, or null.")
+    held_by: HeldBy | None = Field(default=None, description="The hand holding it, or null.")
+
+    _pos = field_validator("position", mode="before")(lambda v: _finite_list(v))
+
+
+class SceneReport(_Report):
+    """``query_scene``: the robot, the named locations and every object."""
+
+    robot: RobotSummary
+    locations: list[LocationReport]
+    objects: list[ObjectReport]
+    scene: str = Field(description="The scene spec the world was built from (canonical form).")
+    seed: int
+    sim_time_s: float = Field(description="Simulated time of this snapshot (s).")
+    stale: bool = Field(
+        default=False,
+        description="True when answered during a motion from the last snapshot taken inside the control loop "
+        "(at most ~0.05 s of sim time old) instead of a fresh read.")
+
+
+class GateReport(_Report):
+    """What the thinking layer's gate decided about this call (null while the gate is off)."""
+
+    mode: Literal["on", "shadow"]
+    decision: Literal["execute", "refuse", "safe_pass"]
+    predicted: OutcomeClass | None = None
+    certainty: float | None = None
+    probabilities: dict[str, float] | None = None
+    latency_ms: float | None = None
+    details: dict[str, Any] = Field(default_factory=dict, description="Slabs, ticks, trace, ...")
+
+
+class MotionReport(_Report):
+    """``move_to`` / ``grasp`` / ``place``: how the skill ended and where the robot is now."""
+
+    skill: str = Field(description="The robot skill that ran (navigate, grasp, place).")
+    success: bool
+    reason: str = Field(description="Why it ended: reached, grasped, placed; or unreachable, no_ik, no_path, "
+                        "hand_full, hand_empty, not_at_location, collision, torque_limit, diverged, slipped, "
+                        "not_held, not_placed, missed, stopped.")
+    outcome: OutcomeClass = Field(description="The reason's class: success, infeasible, unsafe, fail.")
+    message: str
+    duration_s: float = Field(description="Simulated time the skill ran (s).")
+    final_error: float = Field(description="Final base / hand position error or object displacement (m).")
+    details: dict[str, Any] = Field(default_factory=dict)
+    robot: RobotSummary = Field(description="The robot after the motion.")
+    sim_time_s: float
+    gate: GateReport | None = None
+
+    _floats = field_validator("duration_s", "final_error", mode="before")(lambda v: _finite_or_none(v) or 0.0)
+
+
+class LookReport(_Report):
+    """``look``: the facts about the frame (the PNG itself is the result's image content)."""
+
+    camera: str
+    width: int
+    height: int
+    format: Literal["png"] = "png"
+    size_bytes: int = Field(description="Size of the PNG.")
+    visible: list[str] = Field(description="Names of the objects in view.")
+    depth_range_m: list[float | None] = Field(
+        default_factory=list, description="Nearest and farthest finite depth in the frame (m), when rendered.")
+    sim_time_s: float
+
+
+class RobotStateReport(_Report):
+    """``get_robot_state``: the joints (arrays in ``joint_names`` order), the base and the hand contacts."""
+
+    sim_time_s: float
+    joint_names: list[str]
+    position: list[float | None] = Field(description="Joint angles (rad).")
+    velocity: list[float | None] = Field(description="Joint velocities (rad/s).")
+    torque_command: list[float | None] = Field(description="Commanded torque (N m).")
+    torque_filtered: list[float | None] = Field(description="Torque after the compliance filter (N m).")
+    pwm: list[float | None] = Field(description="Motor duty in [-1, 1].")
+    base: BasePose
+    hand_contacts: dict[str, float] = Field(description="Normal force on each hand link in contact (N).")
+    estop_latched: bool
+    busy: str | None = None
+    stale: bool = Field(default=False, description="True when answered from the control loop's last snapshot.")
+
+    _arrays = field_validator("position", "velocity", "torque_command", "torque_filtered", "pwm", mode="before")(
+        lambda v: _finite_list(v))
+
+
+class StopReport(_Report):
+    """``stop``: the emergency stop is latched."""
+
+    estop_latched: Literal[True] = True
+    halted: str | None = Field(default=None, description="The tool whose motion was halted, or null if idle.")
+    message: str
+
+
+class ResumeReport(_Report):
+    """``resume``: the emergency stop is released."""
+
+    estop_latched: Literal[False] = False
+    was_latched: bool
+    message: str
+
+
+class ResetReport(_Report):
+    """``reset_scene``: the world as rebuilt."""
+
+    scene: str = Field(description="The scene spec, canonical form.")
+    seed: int
+    sim_time_s: float
+    objects: list[str] = Field(description="Object instance names.")
+    robot: RobotSummary
+
+
+FailureCode = Literal[
+    "invalid_arguments",  # rejected by the argument schema
+    "unknown_target",     # a name that is neither an object nor a location
+    "infeasible",         # refused before moving: unreachable, no IK, no path, hand full/empty, not there
+    "unsafe",             # halted because it became unsafe: collision, torque limit
+    "diverged",           # the physics diverged; the state was restored to the last good snapshot
+    "failed",             # ran but did not achieve its goal: slipped, missed, not placed
+    "stopped",            # halted by stop or by the client cancelling the call
+    "estop_latched",      # refused: the emergency stop is latched
+    "busy",               # refused: another motion is running
+    "refused_by_gate",    # refused: the thinking layer predicted failure (gate on)
+    "not_available",      # the feature is not available (e.g. a camera that does not exist)
+    "internal",           # a bug: the message says what
+]
+
+
+class ToolFailure(_Report):
+    """The structured content of an error result."""
+
+    tool: str
+    error: FailureCode
+    message: str = Field(description="What went wrong.")
+    hint: str = Field(description="What to try next.")
+    motion: MotionReport | None = Field(default=None, description="For a motion that ran or was refused by the "
+                                        "robot: the full report.")
+    gate: GateReport | None = Field(default=None, description="For a call the gate refused: its verdict.")
+
+
+#: The result model of each tool.
+TOOL_RESULTS: dict[str, type[_Report]] = {
+    TOOL_QUERY_SCENE: SceneReport, TOOL_MOVE_TO: MotionReport, TOOL_GRASP: MotionReport, TOOL_PLACE: MotionReport,
+    TOOL_LOOK: LookReport, TOOL_GET_ROBOT_STATE: RobotStateReport, TOOL_STOP: StopReport, TOOL_RESUME: ResumeReport,
+    TOOL_RESET_SCENE: ResetReport,
+}
+
+
+class LogStatus(_Report):
+    """``log://current``: the session's MCAP file and what it holds so far."""
+
+    path: str
+    closed: bool
+    counts: dict[str, int] = Field(description="Messages written per topic.")
+    errors: int
+    dropped: int
+    compression: str
+
+
+__all__ = [
+    "TOOL_QUERY_SCENE", "TOOL_MOVE_TO", "TOOL_GRASP", "TOOL_PLACE", "TOOL_LOOK", "TOOL_GET_ROBOT_STATE", "TOOL_STOP",
+    "TOOL_RESUME", "TOOL_RESET_SCENE", "TOOL_NAMES", "MOTION_TOOLS", "EXCLUSIVE_TOOLS", "TOOL_ARGS", "TOOL_RESULTS",
+    "RESOURCE_ROBOT_STATE", "RESOURCE_SCENE_OBJECTS", "RESOURCE_LOG_CURRENT",
+    "Hand", "HeldBy", "OutcomeClass", "FiniteFloat", "FailureCode",
+    "QuerySceneArgs", "MoveToArgs", "GraspArgs", "PlaceArgs", "LookArgs", "RobotStateArgs", "StopArgs", "ResumeArgs",
+    "ResetSceneArgs", "BasePose", "Holding", "RobotSummary", "LocationReport", "ObjectReport", "SceneReport",
+    "GateReport", "MotionReport", "LookReport", "RobotStateReport", "StopReport", "ResumeReport", "ResetReport",
+    "ToolFailure", "LogStatus",
+]

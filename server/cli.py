@@ -1,0 +1,192 @@
+"""``ctm-mcp-server``: serve the simulated kitchen robot over MCP (stdio or streamable HTTP).
+
+    ctm-mcp-server --sim                                   # stdio, the default kitchen
+    ctm-mcp-server --sim --http                            # http://127.0.0.1:8765/mcp
+    ctm-mcp-server --sim --http --host 0.0.0.0 --allowed-host robot.local --auth-token "$TOKEN"
+
+A problem at start-up (bad flag or config file, missing model files, bad scene spec, port in use) ends with one
+line on stderr and a non-zero exit status: 2 for a usage or configuration error, 1 for anything else. On stdio
+nothing but the protocol goes to stdout; logs go to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import os
+import sys
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+from ctm_mcp.server.config import (ALLOWED_HOSTS_ENV, AUTH_TOKEN_ENV, DEFAULT_HOST, DEFAULT_PORT, ENDPOINT, ConfigError,
+                                   load_config)
+from ctm_mcp.server.gate import GATE_MODES, GateUnavailableError, make_gate
+
+PROG = "ctm-mcp-server"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog=PROG,
+        description="Serve a simulated Unitree G1 humanoid in a MuJoCo kitchen as an MCP server: tools query_scene, "
+        "move_to, grasp, place, look, get_robot_state, stop, resume, reset_scene; every session is logged to an "
+        "MCAP file.",
+        epilog=f"Flags override the --config file; {AUTH_TOKEN_ENV} sets the token when --auth-token is not given, "
+        f"{ALLOWED_HOSTS_ENV} (comma-separated) the allowed hosts when --allowed-host is not. "
+        "Exit status: 0 after a clean shutdown, 2 for a usage or configuration error, 1 when the server cannot "
+        "start (missing model files, port in use, unwritable log directory).",
+    )
+    # Every default is None here, so that a flag that was not given does not override the config file.
+    p.add_argument("--sim", action="store_true", default=None,
+                   help="serve the simulated kitchen (the only robot backend, so also the default)")
+    p.add_argument("--http", action="store_true", default=None,
+                   help=f"serve streamable HTTP at http://HOST:PORT{ENDPOINT} instead of stdio")
+    p.add_argument("--host", default=None, help=f"HTTP bind address (default {DEFAULT_HOST}); anything but a loopback "
+                   "address needs --auth-token")
+    p.add_argument("--port", type=int, default=None, help=f"HTTP port (default {DEFAULT_PORT}; 0 picks a free one)")
+    p.add_argument("--allowed-host", dest="allowed_hosts", action="append", default=None, metavar="NAME",
+                   help="a Host header value clients may use besides the loopback names (repeatable; e.g. the "
+                   "machine's name or address when binding 0.0.0.0; NAME:PORT to pin the port)")
+    p.add_argument("--auth-token", default=None, metavar="TOKEN",
+                   help=f"bearer token every HTTP request must carry (or set {AUTH_TOKEN_ENV}); at least 16 characters")
+    p.add_argument("--require-auth", action="store_true", default=None,
+                   help="require the bearer token even on a loopback address")
+    p.add_argument("--scene", default=None, metavar="SPEC",
+                   help="the kitchen to build, e.g. 'coke on table, sponge on far counter, robot at user' "
+                   "(default: coke and pepsi on the table, a sponge on the far counter, an apple on the close counter)")
+    p.add_argument("--seed", type=int, default=None, metavar="N", help="seed of the object placement (default 0)")
+    p.add_argument("--log-dir", type=Path, default=None, metavar="DIR",
+                   help="directory for the session's MCAP log, session-<time>-<pid>.mcap (default ./runs)")
+    p.add_argument("--config", type=Path, default=None, metavar="FILE",
+                   help="a TOML (.toml) or JSON file with the same settings as the flags (e.g. log-dir = \"runs\")")
+    p.add_argument("--gate", choices=GATE_MODES, default=None,
+                   help="the thinking layer's gate on motions: off (default; the only mode available yet), on "
+                   "(refuse calls predicted to fail), shadow (predict and log, never refuse)")
+    p.add_argument("--log-level", default=None, choices=["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"],
+                   type=str.upper, help="stderr log level (default WARNING)")
+    return p
+
+
+def _fail(message: str, status: int) -> int:
+    text = " ".join(str(message).split())  # one line, whatever the exception said
+    print(f"{PROG}: error: {text}", file=sys.stderr, flush=True)
+    return status
+
+
+@contextlib.contextmanager
+def _stdout_to_stderr() -> Iterator[None]:
+    """While building the robot, anything written to fd 1 (C libraries included) goes to stderr, not the wire."""
+    sys.stdout.flush()
+    saved_fd = os.dup(1)
+    saved = sys.stdout
+    os.dup2(2, 1)
+    sys.stdout = sys.stderr
+    try:
+        yield
+    finally:
+        sys.stdout = saved
+        os.dup2(saved_fd, 1)
+        os.close(saved_fd)
+
+
+def _configure_logging(level: str) -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(level)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    overrides: dict[str, Any] = {k: v for k, v in vars(args).items() if k != "config" and v is not None}
+    try:
+        config = load_config(args.config, overrides)
+        config.check()
+        gate = make_gate(config.gate)
+    except (ConfigError, GateUnavailableError) as exc:
+        return _fail(str(exc), 2)
+    _configure_logging(config.log_level)
+
+    from ctm_mcp.server.http import StartupError, bind
+
+    sock = None
+    if config.http:
+        try:
+            sock = bind(config.host, config.port)
+        except StartupError as exc:
+            return _fail(str(exc), 1)
+    try:
+        return _run(config, gate, sock)
+    except KeyboardInterrupt:  # interrupted while starting
+        return 130
+    except Exception as exc:  # a bug: still one line (the traceback is logged at DEBUG)
+        logging.getLogger(__name__).debug("unexpected error", exc_info=True)
+        return _fail(f"internal error: {type(exc).__name__}: {exc} (--log-level DEBUG shows the traceback)", 1)
+    finally:
+        if sock is not None:
+            sock.close()
+
+
+def _run(config: Any, gate: Any, sock: Any) -> int:
+    import anyio
+
+    from ctm_mcp.robot import ModelNotFoundError, RobotError
+    from ctm_mcp.robot.scene_spec import SceneSpecError
+    from ctm_mcp.server.app import build_server
+    from ctm_mcp.server.mcap_log import install_signal_handlers
+    from ctm_mcp.server.session import RobotSession
+
+    transport = "http" if config.http else "stdio"
+    try:
+        with _stdout_to_stderr():
+            session = RobotSession.open(scene=config.scene, seed=config.seed, log_dir=config.log_dir, gate=gate,
+                                        extra_metadata={"transport": transport})
+    except SceneSpecError as exc:
+        return _fail(f"bad --scene: {exc}", 2)
+    except ModelNotFoundError as exc:
+        return _fail(f"robot model files not found: {exc}", 1)
+    except RobotError as exc:
+        return _fail(f"the scene could not be built: {exc}", 1)
+    except OSError as exc:
+        where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
+        return _fail(f"cannot start: {exc.strerror or exc}{where}", 1)
+
+    uninstall = install_signal_handlers(session.log) if session.log is not None else (lambda: None)
+    log_path = session.log.path if session.log is not None else None
+    status = 0
+    try:
+        from ctm_mcp import __version__
+
+        if config.http:
+            from ctm_mcp.server.http import auth_for, http_app, serve
+
+            verifier, auth = auth_for(config)
+            server = build_server(session.dispatcher, version=__version__, token_verifier=verifier, auth=auth,
+                                  log_level=config.log_level)
+            host, port = sock.getsockname()[:2]
+            shown = f"[{host}]" if ":" in host else host
+            print(f"{PROG}: serving http://{shown}:{port}{ENDPOINT}"
+                  f"{' (bearer token required)' if verifier else ''}; log {log_path}", file=sys.stderr, flush=True)
+            anyio.run(serve, http_app(server, config), sock, config.log_level)
+        else:
+            server = build_server(session.dispatcher, version=__version__, log_level=config.log_level)
+            print(f"{PROG}: serving stdio; log {log_path}", file=sys.stderr, flush=True)
+            anyio.run(server.run_stdio_async)
+    except KeyboardInterrupt:
+        status = 130
+    finally:
+        uninstall()
+        session.close()
+    if status == 130 and not config.http:
+        # The SDK reads stdin in a worker thread blocked in read(), which no signal interrupts; the interpreter
+        # would wait for it forever at exit. Everything is closed and flushed by now.
+        sys.stderr.flush()
+        os._exit(status)
+    return status
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

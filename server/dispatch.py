@@ -1,0 +1,671 @@
+"""Dispatch: the one writer to the robot. Turns validated tool arguments into robot calls and robot results into
+tool reports, and keeps the rules every client sees.
+
+* One exclusive job at a time (a motion, a render, a rebuild): a second one gets a ``busy`` failure, or waits when
+  its arguments say ``wait: true``.
+* The latched emergency stop: :meth:`Dispatcher.stop` latches it and calls ``robot.request_stop()`` straight from
+  the event loop (thread-safe, never queued behind the motion), which halts a running motion within one control
+  step. While latched, motions and resets refuse; :meth:`Dispatcher.resume` releases it on the robot thread, i.e.
+  after the halted motion has really ended.
+* Cancellation of a call: ``robot.request_stop()`` at once (the robot damps itself to rest), then the call ends
+  when the skill has returned (see :class:`~ctm_mcp.server.robot_thread.RobotThread`); the e-stop is not latched,
+  so the next motion runs normally.
+* Queries while a job runs are answered from the snapshot the control loop takes every ``SCENE_PERIOD_S`` of sim
+  time (flagged ``stale``); when idle they read the robot afresh on the robot thread.
+* Telemetry: observers inside the sim loop log joint states every ``JOINT_PERIOD_S`` and object poses every
+  ``SCENE_PERIOD_S`` of sim time while anything moves, and one of each when a job ends.
+* The gate hook (:mod:`ctm_mcp.server.gate`): ``gate.before_motion`` runs on the robot thread right before a
+  motion's skill, ``gate.after_motion`` right after.
+
+Failures are raised as :class:`ToolRejection` (a :class:`~ctm_mcp.schemas.tools.ToolFailure` inside) and turned
+into error results by the MCP layer; nothing here knows about MCP.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import itertools
+import logging
+import math
+import threading
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+from typing import Any
+
+import anyio
+import numpy as np
+from pydantic import BaseModel
+
+from ctm_mcp.schemas import log as L
+from ctm_mcp.schemas import tools as T
+from ctm_mcp.server.gate import GateVerdict, MotionGate, NoGate
+from ctm_mcp.server.robot_thread import RobotThread
+
+_log = logging.getLogger(__name__)
+
+#: Joint states are logged every this many seconds of sim time while a motion runs (100 Hz, twice the 50 Hz asked).
+JOINT_PERIOD_S = 0.01
+#: Object poses (and the snapshot queries read during a motion) every this many seconds of sim time (20 Hz).
+SCENE_PERIOD_S = 0.05
+
+ProgressSink = Callable[[float, str | None], Awaitable[None]]
+
+# What to try next, by the robot's reason (or our own failure code).
+_HINTS: dict[str, str] = {
+    "unknown_target": "Call query_scene for the object and location names (e.g. coke, coke_2, water_bottle; "
+                      "close counter, far counter, table, trash can, user).",
+    "unreachable": "Move the base closer first (move_to the object or its location), or pick another target.",
+    "no_ik": "Move the base to the object's location first (move_to it), then try again.",
+    "no_path": "Try another target or a nearby x, y; something blocks every path there.",
+    "hand_full": "Place what the hand holds first (query_scene shows what each hand holds), or use the other hand.",
+    "hand_empty": "Grasp an object first; query_scene shows what each hand holds.",
+    "already_held": "The object is in a hand already: move_to where it should go and place it.",
+    "not_at_location": "move_to the object's location (or the place location) first, then try again.",
+    "collision": "The motion was halted on contact; query_scene to see where things are, then try another "
+                 "approach or reset_scene.",
+    "torque_limit": "The arm needed more torque than its motors give; try the other hand or a lighter object.",
+    "diverged": "The simulation diverged and was restored to its last good state; try again, or reset_scene.",
+    "slipped": "The object slipped out of the hand; query_scene to see where it is and grasp it again.",
+    "not_held": "The fingers closed on nothing; move_to the object and grasp again.",
+    "not_placed": "The object did not end up on the location; query_scene to see where it is.",
+    "missed": "The hand did not reach its target; move_to the object and try again.",
+    "stopped": "The motion was halted (stop or cancellation). If the e-stop is latched, call resume first.",
+    "estop_latched": "Call resume to release the emergency stop, then try again.",
+    "busy": "Wait for it to finish (query_scene shows 'busy'), call again with wait=true to queue, or call stop.",
+    "refused_by_gate": "The gate predicted this call would not succeed; query_scene and choose another action.",
+    "invalid_arguments": "Fix the arguments to match the tool's input schema.",
+    "not_available": "Use a supported option (see the tool's description).",
+    "internal": "This is a server bug; the server log has the details. query_scene to check the state.",
+}
+
+
+class ToolRejection(Exception):
+    """A call that fails in a way the client can act on."""
+
+    def __init__(self, failure: T.ToolFailure) -> None:
+        super().__init__(failure.message)
+        self.failure = failure
+
+
+def failure(tool: str, code: str, message: str, *, hint_key: str | None = None, hint: str | None = None,
+            motion: T.MotionReport | None = None, gate: T.GateReport | None = None) -> ToolRejection:
+    return ToolRejection(T.ToolFailure(tool=tool, error=code, message=message,
+                                       hint=hint or _HINTS.get(hint_key or code, _HINTS["internal"]), motion=motion,
+                                       gate=gate))
+
+
+@dataclass
+class CallTrace:
+    """One call in flight, for the ``/mcp/calls`` record."""
+
+    call_id: int
+    tool: str
+    arguments: dict[str, Any]
+    wall_start_ns: int
+    sim_start_s: float | None
+    partial_result: dict[str, Any] | None = None  # what a cancelled call did before it ended (for the log)
+
+
+@dataclass
+class LookFrame:
+    """What ``look`` returns: the report and the PNG bytes."""
+
+    report: T.LookReport
+    png: bytes
+
+
+@dataclass
+class _MotionResult:
+    outcome: Any = None  # SkillOutcome
+    error: BaseException | None = None
+    verdict: GateVerdict | None = None
+    refused: bool = False
+    summary: T.RobotSummary | None = None
+    sim_time_s: float = 0.0
+    gate_record: L.GateMsg | None = None
+
+
+def _float(v: Any, default: float = 0.0) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return default
+    return f if math.isfinite(f) else default
+
+
+_JOINT_FIELDS = frozenset(L.JointStateMsg.model_fields) - {"timestamp"}
+
+
+def _joint_state(sample: dict[str, Any]) -> L.JointStateMsg:
+    return L.JointStateMsg(**{k: v for k, v in sample.items() if k in _JOINT_FIELDS})
+
+
+def _yaw_quat_wxyz(yaw: float) -> list[float]:
+    return [math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0)]
+
+
+def _png(rgb: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(rgb, dtype=np.uint8)).save(buf, format="PNG", compress_level=3)
+    return buf.getvalue()
+
+
+class _ProgressBridge:
+    """Carries the robot's progress callbacks (robot thread) to the event loop, newest value wins."""
+
+    def __init__(self, sink: ProgressSink | None) -> None:
+        self._sink = sink
+        self._loop = asyncio.get_running_loop()
+        self._event = anyio.Event()
+        self._latest: tuple[float, str | None] | None = None
+        self._sent = 0.0
+        self._message: str | None = None
+
+    def from_robot(self, fraction: float, message: str = "") -> None:
+        """The robot's ``progress`` callback; runs on the robot thread, never blocks it."""
+        self._latest = (_float(fraction), message or None)
+        try:
+            self._loop.call_soon_threadsafe(self._wake)
+        except RuntimeError:  # loop closed at shutdown
+            pass
+
+    def _wake(self) -> None:
+        self._event.set()  # the pump's current event (it replaces it after each wake)
+
+    async def pump(self) -> None:
+        if self._sink is None:
+            return
+        while True:
+            await self._event.wait()
+            self._event = anyio.Event()
+            latest, self._latest = self._latest, None
+            if latest is None:
+                continue
+            fraction = max(min(max(latest[0], 0.0), 1.0), self._sent)  # progress never goes back
+            if fraction == self._sent and latest[1] == self._message:
+                continue
+            self._sent, self._message = fraction, latest[1]
+            try:
+                await self._sink(fraction, latest[1])
+            except Exception:  # a broken client stream must not break the motion
+                _log.debug("progress notification failed", exc_info=True)
+
+
+def damp_if_halted(robot: Any, outcome: Any) -> None:
+    """After a motion halted by a stop, a cancellation or a safety monitor, damp the robot to rest where it is
+    (``robot.stop()``: 0.3 s of sim time with every trajectory dropped), so it holds still. The re-run of a log
+    does the same, which keeps it deterministic."""
+    reason = getattr(getattr(outcome, "reason", None), "value", getattr(outcome, "reason", None))
+    if reason in _DAMPED_REASONS:
+        robot.stop()
+
+
+_DAMPED_REASONS = frozenset({"stopped", "collision", "torque_limit"})
+
+
+class Dispatcher:
+    """The rules between the tools and one robot. Create it on the event loop's side; ``start()`` once."""
+
+    def __init__(self, robot: Any, thread: RobotThread, *, log: Any | None = None, gate: MotionGate | None = None,
+                 scene_text: str | None = None, seed: int | None = None) -> None:
+        self.robot = robot
+        self.thread = thread
+        self.log = log  # a SessionLog or None
+        self.gate: MotionGate = gate or NoGate()
+        self.estop_latched = False
+        self._stop_lock = threading.Lock()  # latch + request_stop vs. check + clear_stop (microseconds)
+        self._exclusive: anyio.Lock | None = None
+        self._running: str | None = None
+        self._call_ids = itertools.count(1)
+        self._sim_time_s: float = 0.0
+        self._scene_cache: dict[str, Any] | None = None
+        self._robot_state_cache: dict[str, Any] | None = None
+        self._scene_text = scene_text
+        self._seed = seed
+        self._telemetry_errors: set[str] = set()
+
+    # ------------------------------------------------------------------------------------------- lifecycle
+
+    def start(self) -> None:
+        """Install the telemetry observers and take the first snapshot (blocking, on the robot thread)."""
+        self.thread.call(self._start_on_robot)
+
+    def _start_on_robot(self) -> None:
+        self.robot.add_observer(JOINT_PERIOD_S, self._on_joint_tick)
+        self.robot.add_observer(SCENE_PERIOD_S, self._on_scene_tick)
+        self._scene_text = getattr(self.robot, "scene_text", self._scene_text)
+        self._seed = int(getattr(self.robot, "seed", self._seed or 0))
+        self._snapshot(log=True)
+
+    def shutdown(self) -> None:
+        """Halt whatever runs and stop the robot thread (blocking; for the end of the process)."""
+        try:
+            self.robot.request_stop()
+        except Exception:
+            _log.debug("request_stop at shutdown failed", exc_info=True)
+        self.thread.shutdown(wait=True)
+
+    @property
+    def busy(self) -> str | None:
+        """The tool that has the robot now, or None."""
+        return self._running
+
+    @property
+    def scene_text(self) -> str | None:
+        return self._scene_text
+
+    @property
+    def seed(self) -> int | None:
+        return self._seed
+
+    @property
+    def sim_time_s(self) -> float:
+        """The sim time of the last sample (updated inside the control loop; safe to read from the loop)."""
+        return self._sim_time_s
+
+    def _lock(self) -> anyio.Lock:
+        if self._exclusive is None:
+            self._exclusive = anyio.Lock()
+        return self._exclusive
+
+    # ------------------------------------------------------------------------------------------- call records
+
+    def begin_call(self, tool: str, arguments: dict[str, Any]) -> CallTrace:
+        return CallTrace(next(self._call_ids), tool, dict(arguments or {}), time.time_ns(), self._sim_time_s)
+
+    def end_call(self, trace: CallTrace, result: dict[str, Any] | None, is_error: bool, error: str | None) -> None:
+        if self.log is None:
+            return
+        self.log.log_call(L.CallRecord(
+            call_id=trace.call_id, tool=trace.tool, arguments=trace.arguments, result=result, is_error=is_error,
+            error=error, wall_time_ns=L.WallSpanNs(start=trace.wall_start_ns, end=time.time_ns()),
+            sim_time_s=L.SimSpanS(start=trace.sim_start_s, end=self._sim_time_s),
+        ))
+
+    # --------------------------------------------------------------------------------- telemetry (robot thread)
+
+    # The observers run inside the control loop: whatever goes wrong in them is logged (once) and swallowed, so
+    # telemetry can never break a motion.
+
+    def _on_joint_tick(self, robot: Any) -> None:
+        try:
+            sample = robot.joint_state_sample()
+            self._sim_time_s = _float(sample.get("sim_time_s"), self._sim_time_s)
+            if self.log is not None:
+                self.log.log_joint_state(_joint_state(sample))
+        except Exception:
+            self._telemetry_failed("joint state")
+
+    def _on_scene_tick(self, robot: Any) -> None:
+        try:
+            self._snapshot(log=True)
+        except Exception:
+            self._telemetry_failed("scene snapshot")
+
+    def _telemetry_failed(self, what: str) -> None:
+        if what not in self._telemetry_errors:
+            self._telemetry_errors.add(what)
+            _log.exception("telemetry (%s) failed; the motion carries on", what)
+
+    def _snapshot(self, *, log: bool) -> None:
+        """Read the scene and the robot state (robot thread): the cache queries use during a motion, and the log."""
+        robot = self.robot
+        self._sim_time_s = _float(robot.sim_time_s, self._sim_time_s)
+        self._scene_cache = robot.scene_state()
+        self._robot_state_cache = robot.robot_state()
+        if log and self.log is not None:
+            base = self._scene_cache.get("robot", {}).get("base", {})
+            base_z = _float((self._robot_state_cache.get("base") or {}).get("z"), 0.0)
+            base_pose = [_float(base.get("x")), _float(base.get("y")), base_z, *_yaw_quat_wxyz(_float(base.get("yaw")))]
+            self.log.log_objects(robot.object_poses(), self._sim_time_s, base_pose=base_pose,
+                                 info=robot.object_info())
+
+    def _end_of_job_sample(self) -> None:
+        """One joint state and one object snapshot when a job ends, so the log holds the final state."""
+        self._on_joint_tick(self.robot)
+        self._snapshot(log=True)
+
+    # ------------------------------------------------------------------------------------------- reports
+
+    def _summary(self, scene: dict[str, Any] | None = None) -> T.RobotSummary:
+        scene = scene or self._scene_cache or {}
+        r = scene.get("robot", {})
+        base = r.get("base", {})
+        holding = r.get("holding", {}) or {}
+        return T.RobotSummary(
+            base=T.BasePose(x=_float(base.get("x")), y=_float(base.get("y")), yaw=_float(base.get("yaw"))),
+            location=r.get("location"), holding=T.Holding(left=holding.get("left"), right=holding.get("right")),
+            estop_latched=self.estop_latched, busy=self._running,
+        )
+
+    def _scene_report(self, scene: dict[str, Any], stale: bool) -> T.SceneReport:
+        return T.SceneReport(
+            robot=self._summary(scene),
+            locations=[T.LocationReport(name=loc["name"], position=[_float(v) for v in loc["position"]])
+                       for loc in scene.get("locations", [])],
+            objects=[T.ObjectReport(name=o["name"], kind=o.get("kind"), position=o.get("position") or [],
+                                    location=o.get("location"), held_by=o.get("held_by"))
+                     for o in scene.get("objects", [])],
+            scene=self._scene_text or "", seed=int(self._seed or 0),
+            sim_time_s=_float(scene.get("sim_time_s"), self._sim_time_s), stale=stale,
+        )
+
+    def _robot_state_report(self, state: dict[str, Any], stale: bool) -> T.RobotStateReport:
+        base = state.get("base", {}) or {}
+        return T.RobotStateReport(
+            sim_time_s=_float(state.get("sim_time_s"), self._sim_time_s),
+            joint_names=[str(n) for n in state.get("joint_names", [])],
+            position=state.get("position", []), velocity=state.get("velocity", []),
+            torque_command=state.get("torque_command", []), torque_filtered=state.get("torque_filtered", []),
+            pwm=state.get("pwm", []),
+            base=T.BasePose(x=_float(base.get("x")), y=_float(base.get("y")), yaw=_float(base.get("yaw"))),
+            hand_contacts={str(k): _float(v) for k, v in (state.get("hand_contacts") or {}).items()},
+            estop_latched=self.estop_latched, busy=self._running, stale=stale,
+        )
+
+    def _read_scene(self) -> dict[str, Any]:
+        scene = self.robot.scene_state()
+        scene = dict(scene)
+        scene.setdefault("sim_time_s", _float(self.robot.sim_time_s))
+        self._scene_cache = scene
+        self._sim_time_s = scene["sim_time_s"]
+        return scene
+
+    def _read_robot_state(self) -> dict[str, Any]:
+        state = self.robot.robot_state()
+        self._robot_state_cache = state
+        return state
+
+    # ------------------------------------------------------------------------------------------- queries
+
+    async def query_scene(self) -> T.SceneReport:
+        if self._lock().locked():
+            return self._scene_report(self._scene_cache or {}, stale=True)
+        return self._scene_report(await self.thread.run(self._read_scene), stale=False)
+
+    async def robot_state(self) -> T.RobotStateReport:
+        if self._lock().locked():
+            return self._robot_state_report(self._robot_state_cache or {}, stale=True)
+        return self._robot_state_report(await self.thread.run(self._read_robot_state), stale=False)
+
+    # ------------------------------------------------------------------------------------------- e-stop
+
+    def stop(self) -> T.StopReport:
+        """Latch the e-stop and halt the running motion now (event loop; never waits for the robot)."""
+        with self._stop_lock:
+            was = self.estop_latched
+            self.estop_latched = True
+            self.robot.request_stop()
+        halted = self._running if self._running in T.MOTION_TOOLS else None
+        if halted:
+            message = f"Emergency stop latched; the running {halted} is being halted. Call resume to release."
+        elif self._running:
+            message = (f"Emergency stop latched; the running {self._running} does not move the robot and finishes. "
+                       "Call resume to release.")
+        elif was:
+            message = "The emergency stop was already latched. Call resume to release it."
+        else:
+            message = "Emergency stop latched; nothing was moving. Call resume to release it."
+        return T.StopReport(halted=halted, message=message)
+
+    async def resume(self) -> T.ResumeReport:
+        """Release the e-stop. Runs on the robot thread, so a motion halted by ``stop`` has ended first."""
+        was = self.estop_latched
+        await self.thread.run(self._release_on_robot)
+        message = "Emergency stop released; motions are allowed again." if was else \
+            "The emergency stop was not latched; nothing changed."
+        return T.ResumeReport(was_latched=was, message=message)
+
+    def _release_on_robot(self) -> None:
+        with self._stop_lock:
+            self.estop_latched = False
+            self.robot.clear_stop()
+
+    def _arm_on_robot(self) -> bool:
+        """Robot thread, right before a motion or reset: False if the e-stop is latched; else clear any stop left
+        by a cancelled call, so it cannot halt this job."""
+        with self._stop_lock:
+            if self.estop_latched:
+                return False
+            self.robot.clear_stop()
+            return True
+
+    # ------------------------------------------------------------------------------------------- exclusive jobs
+
+    async def _exclusive_job(self, tool: str, wait: bool, job: Callable[[], Any], *,
+                             stoppable: bool, needs_release: bool, progress: _ProgressBridge | None = None) -> Any:
+        if needs_release and self.estop_latched:
+            raise failure(tool, "estop_latched", f"{tool} refused: the emergency stop is latched.")
+        lock = self._lock()
+        if lock.locked() and not wait:
+            raise failure(tool, "busy", f"{tool} refused: the robot is busy with {self._running or 'another call'}.")
+        async with lock:
+            if needs_release and self.estop_latched:  # latched while this call waited
+                raise failure(tool, "estop_latched", f"{tool} refused: the emergency stop is latched.")
+            self._running = tool
+            try:
+                on_cancel = self.robot.request_stop if stoppable else None
+                if progress is None:
+                    return await self.thread.run(job, on_cancel=on_cancel)
+                async with anyio.create_task_group() as tg:
+                    tg.start_soon(progress.pump)
+                    try:
+                        return await self.thread.run(job, on_cancel=on_cancel)
+                    finally:
+                        tg.cancel_scope.cancel()
+            finally:
+                self._running = None
+
+    # ------------------------------------------------------------------------------------------- motions
+
+    async def motion(self, trace: CallTrace, tool: str, args: BaseModel, progress: ProgressSink | None = None
+                     ) -> T.MotionReport:
+        """Run one of ``move_to``, ``grasp``, ``place``; raises :class:`ToolRejection` unless it succeeded.
+
+        If the call is cancelled, the motion is halted and ``trace.partial_result`` says how it ended."""
+        bridge = _ProgressBridge(progress)
+        call_id = trace.call_id
+
+        def job() -> _MotionResult:
+            result = self._motion_on_robot(call_id, tool, args, bridge)
+            trace.partial_result = self._partial(tool, result)
+            return result
+
+        result: _MotionResult = await self._exclusive_job(
+            tool, bool(getattr(args, "wait", False)), job, stoppable=True, needs_release=True, progress=bridge)
+        return self._motion_report(tool, result)
+
+    def _partial(self, tool: str, result: _MotionResult) -> dict[str, Any] | None:
+        """The logged result of a motion (also of one whose call was cancelled): the report, or the failure."""
+        if result.gate_record is not None and self.log is not None:
+            self.log.log_gate(result.gate_record)
+        try:
+            return self._motion_report(tool, result).model_dump(mode="json")
+        except ToolRejection as exc:
+            return exc.failure.model_dump(mode="json")
+        except Exception:
+            return None
+
+    def _motion_on_robot(self, call_id: int, tool: str, args: BaseModel, bridge: _ProgressBridge) -> _MotionResult:
+        out = _MotionResult()
+        if not self._arm_on_robot():
+            out.refused = True
+            out.error = _Latched()
+            return out
+        try:
+            out.verdict = self.gate.before_motion(call_id, tool, args, self.robot)
+            if out.verdict is not None and out.verdict.decision == "refuse" and self.gate.mode == "on":
+                out.refused = True
+            else:
+                out.outcome = self._run_skill(tool, args, bridge.from_robot)
+                damp_if_halted(self.robot, out.outcome)
+        except Exception as exc:  # RobotError subclasses, and bugs: reported, the server carries on
+            out.error = exc
+        finally:
+            try:
+                self._end_of_job_sample()
+            except Exception:
+                _log.exception("snapshot after %s failed", tool)
+        out.summary = self._summary()
+        out.sim_time_s = self._sim_time_s
+        try:
+            ok = out.outcome is not None and bool(out.outcome.success)
+            out.gate_record = self.gate.after_motion(call_id, tool, args, out.verdict, out.outcome, not ok)
+        except Exception:
+            _log.exception("gate.after_motion failed")
+        return out
+
+    def _run_skill(self, tool: str, args: Any, progress: Callable[[float, str], None]) -> Any:
+        robot = self.robot
+        if tool == T.TOOL_MOVE_TO:
+            return robot.navigate(target=args.target, x=args.x, y=args.y, yaw=args.yaw, progress=progress)
+        if tool == T.TOOL_GRASP:
+            return robot.grasp(args.object, args.hand, progress=progress)
+        if tool == T.TOOL_PLACE:
+            return robot.place(args.location, args.hand, progress=progress)
+        raise ValueError(f"{tool} is not a motion tool")
+
+    def _gate_report(self, verdict: GateVerdict | None) -> T.GateReport | None:
+        if verdict is None or self.gate.mode == "off":
+            return None
+        return T.GateReport(mode=self.gate.mode, decision=verdict.decision, predicted=verdict.predicted,
+                            certainty=verdict.certainty, probabilities=verdict.probabilities,
+                            latency_ms=verdict.latency_ms, details=verdict.details)
+
+    def _motion_report(self, tool: str, result: _MotionResult) -> T.MotionReport:
+        from ctm_mcp.robot import (InvalidArgumentError, ModelNotFoundError, RobotError, SimulationDivergedError,
+                                   UnknownTargetError)
+
+        summary = (result.summary or self._summary()).model_copy(
+            update={"busy": self._running, "estop_latched": self.estop_latched})
+        gate = self._gate_report(result.verdict)
+        if isinstance(result.error, _Latched):
+            raise failure(tool, "estop_latched", f"{tool} refused: the emergency stop is latched.")
+        if result.refused:
+            v = result.verdict
+            raise failure(tool, "refused_by_gate", f"{tool} refused by the gate: {v.message if v else ''}".strip(),
+                          gate=gate)
+        if result.error is not None:
+            exc = result.error
+            text = str(exc) or type(exc).__name__
+            if isinstance(exc, UnknownTargetError):
+                raise failure(tool, "unknown_target", text)
+            if isinstance(exc, InvalidArgumentError):
+                raise failure(tool, "invalid_arguments", text)
+            if isinstance(exc, SimulationDivergedError):
+                raise failure(tool, "diverged", f"{tool}: the simulation diverged ({text}); the state was restored "
+                              "to the last good snapshot.")
+            if isinstance(exc, ModelNotFoundError):
+                raise failure(tool, "not_available", text)
+            if isinstance(exc, RobotError):
+                raise failure(tool, "failed", text, hint_key="internal",
+                              hint="query_scene to see the state, then try another action.")
+            _log.error("%s raised an unexpected exception", tool, exc_info=exc)
+            raise failure(tool, "internal", f"{tool} failed with an internal error: {type(exc).__name__}: {text}")
+        o = result.outcome
+        d = o.as_dict()
+        report = T.MotionReport(
+            skill=d.get("skill", tool), success=bool(d.get("success")), reason=str(d.get("reason")),
+            outcome=d.get("outcome", o.outcome_class), message=str(d.get("message", "")),
+            duration_s=d.get("duration_s", 0.0), final_error=d.get("final_error", 0.0),
+            details=L.to_jsonable(d.get("details") or {}), robot=summary, sim_time_s=result.sim_time_s, gate=gate,
+        )
+        if report.success:
+            return report
+        reason = report.reason
+        if reason == "unknown_target":
+            code = "unknown_target"
+        elif reason == "diverged":
+            code = "diverged"
+        elif reason == "stopped":
+            code = "stopped"
+        else:
+            code = {"infeasible": "infeasible", "unsafe": "unsafe"}.get(report.outcome, "failed")
+        raise failure(tool, code, f"{tool} did not succeed ({reason}): {report.message}", hint_key=reason,
+                      motion=report)
+
+    # ------------------------------------------------------------------------------------------- look
+
+    async def look(self, args: T.LookArgs) -> LookFrame:
+        return await self._exclusive_job(T.TOOL_LOOK, args.wait, lambda: self._look_on_robot(args),
+                                         stoppable=False, needs_release=False)
+
+    def _look_on_robot(self, args: T.LookArgs) -> LookFrame:
+        from ctm_mcp.robot import InvalidArgumentError, RobotError
+
+        try:
+            frame = self.robot.look(args.camera, args.width, args.height)
+        except InvalidArgumentError as exc:
+            raise failure(T.TOOL_LOOK, "not_available", str(exc)) from None
+        except RobotError as exc:
+            raise failure(T.TOOL_LOOK, "failed", str(exc), hint_key="internal") from None
+        rgb = np.asarray(frame.rgb)
+        png = _png(rgb)
+        depth = getattr(frame, "depth", None)
+        depth_range: list[float | None] = []
+        if depth is not None:
+            d = np.asarray(depth, dtype=float)
+            finite = d[np.isfinite(d) & (d > 0)]
+            if finite.size:
+                depth_range = [float(finite.min()), float(finite.max())]
+        sim_t = _float(self.robot.sim_time_s, self._sim_time_s)
+        self._sim_time_s = sim_t
+        if self.log is not None:
+            self.log.log_image(png, int(rgb.shape[1]), int(rgb.shape[0]), sim_t)
+        report = T.LookReport(camera=str(getattr(frame, "camera", args.camera)), width=int(rgb.shape[1]),
+                              height=int(rgb.shape[0]), size_bytes=len(png),
+                              visible=[str(v) for v in (getattr(frame, "visible", None) or [])],
+                              depth_range_m=depth_range, sim_time_s=sim_t)
+        return LookFrame(report, png)
+
+    # ------------------------------------------------------------------------------------------- reset
+
+    async def reset_scene(self, args: T.ResetSceneArgs, trace: CallTrace | None = None) -> T.ResetReport:
+        """Rebuild the world. A reset cannot be halted: if the call is cancelled, the rebuild still completes, and
+        ``trace.partial_result`` holds its report."""
+
+        def job() -> T.ResetReport:
+            report = self._reset_on_robot(args)
+            if trace is not None:
+                trace.partial_result = report.model_dump(mode="json")
+            return report
+
+        report: T.ResetReport = await self._exclusive_job(T.TOOL_RESET_SCENE, args.wait, job, stoppable=False,
+                                                          needs_release=True)
+        robot = report.robot.model_copy(update={"busy": self._running, "estop_latched": self.estop_latched})
+        return report.model_copy(update={"robot": robot})
+
+    def _reset_on_robot(self, args: T.ResetSceneArgs) -> T.ResetReport:
+        from ctm_mcp.robot import RobotError
+        from ctm_mcp.robot.scene_spec import SceneSpecError
+
+        if not self._arm_on_robot():
+            raise failure(T.TOOL_RESET_SCENE, "estop_latched", "reset_scene refused: the emergency stop is latched.")
+        scene = args.scene if args.scene is not None else self._scene_text
+        seed = args.seed if args.seed is not None else int(self._seed or 0)
+        try:
+            self.robot.reset(scene, seed)
+        except SceneSpecError as exc:
+            raise failure(T.TOOL_RESET_SCENE, "invalid_arguments", f"bad scene spec: {exc}",
+                          hint="Write the scene as e.g. 'coke on table, sponge on far counter, robot at user'; "
+                          "the world was left as it was.") from None
+        except RobotError as exc:
+            raise failure(T.TOOL_RESET_SCENE, "failed", str(exc), hint_key="internal") from None
+        self._scene_text = getattr(self.robot, "scene_text", scene)
+        self._seed = int(getattr(self.robot, "seed", seed))
+        self._end_of_job_sample()
+        scene_state = self._scene_cache or {}
+        return T.ResetReport(scene=self._scene_text or "", seed=self._seed, sim_time_s=self._sim_time_s,
+                             objects=[o["name"] for o in scene_state.get("objects", [])],
+                             robot=self._summary(scene_state))
+
+
+class _Latched(Exception):
+    """The e-stop was latched between the call's check and its job starting."""
+
+
+__all__ = ["Dispatcher", "ToolRejection", "CallTrace", "LookFrame", "failure", "JOINT_PERIOD_S", "SCENE_PERIOD_S"]

@@ -1,0 +1,144 @@
+"""The tool contract without a server: argument models reject what must be rejected, result models carry what the
+tools promise, the configuration merges file, environment and flags, and the gate hook's modes."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+from pydantic import ValidationError
+
+from ctm_mcp.schemas import tools as T
+from ctm_mcp.server.config import AUTH_TOKEN_ENV, ConfigError, ServerConfig, is_loopback, load_config
+from ctm_mcp.server.gate import GateUnavailableError, NoGate, make_gate
+
+# ------------------------------------------------------------------------------------------------------ arguments
+
+
+@pytest.mark.parametrize("args", [
+    {"x": math.nan, "y": 0.0}, {"x": 0.0, "y": math.inf}, {"x": "nan", "y": 0.0}, {"x": "-inf", "y": 0.0},
+    {"x": 1.0, "y": 2.0, "yaw": math.nan}, {"x": 1.0}, {"y": 1.0}, {}, {"yaw": 1.0},
+    {"target": "table", "x": 1.0, "y": 2.0}, {"target": "table", "yaw": 0.5}, {"target": ""}, {"target": "   "},
+    {"target": 3}, {"target": "table", "extra": 1}, {"target": "table", "wait": "maybe"},
+])
+def test_move_to_rejects(args):
+    with pytest.raises(ValidationError):
+        T.MoveToArgs.model_validate(args)
+
+
+def test_move_to_accepts():
+    assert T.MoveToArgs.model_validate({"target": " far   counter "}).target == "far counter"
+    pose = T.MoveToArgs.model_validate({"x": 1, "y": -2.5, "yaw": 0.3, "wait": True})
+    assert (pose.x, pose.y, pose.yaw, pose.wait, pose.target) == (1.0, -2.5, 0.3, True, None)
+    assert T.MoveToArgs.model_validate({"x": "1.5", "y": 0}).x == 1.5  # JSON clients that quote numbers
+
+
+@pytest.mark.parametrize("model, args", [
+    (T.GraspArgs, {"object": "coke", "hand": "both"}), (T.GraspArgs, {"object": "coke", "hand": None}),
+    (T.GraspArgs, {"hand": "left"}), (T.GraspArgs, {"object": ""}), (T.PlaceArgs, {"location": "table", "hand": 0}),
+    (T.PlaceArgs, {}), (T.LookArgs, {"width": 8}), (T.LookArgs, {"height": 5000}), (T.LookArgs, {"camera": ""}),
+    (T.ResetSceneArgs, {"seed": -1}), (T.ResetSceneArgs, {"seed": 1.5}), (T.ResetSceneArgs, {"scene": 7}),
+    (T.QuerySceneArgs, {"verbose": True}), (T.StopArgs, {"now": True}),
+])
+def test_other_tools_reject(model, args):
+    with pytest.raises(ValidationError):
+        model.model_validate(args)
+
+
+def test_every_tool_has_models_and_the_schemas_are_generated():
+    assert set(T.TOOL_ARGS) == set(T.TOOL_RESULTS) == set(T.TOOL_NAMES)
+    assert set(T.MOTION_TOOLS) <= set(T.EXCLUSIVE_TOOLS) <= set(T.TOOL_NAMES)
+    for name in T.TOOL_NAMES:
+        schema = T.TOOL_ARGS[name].model_json_schema()
+        assert schema["type"] == "object" and schema["additionalProperties"] is False, name
+        out = T.TOOL_RESULTS[name].model_json_schema(mode="serialization")
+        assert out["type"] == "object" and out["properties"], name
+    assert T.GraspArgs.model_json_schema()["properties"]["hand"]["default"] == "auto"
+    failure = T.ToolFailure.model_json_schema()["properties"]["error"]["enum"]
+    assert {"busy", "estop_latched", "unknown_target", "invalid_arguments", "stopped"} <= set(failure)
+
+
+def test_reports_write_no_nan():
+    obj = T.ObjectReport(name="coke", position=[1.0, math.nan, math.inf])
+    assert obj.position == [1.0, None, None]
+    json.dumps(obj.model_dump(mode="json"), allow_nan=False)
+
+
+# ------------------------------------------------------------------------------------------------------ config
+
+
+def test_config_precedence(tmp_path: Path):
+    toml = tmp_path / "server.toml"
+    toml.write_text('http = true\nport = 9000\nlog-dir = "from-file"\nallowed-hosts = ["robot.local"]\n'
+                    'seed = 3\nauth_token = "file-token-0123456789"\n')
+    config = load_config(toml, {"port": 9100}, env={})
+    assert (config.http, config.port, config.log_dir, config.seed) == (True, 9100, Path("from-file"), 3)
+    assert config.allowed_hosts == ["robot.local"] and config.token == "file-token-0123456789"
+    config = load_config(toml, {}, env={AUTH_TOKEN_ENV: "env-token-0123456789ab"})
+    assert config.token == "env-token-0123456789ab"
+    config = load_config(toml, {"auth_token": "flag-token-0123456789"}, env={AUTH_TOKEN_ENV: "env-token-0123456789"})
+    assert config.token == "flag-token-0123456789"
+    assert "flag-token" not in repr(config)  # a SecretStr
+    config = load_config(toml, {}, env={"CTM_MCP_ALLOWED_HOSTS": "a.example, b.example"})
+    assert config.allowed_hosts == ["a.example", "b.example"]
+    assert load_config(toml, {"allowed_hosts": ["c.example"]}, env={"CTM_MCP_ALLOWED_HOSTS": "a"}).allowed_hosts == [
+        "c.example"]
+    js = tmp_path / "server.json"
+    js.write_text(json.dumps({"scene": "coke on table", "gate": "off"}))
+    assert load_config(js, {}, env={}).scene == "coke on table"
+    defaults = load_config(None, {}, env={})
+    assert (defaults.http, defaults.host, defaults.port, defaults.log_dir, defaults.gate) == (
+        False, "127.0.0.1", 8765, Path("runs"), "off")
+
+
+@pytest.mark.parametrize("text, needle", [("port = 70000", "port"), ("gate = 'maybe'", "gate"),
+                                           ("nonsense = 1", "nonsense"), ("port = ", "TOML")])
+def test_bad_config_files(tmp_path: Path, text: str, needle: str):
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    with pytest.raises(ConfigError, match=needle):
+        load_config(f, {}, env={})
+
+
+def test_auth_rules():
+    for host in ("127.0.0.1", "localhost", "::1", "127.0.0.2"):
+        assert is_loopback(host)
+        ServerConfig(http=True, host=host).check()
+    for host in ("0.0.0.0", "::", "192.168.1.5", "robot.local"):
+        assert not is_loopback(host)
+        with pytest.raises(ConfigError, match="bearer token"):
+            ServerConfig(http=True, host=host).check()
+        ServerConfig(http=True, host=host, auth_token="x" * 16).check()
+    with pytest.raises(ConfigError, match="bearer token"):
+        ServerConfig(http=True, require_auth=True).check()
+    with pytest.raises(ConfigError, match="too short"):
+        ServerConfig(http=True, auth_token="short").check()
+    ServerConfig(host="0.0.0.0").check()  # stdio ignores the HTTP settings
+
+
+def test_transport_hosts():
+    hosts, origins = ServerConfig(host="0.0.0.0", allowed_hosts=["robot.local", "10.0.0.5:9000", "fe80::1"]
+                                  ).transport_hosts()
+    assert {"127.0.0.1:*", "localhost:*", "[::1]:*", "robot.local", "robot.local:*", "10.0.0.5:9000",
+            "[fe80::1]:*"} <= set(hosts)
+    assert "0.0.0.0:*" not in hosts and "10.0.0.5:*" not in hosts
+    assert {"http://robot.local:*", "https://robot.local", "http://10.0.0.5:9000"} <= set(origins)
+    hosts, _ = ServerConfig(host="192.168.1.5").transport_hosts()
+    assert "192.168.1.5:*" in hosts
+
+
+# ------------------------------------------------------------------------------------------------------ gate
+
+
+def test_gate_modes():
+    gate = make_gate("off")
+    assert isinstance(gate, NoGate) and gate.mode == "off"
+    assert gate.before_motion(1, "move_to", T.MoveToArgs(target="table"), robot=None) is None
+    assert gate.after_motion(1, "move_to", T.MoveToArgs(target="table"), None, None, False) is None
+    for mode in ("on", "shadow"):
+        with pytest.raises(GateUnavailableError, match="not available yet"):
+            make_gate(mode)
+    with pytest.raises(GateUnavailableError, match="unknown gate mode"):
+        make_gate("sometimes")
