@@ -45,12 +45,14 @@ from .weights import save_weights
 class TrainSettings(BaseModel):
     """Optimisation settings (not part of the model: they are recorded in the weights file's metadata)."""
 
-    epochs: int = Field(8, ge=1)
+    epochs: int = Field(16, ge=1)
     batch_size: int = Field(64, ge=1)
     lr: float = Field(1e-3, gt=0.0)
     weight_decay: float = Field(0.0, ge=0.0)
     grad_clip: float = Field(1.0, gt=0.0, description="max global gradient norm")
-    class_weighting: Literal["balanced", "none"] = "balanced"
+    # "none": with balanced weights P(success) is pulled toward a uniform prior and the gate refuses a third of the
+    # calls that would succeed; unweighted it is calibrated (held-out ECE of P(success) 0.19 balanced vs 0.03 none).
+    class_weighting: Literal["balanced", "none"] = "none"
     carry_probability: float = Field(0.5, ge=0.0, le=1.0)
     max_carry_calls: int = Field(20, ge=1)
     threads: int = Field(2, ge=1, description="torch CPU threads")
@@ -263,7 +265,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--epochs", type=int, default=TrainSettings().epochs)
     p.add_argument("--batch-size", type=int, default=TrainSettings().batch_size)
     p.add_argument("--lr", type=float, default=TrainSettings().lr)
-    p.add_argument("--class-weighting", choices=["balanced", "none"], default="balanced")
+    p.add_argument("--class-weighting", choices=["balanced", "none"], default=TrainSettings().class_weighting)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--test-fraction", type=float, default=0.2, help="fraction of scenes held out")
     p.add_argument("--split-seed", type=int, default=0)

@@ -272,6 +272,22 @@ class KitchenRobot:
         self._observers.append((period_s, fn))
         self.sim.add_observer(period_s, lambda _s: fn(self))
 
+    def validate_call(self, tool: str, arguments: dict[str, Any]) -> None:
+        """Raise the error a motion call would raise for its names and numbers, without running anything: lets a
+        caller reject bad input before asking the thinking layer about it."""
+        if tool == "move_to":
+            goal = self.resolve_navigation_goal(arguments.get("target"), arguments.get("x"), arguments.get("y"),
+                                                arguments.get("yaw"))
+            del goal
+        elif tool == "grasp":
+            self._object(arguments.get("object"))
+            self._hand(arguments.get("hand", "auto"))
+        elif tool == "place":
+            self._location(arguments.get("location"))
+            self._hand(arguments.get("hand", "auto"))
+        else:
+            raise InvalidArgumentError(f"{tool!r} is not a motion tool")
+
     def sense(self, tool: str, arguments: dict[str, Any], audio: np.ndarray | None = None) -> "SensorFrame":
         """Every sensor read plus the encoded call, for the thinking layer (arguments already validated)."""
         from .sensors import read_sensors

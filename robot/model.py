@@ -191,6 +191,9 @@ def robot_spec(files: G1Files | None = None) -> mujoco.MjSpec:
         if geom.contype == 0 and geom.conaffinity == 0:
             continue  # a visual mesh
         geom.contype, geom.conaffinity = ROBOT_CONTACT
+        # The collision meshes duplicate the visual ones: keep them out of the rendered groups (0-2), which
+        # halves the triangles the offscreen renderer draws.
+        geom.group = 3
         if "_hand_" in geom.parent.name:
             geom.friction = [HAND_FRICTION, 0.01, 0.0005]
             geom.condim = 4

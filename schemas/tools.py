@@ -43,18 +43,20 @@ TOOL_GET_ROBOT_STATE = "get_robot_state"
 TOOL_STOP = "stop"
 TOOL_RESUME = "resume"
 TOOL_RESET_SCENE = "reset_scene"
+TOOL_ASSESS = "assess"
 
 #: Every tool, in the order ``tools/list`` gives them.
-TOOL_NAMES: tuple[str, ...] = (TOOL_QUERY_SCENE, TOOL_MOVE_TO, TOOL_GRASP, TOOL_PLACE, TOOL_LOOK,
+TOOL_NAMES: tuple[str, ...] = (TOOL_QUERY_SCENE, TOOL_ASSESS, TOOL_MOVE_TO, TOOL_GRASP, TOOL_PLACE, TOOL_LOOK,
                                TOOL_GET_ROBOT_STATE, TOOL_STOP, TOOL_RESUME, TOOL_RESET_SCENE)
 #: The tools that move the robot (one at a time; refused while the e-stop is latched; what the gate decides on).
 MOTION_TOOLS: tuple[str, ...] = (TOOL_MOVE_TO, TOOL_GRASP, TOOL_PLACE)
 #: The tools that need the simulation to themselves (a motion, a render, a rebuild): "busy" while another runs.
-EXCLUSIVE_TOOLS: tuple[str, ...] = (*MOTION_TOOLS, TOOL_LOOK, TOOL_RESET_SCENE)
+EXCLUSIVE_TOOLS: tuple[str, ...] = (*MOTION_TOOLS, TOOL_LOOK, TOOL_RESET_SCENE, TOOL_ASSESS)
 
 RESOURCE_ROBOT_STATE = "robot://state"
 RESOURCE_SCENE_OBJECTS = "scene://objects"
 RESOURCE_LOG_CURRENT = "log://current"
+RESOURCE_CTM_LAST_TRACE = "ctm://last_trace"
 
 Hand = Literal["left", "right", "auto"]
 HeldBy = Literal["left", "right"]
@@ -177,10 +179,19 @@ class ResetSceneArgs(_Args):
 
 
 #: The argument model of each tool.
+class AssessArgs(_Args):
+    """A motion call to judge without running it: the tool and the arguments it would be called with."""
+
+    tool: Literal["move_to", "grasp", "place"] = Field(description="The motion tool to assess.")
+    arguments: dict[str, Any] = Field(default_factory=dict,
+                                      description="Its arguments, exactly as the tool would take them.")
+    wait: bool = Field(default=False, description=_WAIT_DESCRIPTION)
+
+
 TOOL_ARGS: dict[str, type[_Args]] = {
     TOOL_QUERY_SCENE: QuerySceneArgs, TOOL_MOVE_TO: MoveToArgs, TOOL_GRASP: GraspArgs, TOOL_PLACE: PlaceArgs,
     TOOL_LOOK: LookArgs, TOOL_GET_ROBOT_STATE: RobotStateArgs, TOOL_STOP: StopArgs, TOOL_RESUME: ResumeArgs,
-    TOOL_RESET_SCENE: ResetSceneArgs,
+    TOOL_RESET_SCENE: ResetSceneArgs, TOOL_ASSESS: AssessArgs,
 }
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -270,10 +281,37 @@ class GateReport(_Report):
     mode: Literal["on", "shadow"]
     decision: Literal["execute", "refuse", "safe_pass"]
     predicted: OutcomeClass | None = None
-    certainty: float | None = None
+    certainty: float | None = Field(None, description="1 − normalised entropy of the merged logits, in [0, 1].")
+    epsilon: float | None = Field(None, description="The affect-modulated halting threshold ε = ε0(1 + α‖e‖).")
+    gamma: float | None = Field(None, description="The certainty an execute needs (policy gate).")
+    slabs: int | None = Field(None, description="Slabs of ticks the CTM thought for.")
+    ticks: int | None = None
+    branches: int | None = None
+    winner: int | None = Field(None, description="The branch that crossed ε first (or the most certain).")
     probabilities: dict[str, float] | None = None
-    latency_ms: float | None = None
-    details: dict[str, Any] = Field(default_factory=dict, description="Slabs, ticks, trace, ...")
+    latency_ms: float | None = Field(None, description="Wall time of the CTM's decision (sensing excluded).")
+    sense_ms: float | None = Field(None, description="Wall time to read the sensors (rendering included).")
+    details: dict[str, Any] = Field(default_factory=dict, description="The per-slab trace, timeout flags, ...")
+
+
+class AssessReport(_Report):
+    """``assess``: how the thinking layer judges a motion call, without running it or advancing its state."""
+
+    tool: str
+    arguments: dict[str, Any]
+    decision: Literal["execute", "refuse"] = Field(description="What the gate would do with the call now.")
+    predicted: OutcomeClass
+    p_success: float = Field(description="The CTM's probability that the call succeeds.")
+    certainty: float
+    epsilon: float
+    gamma: float
+    slabs: int
+    ticks: int
+    branches: int
+    winner: int | None = None
+    probabilities: dict[str, float]
+    latency_ms: float
+    sense_ms: float
 
 
 class MotionReport(_Report):
@@ -386,6 +424,7 @@ class ToolFailure(_Report):
 
 #: The result model of each tool.
 TOOL_RESULTS: dict[str, type[_Report]] = {
+    TOOL_ASSESS: AssessReport,
     TOOL_QUERY_SCENE: SceneReport, TOOL_MOVE_TO: MotionReport, TOOL_GRASP: MotionReport, TOOL_PLACE: MotionReport,
     TOOL_LOOK: LookReport, TOOL_GET_ROBOT_STATE: RobotStateReport, TOOL_STOP: StopReport, TOOL_RESUME: ResumeReport,
     TOOL_RESET_SCENE: ResetReport,

@@ -4,7 +4,7 @@ hook), the session log, replay, and the ``ctm-mcp-server`` / ``ctm-mcp-replay`` 
 =======================  ==========================================================================================
 module                   what
 =======================  ==========================================================================================
-``app``                  :func:`build_server`: the nine tools and three resources on an ``MCPServer``
+``app``                  :func:`build_server`: the ten tools and four resources on an ``MCPServer``
 ``dispatch``             :class:`Dispatcher`: the rules between the tools and the robot
 ``robot_thread``         :class:`RobotThread`: the one thread that owns the simulation
 ``gate``                 :class:`MotionGate`, :class:`GateVerdict`, :class:`NoGate`, :func:`make_gate`

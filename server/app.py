@@ -1,4 +1,4 @@
-"""The MCP face of the robot: the nine tools and three resources on an ``MCPServer``.
+"""The MCP face of the robot: the ten tools and four resources on an ``MCPServer``.
 
 Each tool is registered from its pydantic argument and result models (:mod:`ctm_mcp.schemas.tools`): the argument
 model is the published ``inputSchema`` and validates every call before the dispatcher sees it, the result model
@@ -25,6 +25,7 @@ from mcp.server.mcpserver.utilities.func_metadata import ArgModelBase, FuncMetad
 from mcp_types import CallToolResult, ImageContent, TextContent, ToolAnnotations
 from pydantic import BaseModel, ValidationError, create_model
 
+from ctm_mcp.schemas import log as L
 from ctm_mcp.schemas import tools as T
 from ctm_mcp.server.dispatch import CallTrace, Dispatcher, ToolRejection
 
@@ -53,6 +54,13 @@ TOOL_INFO: dict[str, tuple[str, str, ToolAnnotations]] = {
         "or null). Answers at once, also while a motion runs (then from the control loop's last snapshot, "
         "'stale': true).",
         ToolAnnotations(title="Query the scene", read_only_hint=True, idempotent_hint=True, open_world_hint=False)),
+    T.TOOL_ASSESS: (
+        "Assess a motion",
+        "Ask the thinking layer (the CTM gate) how a move_to, grasp or place call would go, without running it: "
+        "the predicted outcome (success, infeasible, unsafe, fail), the probability of success, the certainty and "
+        "what the gate would decide. Moves nothing and does not advance the gate's thinking state. Needs the "
+        "server to run with --gate on or --gate shadow.",
+        ToolAnnotations(title="Assess a motion", read_only_hint=True, idempotent_hint=True, open_world_hint=False)),
     T.TOOL_MOVE_TO: (
         "Move the base",
         "Walk the robot's base to a named target (a location such as 'table' or 'user', or an object such as "
@@ -160,6 +168,9 @@ def _sentence(tool: str, report: BaseModel) -> str:
         return f"Scene reset: {report.scene} (seed {report.seed})."
     if isinstance(report, (T.StopReport, T.ResumeReport)):
         return report.message
+    if isinstance(report, T.AssessReport):
+        return (f"The gate would {report.decision} {report.tool}: it predicts {report.predicted} "
+                f"(P(success) {report.p_success:.2f}, certainty {report.certainty:.2f}).")
     return f"{tool}: done."
 
 
@@ -267,6 +278,12 @@ def _tool_handlers(d: Dispatcher) -> dict[str, Any]:
             return ok_result(report, _sentence(T.TOOL_GET_ROBOT_STATE, report))
         return await guarded(T.TOOL_GET_ROBOT_STATE, run)
 
+    async def assess(args: T.AssessArgs, ctx: Context) -> CallToolResult:
+        async def run() -> CallToolResult:
+            report = await d.assess(args)
+            return ok_result(report, _sentence(T.TOOL_ASSESS, report))
+        return await guarded(T.TOOL_ASSESS, run)
+
     async def stop(args: T.StopArgs, ctx: Context) -> CallToolResult:
         report = d.stop()
         return ok_result(report, _sentence(T.TOOL_STOP, report))
@@ -284,7 +301,7 @@ def _tool_handlers(d: Dispatcher) -> dict[str, Any]:
     return {
         T.TOOL_QUERY_SCENE: query_scene, T.TOOL_MOVE_TO: motion(T.TOOL_MOVE_TO), T.TOOL_GRASP: motion(T.TOOL_GRASP),
         T.TOOL_PLACE: motion(T.TOOL_PLACE), T.TOOL_LOOK: look, T.TOOL_GET_ROBOT_STATE: get_robot_state,
-        T.TOOL_STOP: stop, T.TOOL_RESUME: resume, T.TOOL_RESET_SCENE: reset_scene,
+        T.TOOL_STOP: stop, T.TOOL_RESUME: resume, T.TOOL_RESET_SCENE: reset_scene, T.TOOL_ASSESS: assess,
     }
 
 
@@ -295,7 +312,7 @@ def _tool_handlers(d: Dispatcher) -> dict[str, Any]:
 
 def build_server(dispatcher: Dispatcher, *, name: str = "ctm-mcp", version: str = "",
                  token_verifier: Any = None, auth: Any = None, log_level: str = "WARNING") -> MCPServer:
-    """An ``MCPServer`` with the nine tools and the three resources, all going through ``dispatcher``."""
+    """An ``MCPServer`` with the ten tools and the four resources, all going through ``dispatcher``."""
     handlers = _tool_handlers(dispatcher)
     tools = [_make_tool(dispatcher, name_, handlers[name_]) for name_ in T.TOOL_NAMES]
     server = MCPServer(name, title="CTM-MCP kitchen robot", version=version, instructions=INSTRUCTIONS,
@@ -325,6 +342,13 @@ def build_server(dispatcher: Dispatcher, *, name: str = "ctm-mcp", version: str 
                                "compression": "none"})
         return T.LogStatus(path=str(log.path.resolve()), closed=log.closed, counts=log.counts(), errors=log.errors,
                            dropped=log.dropped, compression=log.compression).model_dump_json()
+
+    @server.resource(T.RESOURCE_CTM_LAST_TRACE, name="ctm_last_trace", title="Last gate trace",
+                     description="The thinking layer's latest decision: verdict, per-slab certainty, ε and affect "
+                     "norm, and the call's real outcome (JSON; null while the gate is off or before any motion).",
+                     mime_type="application/json")
+    async def last_trace_resource() -> str:
+        return json.dumps(L.to_jsonable(dispatcher.last_trace()))
 
     return server
 

@@ -62,8 +62,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", type=Path, default=None, metavar="FILE",
                    help="a TOML (.toml) or JSON file with the same settings as the flags (e.g. log-dir = \"runs\")")
     p.add_argument("--gate", choices=GATE_MODES, default=None,
-                   help="the thinking layer's gate on motions: off (default; the only mode available yet), on "
-                   "(refuse calls predicted to fail), shadow (predict and log, never refuse)")
+                   help="the thinking layer's gate on motions: on (default: the trained CTM decides before each "
+                        "move_to, grasp and place and refuses calls it predicts will fail), shadow (decide and log, "
+                        "but always execute: measures the gate against reality), off (no gate)")
+    p.add_argument("--gate-weights", type=Path, default=None, metavar="FILE",
+                   help="CTM weights file (default: the weights that ship in the package)")
+    p.add_argument("--gamma", type=float, default=None, metavar="G",
+                   help="certainty a predicted success needs to execute (default 0.45, the paper's γ)")
+    p.add_argument("--gate-deadline-ms", type=float, default=None, metavar="MS",
+                   help="wall-clock deadline of one gate decision; on expiry it decides from the last completed "
+                        "slab (safe pass) (default 300)")
     p.add_argument("--log-level", default=None, choices=["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"],
                    type=str.upper, help="stderr log level (default WARNING)")
     return p
@@ -105,7 +113,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         config = load_config(args.config, overrides)
         config.check()
-        gate = make_gate(config.gate)
+        gate = make_gate(config.gate, config.gate_weights, config.gamma,
+                         None if config.gate_deadline_ms is None else config.gate_deadline_ms / 1000.0)
     except (ConfigError, GateUnavailableError) as exc:
         return _fail(str(exc), 2)
     _configure_logging(config.log_level)

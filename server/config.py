@@ -13,7 +13,7 @@ File keys are the flags' names without the dashes, with ``-`` or ``_``
     scene = "coke on table, sponge on far counter"
     seed = 3
     log-dir = "runs"
-    gate = "off"
+    gate = "on"
 """
 
 from __future__ import annotations
@@ -56,7 +56,12 @@ class ServerConfig(BaseModel):
     scene: str | None = Field(default=None, description="Scene spec; None: the default kitchen.")
     seed: int = Field(default=0, ge=0, le=2**32 - 1)
     log_dir: Path = Field(default=Path("runs"), description="Where the session's MCAP file is written.")
-    gate: GateMode = "off"
+    gate: GateMode = Field(default="on", description="The thinking layer's gate on motions: on, shadow or off.")
+    gate_weights: Path | None = Field(default=None, description="CTM weights file; None: the ones in the package.")
+    gamma: float | None = Field(default=None, ge=0.0, le=1.0,
+                                description="Certainty an execute needs; None: the weights' config (0.45).")
+    gate_deadline_ms: float | None = Field(default=None, gt=0.0,
+                                           description="Wall-clock deadline of one decision; None: 300 ms.")
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = "WARNING"
 
     @field_validator("host")

@@ -497,6 +497,8 @@ class Dispatcher:
             out.error = _Latched()
             return out
         try:
+            # Names and numbers are checked first: an unknown object is an unknown_target error, not a verdict.
+            self.robot.validate_call(tool, args.model_dump())
             out.verdict = self.gate.before_motion(call_id, tool, args, self.robot)
             if out.verdict is not None and out.verdict.decision == "refuse" and self.gate.mode == "on":
                 out.refused = True
@@ -532,9 +534,52 @@ class Dispatcher:
     def _gate_report(self, verdict: GateVerdict | None) -> T.GateReport | None:
         if verdict is None or self.gate.mode == "off":
             return None
+        fields = dict(verdict.details.get("gate") or {})
+        trace = {k: fields.pop(k) for k in ("trace", "timed_out", "halted") if k in fields}
         return T.GateReport(mode=self.gate.mode, decision=verdict.decision, predicted=verdict.predicted,
                             certainty=verdict.certainty, probabilities=verdict.probabilities,
-                            latency_ms=verdict.latency_ms, details=verdict.details)
+                            latency_ms=verdict.latency_ms, epsilon=fields.get("epsilon"), gamma=fields.get("gamma"),
+                            slabs=fields.get("slabs"), ticks=fields.get("ticks"), branches=fields.get("branches"),
+                            winner=fields.get("winner"), sense_ms=fields.get("sense_ms"),
+                            details={**{k: v for k, v in verdict.details.items() if k != "gate"}, **trace})
+
+    # ------------------------------------------------------------------------------------------- assess
+
+    async def assess(self, args: T.AssessArgs) -> T.AssessReport:
+        """The gate's verdict on a motion call, without running it (read-only; the thinking state stays put)."""
+        assess = getattr(self.gate, "assess", None)
+        if assess is None:
+            raise failure(T.TOOL_ASSESS, "not_available",
+                          "assess needs the thinking layer, and this server runs with --gate off.",
+                          hint="Start the server with --gate on or --gate shadow.")
+        try:
+            inner = T.TOOL_ARGS[args.tool].model_validate(args.arguments)
+        except Exception as exc:
+            raise failure(T.TOOL_ASSESS, "invalid_arguments", f"invalid arguments for {args.tool}: {exc}") from None
+
+        def job() -> dict[str, Any]:
+            from ctm_mcp.robot import InvalidArgumentError, UnknownTargetError
+
+            try:
+                self.robot.validate_call(args.tool, inner.model_dump())
+            except UnknownTargetError as exc:
+                raise failure(T.TOOL_ASSESS, "unknown_target", str(exc)) from None
+            except InvalidArgumentError as exc:
+                raise failure(T.TOOL_ASSESS, "invalid_arguments", str(exc)) from None
+            return assess(args.tool, inner.model_dump(), self.robot)
+
+        fields = await self._exclusive_job(T.TOOL_ASSESS, args.wait, job, stoppable=False, needs_release=False)
+        return T.AssessReport(tool=args.tool, arguments=inner.model_dump(exclude={"wait"}),
+                              decision=fields["decision"], predicted=fields["predicted"],
+                              p_success=fields["probabilities"].get("success", 0.0), certainty=fields["certainty"],
+                              epsilon=fields["epsilon"], gamma=fields["gamma"], slabs=fields["slabs"],
+                              ticks=fields["ticks"], branches=fields["branches"], winner=fields["winner"],
+                              probabilities=fields["probabilities"], latency_ms=fields["latency_ms"],
+                              sense_ms=fields["sense_ms"])
+
+    def last_trace(self) -> dict[str, Any] | None:
+        """The latest gate decision with its per-slab trace and, once known, the call's outcome."""
+        return getattr(self.gate, "last_trace", None)
 
     def _motion_report(self, tool: str, result: _MotionResult) -> T.MotionReport:
         from ctm_mcp.robot import (InvalidArgumentError, ModelNotFoundError, RobotError, SimulationDivergedError,
@@ -649,6 +694,9 @@ class Dispatcher:
         seed = args.seed if args.seed is not None else int(self._seed or 0)
         try:
             self.robot.reset(scene, seed)
+            reset_gate = getattr(self.gate, "reset", None)
+            if reset_gate is not None:
+                reset_gate()          # a new world: the thinking starts over
         except SceneSpecError as exc:
             raise failure(T.TOOL_RESET_SCENE, "invalid_arguments", f"bad scene spec: {exc}",
                           hint="Write the scene as e.g. 'coke on table, sponge on far counter, robot at user'; "

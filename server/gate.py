@@ -12,13 +12,14 @@ arguments and the robot. Nothing has moved yet:
 After the motion (or the refusal) :meth:`MotionGate.after_motion` gets the outcome, so a shadow gate can score its
 prediction; the :class:`~ctm_mcp.schemas.log.GateMsg` it returns is logged on ``/ctm/gate``.
 
-Only ``off`` (:class:`NoGate`) is available yet; :func:`make_gate` raises :class:`GateUnavailableError` for the
-others until the thinking layer is wired in here.
+``on`` and ``shadow`` are :class:`~ctm_mcp.server.thinking.ThinkingGate` (the trained CTM); ``off`` is
+:class:`NoGate`. :func:`make_gate` raises :class:`GateUnavailableError` when the weights are missing or do not match.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 from pydantic import BaseModel
@@ -84,13 +85,15 @@ class NoGate:
         return None
 
 
-def make_gate(mode: str) -> MotionGate:
-    """The gate for ``--gate MODE``; :class:`GateUnavailableError` for a mode that cannot run yet."""
+def make_gate(mode: str, weights: Path | None = None, gamma: float | None = None,
+              deadline_s: float | None = None) -> MotionGate:
+    """The gate for ``--gate MODE``; :class:`GateUnavailableError` when it cannot run (no or mismatched weights)."""
     if mode == "off":
         return NoGate()
     if mode in ("on", "shadow"):
-        raise GateUnavailableError(
-            f"--gate {mode} is not available yet: the thinking layer is not wired into the server; use --gate off")
+        from ctm_mcp.server.thinking import ThinkingGate
+
+        return ThinkingGate(mode, weights=weights, gamma=gamma, deadline_s=deadline_s)  # type: ignore[arg-type]
     raise GateUnavailableError(f"unknown gate mode {mode!r}: use one of {', '.join(GATE_MODES)}")
 
 

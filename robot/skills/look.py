@@ -33,6 +33,10 @@ class CameraRig:
         key = (width, height, mode)
         if key not in self._renderers:
             r = mujoco.Renderer(self.sim.model, height=height, width=width)
+            # Software rendering (Mesa llvmpipe here) pays for every effect: no shadows, reflections or skybox.
+            for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
+                         mujoco.mjtRndFlag.mjRND_SKYBOX):
+                r.scene.flags[flag] = False
             if mode == "depth":
                 r.enable_depth_rendering()
             elif mode == "segmentation":

@@ -26,6 +26,12 @@ from mcp.client.streamable_http import streamable_http_client
 from mcp.shared._httpx_utils import create_mcp_http_client
 
 SERVER = [sys.executable, "-m", "ctm_mcp.server.cli"]
+
+
+def _gate_args(args: tuple[str, ...]) -> list[str]:
+    """The tests of the server's own rules run without the thinking layer unless they ask for it (``--gate on`` is
+    the server's default; the gate's own tests pass it explicitly)."""
+    return [] if "--gate" in args else ["--gate", "off"]
 TOKEN = "test-token-0123456789abcdef"
 START_TIMEOUT_S = 90.0
 
@@ -65,7 +71,7 @@ def start_http_server(workdir: Path, *args: str, env: dict[str, str] | None = No
     log_dir = workdir / "runs"
     err_path = workdir / "server.stderr"
     err = open(err_path, "wb")
-    argv = [*SERVER, "--sim", "--http", "--port", "0", "--log-dir", str(log_dir), *args]
+    argv = [*SERVER, "--sim", "--http", "--port", "0", "--log-dir", str(log_dir), *_gate_args(args), *args]
     proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err,
                             env=env or server_env())
     err.close()
@@ -126,7 +132,7 @@ def stdio_remote(workdir: Path, *args: str, mode: str = "legacy") -> Iterator[Re
     workdir.mkdir(parents=True, exist_ok=True)
     err_path = workdir / "server.stderr"
     params = StdioServerParameters(command=SERVER[0], args=[*SERVER[1:], "--sim", "--log-dir", str(workdir / "runs"),
-                                                             *args], env=server_env())
+                                                             *_gate_args(args), *args], env=server_env())
     with portal() as p, open(err_path, "w") as err:
         client = Client(stdio_client(params, errlog=err), mode=mode, read_timeout_seconds=120)
         with p.wrap_async_context_manager(client) as connected:

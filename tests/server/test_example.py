@@ -16,7 +16,7 @@ def test_coke_task_example(tmp_path: Path):
                        timeout=300, env=server_env(), stdin=subprocess.DEVNULL)
     assert p.returncode == 0, p.stdout + p.stderr
     lines = p.stdout.splitlines()
-    assert lines[0].startswith("connected: 9 tools")
+    assert lines[0].startswith("connected: 10 tools")
     for step in ("query_scene:", "move_to {'target': 'table'}: move_to: reached",
                  "grasp {'object': 'coke'}: grasp: grasped", "move_to {'target': 'user'}: move_to: reached",
                  "place {'location': 'user'}: place: placed", "done: the coke is on the user"):

@@ -46,8 +46,10 @@ def test_help_explains_every_flag():
 def test_startup_errors_are_one_clear_line(tmp_path: Path):
     _one_line_error(_run("--sim", "--scene", "three bananas on the moon", "--log-dir", str(tmp_path)), 2,
                     "bad --scene", "bananas")
-    _one_line_error(_run("--gate", "on", "--log-dir", str(tmp_path)), 2, "not available yet")
-    _one_line_error(_run("--gate", "shadow", "--log-dir", str(tmp_path)), 2, "not available yet")
+    _one_line_error(_run("--gate", "on", "--gate-weights", str(tmp_path / "missing.pt"), "--log-dir", str(tmp_path)),
+                    2, "weights")
+    _one_line_error(_run("--gate", "shadow", "--gate-weights", str(tmp_path / "missing.pt"), "--log-dir",
+                         str(tmp_path)), 2, "weights")
     _one_line_error(_run("--config", str(tmp_path / "missing.toml")), 2, "missing.toml")
     bad = tmp_path / "bad.toml"
     bad.write_text('port = "eighty"\n')

@@ -90,7 +90,7 @@ def test_config_precedence(tmp_path: Path):
     assert load_config(js, {}, env={}).scene == "coke on table"
     defaults = load_config(None, {}, env={})
     assert (defaults.http, defaults.host, defaults.port, defaults.log_dir, defaults.gate) == (
-        False, "127.0.0.1", 8765, Path("runs"), "off")
+        False, "127.0.0.1", 8765, Path("runs"), "on")
 
 
 @pytest.mark.parametrize("text, needle", [("port = 70000", "port"), ("gate = 'maybe'", "gate"),
@@ -138,7 +138,9 @@ def test_gate_modes():
     assert gate.before_motion(1, "move_to", T.MoveToArgs(target="table"), robot=None) is None
     assert gate.after_motion(1, "move_to", T.MoveToArgs(target="table"), None, None, False) is None
     for mode in ("on", "shadow"):
-        with pytest.raises(GateUnavailableError, match="not available yet"):
-            make_gate(mode)
+        gate = make_gate(mode)                      # the trained CTM with the weights in the package
+        assert gate.mode == mode and 0.0 < gate.gamma < 1.0
+        with pytest.raises(GateUnavailableError, match="weights"):
+            make_gate(mode, weights=Path("/nonexistent/gate.pt"))
     with pytest.raises(GateUnavailableError, match="unknown gate mode"):
         make_gate("sometimes")

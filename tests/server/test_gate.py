@@ -1,0 +1,152 @@
+"""The trained thinking layer gating motions, through the MCP protocol: the real server with the weights that ship
+in the package, the SDK's own client, the real simulation.
+
+* ``--gate on``: a reachable grasp executes; a grasp of an object far out of reach and a move into the table are
+  refused with the CTM's predicted reason, and nothing moves.
+* ``--gate shadow``: the same calls run anyway, and the log holds each verdict beside the real outcome.
+"""
+
+from __future__ import annotations
+
+import subprocess
+
+import pytest
+from server_harness import SERVER, server_env, stdio_remote
+
+from ctm_mcp.server.replay import read_session
+
+SCENE = "coke on table at back, pepsi on table"
+GATE_FIELDS = ("decision", "predicted", "certainty", "epsilon", "gamma", "slabs", "ticks", "branches", "winner",
+               "latency_ms")
+
+
+@pytest.fixture(scope="module")
+def gated(module_dir):
+    with stdio_remote(module_dir / "on", "--gate", "on", "--scene", SCENE) as remote:
+        yield remote
+
+
+@pytest.fixture(scope="module")
+def shadow(module_dir):
+    with stdio_remote(module_dir / "shadow", "--gate", "shadow", "--scene", SCENE) as remote:
+        yield remote
+
+
+def _scene(remote) -> dict:
+    return remote.call("query_scene").structured_content
+
+
+def _object(scene: dict, name: str) -> dict:
+    return next(o for o in scene["objects"] if o["name"] == name)
+
+
+def test_assess_is_listed_as_read_only(gated):
+    tools = {t.name: t for t in gated.list_tools().tools}
+    assert tools["assess"].annotations.read_only_hint is True
+    assert "p_success" in tools["assess"].output_schema["properties"]
+
+
+def test_a_reachable_call_executes_with_its_verdict_in_the_result(gated):
+    result = gated.call("move_to", {"target": "table"})
+    assert not result.is_error, result.content
+    gate = result.structured_content["gate"]
+    assert gate["decision"] == "execute" and gate["predicted"] == "success"
+    for name in GATE_FIELDS:
+        assert gate[name] is not None, name
+    assert gate["certainty"] >= gate["gamma"] and 0.0 < gate["epsilon"] < 1.0
+    assert 1 <= gate["slabs"] <= 3 and gate["ticks"] == 6 * gate["slabs"] and gate["branches"] == 3
+
+    grasp = gated.call("grasp", {"object": "pepsi"})
+    assert not grasp.is_error, grasp.content
+    assert grasp.structured_content["reason"] == "grasped"
+    assert grasp.structured_content["gate"]["decision"] == "execute"
+
+
+def test_a_grasp_far_out_of_reach_is_refused_and_nothing_moves(gated):
+    before = _scene(gated)
+    assert before["robot"]["location"] == "table"
+    result = gated.call("grasp", {"object": "coke", "hand": "left"})
+    assert result.is_error
+    failure = result.structured_content
+    assert failure["error"] == "refused_by_gate"
+    assert failure["gate"]["predicted"] in ("infeasible", "unsafe")
+    assert "predicts" in failure["message"]
+    after = _scene(gated)
+    assert after["sim_time_s"] == before["sim_time_s"]                 # not one physics step ran
+    assert _object(after, "coke")["position"] == _object(before, "coke")["position"]
+    assert after["robot"]["base"] == before["robot"]["base"]
+
+
+def test_a_move_into_the_table_is_refused_and_nothing_moves(gated):
+    before = _scene(gated)
+    result = gated.call("move_to", {"x": 1.45, "y": 0.0, "yaw": 0.0})
+    assert result.is_error
+    failure = result.structured_content
+    assert failure["error"] == "refused_by_gate"
+    assert failure["gate"]["predicted"] in ("unsafe", "infeasible")
+    after = _scene(gated)
+    assert after["sim_time_s"] == before["sim_time_s"] and after["robot"]["base"] == before["robot"]["base"]
+
+
+def test_assess_judges_without_moving_or_thinking_on(gated):
+    before = _scene(gated)
+    far = gated.call("assess", {"tool": "grasp", "arguments": {"object": "coke"}})
+    assert not far.is_error, far.content
+    report = far.structured_content
+    assert report["decision"] == "refuse" and report["p_success"] < 0.5
+    assert abs(sum(report["probabilities"].values()) - 1.0) < 1e-3
+    home = gated.call("assess", {"tool": "move_to", "arguments": {"target": "user"}})
+    assert home.structured_content["p_success"] > 0.5
+    assert _scene(gated)["sim_time_s"] == before["sim_time_s"]
+    bad = gated.call("assess", {"tool": "grasp", "arguments": {"object": "cokee"}})
+    assert bad.is_error and bad.structured_content["error"] == "unknown_target"
+
+
+def test_unknown_names_are_rejected_before_the_gate(gated):
+    result = gated.call("grasp", {"object": "unicorn"})
+    assert result.is_error and result.structured_content["error"] == "unknown_target"
+    assert result.structured_content.get("gate") is None
+
+
+def test_last_trace_resource_shows_the_slabs(gated):
+    gated.call("move_to", {"target": "table"})
+    trace = gated.read_json("ctm://last_trace")
+    assert trace["tool"] == "move_to" and trace["outcome"] is not None
+    assert len(trace["trace"]) == trace["slabs"]
+    for slab in trace["trace"]:
+        assert {"consensus_certainty", "epsilon", "affect_norm", "branch_certainty"} <= set(slab)
+        assert len(slab["branch_certainty"]) == trace["branches"]
+
+
+def test_shadow_mode_runs_everything_and_logs_verdict_against_outcome(shadow):
+    assert not shadow.call("move_to", {"target": "table"}).is_error
+    result = shadow.call("grasp", {"object": "coke"})
+    # Executed although the gate would refuse it: the skill itself finds the coke out of reach.
+    assert result.is_error and result.structured_content["error"] == "infeasible"
+    assert result.structured_content["motion"]["reason"] == "unreachable"
+    assert result.structured_content["motion"]["gate"]["decision"] == "refuse"
+    shadow.call("move_to", {"x": 1.45, "y": 0.0, "yaw": 0.0})     # runs into the table: halted on contact
+    recording = read_session(shadow.log_path)
+    gates = recording.gates
+    assert len(gates) == 3
+    for g in gates:
+        assert g["mode"] == "shadow" and g["predicted"] in ("success", "infeasible", "unsafe", "fail")
+        assert g["outcome"] in ("success", "infeasible", "unsafe", "fail")
+        assert g["agrees"] == (g["predicted"] == g["outcome"])
+        assert g["trace"] and all("epsilon" in slab for slab in g["trace"])
+    assert [g["outcome"] for g in gates] == ["success", "infeasible", "unsafe"]
+
+
+def test_the_server_refuses_to_start_without_its_weights(tmp_path):
+    p = subprocess.run([*SERVER, "--sim", "--gate", "on", "--gate-weights", str(tmp_path / "none.pt"),
+                        "--log-dir", str(tmp_path)], capture_output=True, text=True, timeout=120, env=server_env(),
+                       stdin=subprocess.DEVNULL)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    line = p.stderr.strip().splitlines()[-1]
+    assert "weights" in line and "--gate off" in line
+
+
+def test_assess_needs_the_gate(module_dir):
+    with stdio_remote(module_dir / "off", "--gate", "off", "--scene", "coke on table") as remote:
+        result = remote.call("assess", {"tool": "move_to", "arguments": {"target": "table"}})
+        assert result.is_error and result.structured_content["error"] == "not_available"
