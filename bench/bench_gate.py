@@ -1,11 +1,16 @@
 """Gate latency on CPU, and batched branches against the same branches one at a time.
 
-    python bench/bench_gate.py [--preset paper] [--threads 1] [--iters 300]
+    python bench/bench_gate.py [--inputs real|random] [--preset paper] [--threads 1] [--iters 300]
 
-Measures, with random inputs of the right shapes (no rendering) and untrained weights:
+``--inputs real`` (the default): the weights that ship in the package, and sensor reads of a real simulated robot
+(head-camera RGB-D at 64×64, proprioception, touch, the encoded call) for a set of move_to, grasp and place calls in
+two places; the time to read the sensors (MuJoCo offscreen rendering included) is reported on its own line, and the
+decision latency excludes it. ``--inputs random``: untrained weights and random inputs of the right shapes, whose
+certainty stays below ε so every decision runs all slabs (the worst case of the halting loop).
 
-* ``CTMGate.decide``: p50 / p99 wall time of one committed decision (encoder + halting + consensus + carry). Untrained
-  certainty stays far below ε, so every decision runs all slabs: the worst case of the halting loop.
+Measures:
+
+* ``CTMGate.decide``: p50 / p99 wall time of one committed decision (encoder + halting + consensus + carry);
 * the perception encoder alone and the tick-slab core alone (max_slabs × L ticks, certainty read after each slab);
 * the core with K branches as one (1, K, D) tensor against K runs of (1, 1, D), in one process and one run.
 """
@@ -54,24 +59,60 @@ def core(model: ContinuousThoughtMachine, f: torch.Tensor, branches: torch.Tenso
     return merged
 
 
+def real_inputs() -> tuple[list[GateInputs], tuple[float, float, float]]:
+    """Sensor reads of a simulated robot for a spread of calls, and how long each read took (ms)."""
+    from ctm_mcp.ctm.sensors import pack_rgbd
+    from ctm_mcp.robot import KitchenRobot
+
+    robot = KitchenRobot("coke on table, pepsi on table at back, sponge on far counter, apple on close counter")
+    calls = [("move_to", {"target": t}) for t in ("table", "far counter", "user", "coke", "sponge")]
+    calls += [("move_to", {"x": 1.45, "y": 0.0, "yaw": 0.0}), ("move_to", {"x": 9.0, "y": 0.0})]
+    calls += [("grasp", {"object": o, "hand": "auto"}) for o in ("coke", "pepsi", "sponge", "apple")]
+    calls += [("place", {"location": loc, "hand": "auto"}) for loc in ("table", "user", "trash can")]
+    pool, times = [], []
+    for place in (None, "table"):
+        if place:
+            robot.navigate(target=place)
+        robot.sense(*calls[0])   # the renderer is made on first use
+        for tool, arguments in calls:
+            t = time.perf_counter()
+            frame = robot.sense(tool, arguments)
+            times.append((time.perf_counter() - t) * 1e3)
+            pool.append(GateInputs.from_arrays(pack_rgbd(frame.rgb, frame.depth), frame.proprio, frame.tactile,
+                                               frame.call))
+    a = np.array(times)
+    return pool, (float(np.percentile(a, 50)), float(np.percentile(a, 99)), float(a.mean()))
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--preset", default="paper")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--iters", type=int, default=300)
+    p.add_argument("--inputs", choices=["real", "random"], default="real")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
 
-    cfg = CTMConfig.preset(args.preset)
-    gate = CTMGate(config=cfg)
-    pool = [GateInputs.random(cfg, 1, torch.Generator().manual_seed(i)) for i in range(32)]
+    sensing: tuple[float, float, float] | None = None
+    if args.inputs == "real":
+        from ctm_mcp.ctm.robot_inputs import robot_gate_config
+        from ctm_mcp.server.thinking import default_weights_path
+
+        cfg = robot_gate_config(args.preset)
+        gate = CTMGate.from_weights(default_weights_path(), cfg)
+        pool, sensing = real_inputs()
+    else:
+        cfg = CTMConfig.preset(args.preset)
+        gate = CTMGate(config=cfg)
+        pool = [GateInputs.random(cfg, 1, torch.Generator().manual_seed(i)) for i in range(32)]
     it = iter(range(10**9))
 
     def decide() -> None:
         gate.decide(pool[next(it) % len(pool)], deadline_s=math.inf)
 
     rows: list[tuple[str, tuple[float, float, float]]] = []
-    rows.append(("CTMGate.decide (commit, all slabs)", percentiles(decide, args.iters)))
+    label = "CTMGate.decide (commit, halting)" if args.inputs == "real" else "CTMGate.decide (commit, all slabs)"
+    rows.append((label, percentiles(decide, args.iters)))
     slabs = statistics.mean(gate.decide(x, deadline_s=math.inf, commit=False).slabs for x in pool)
 
     model = gate.model
@@ -85,13 +126,16 @@ def main() -> None:
     rows.append((f"core, K={cfg.n_branches} batched", batched))
     rows.append((f"core, K={cfg.n_branches} one by one", one_by_one))
 
-    print(f"CTM gate benchmark: preset {args.preset!r}, torch {torch.__version__}, {args.threads} thread(s), "
-          f"{args.iters} iterations")
+    print(f"CTM gate benchmark: {args.inputs} inputs, preset {args.preset!r}, torch {torch.__version__}, "
+          f"{args.threads} thread(s), {args.iters} iterations")
     print(f"D={cfg.n_neurons} P={cfg.n_pairs} M={cfg.memory} r={cfg.rank} K={cfg.n_branches} "
           f"{cfg.max_slabs} slabs x {cfg.ticks_per_slab} ticks; mean slabs per decision {slabs:.2f}")
     print(f"{'what':<40}{'p50 ms':>10}{'p99 ms':>10}{'mean ms':>10}")
     for name, (p50, p99, mean) in rows:
         print(f"{name:<40}{p50:>10.3f}{p99:>10.3f}{mean:>10.3f}")
+    if sensing is not None:
+        print(f"{'sensor read incl. 64x64 RGB-D render':<40}{sensing[0]:>10.3f}{sensing[1]:>10.3f}{sensing[2]:>10.3f}"
+              "   (not part of the decision latency)")
     print(f"one-by-one / batched (p50): {one_by_one[0] / batched[0]:.2f}x")
     target = rows[0][1][0]
     print(f"decide p50 {target:.2f} ms: {'meets' if target <= 5.0 else 'misses'} the 5 ms target")

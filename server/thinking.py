@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import torch
 
 from ctm_mcp.ctm import CTMGate, GateInputs, Verdict, policy_gate
 from ctm_mcp.ctm.exceptions import WeightsError
@@ -49,6 +50,8 @@ class ThinkingGate:
     def __init__(self, mode: GateMode, weights: Path | None = None, gamma: float | None = None,
                  deadline_s: float | None = None, config_overrides: dict[str, Any] | None = None) -> None:
         path = weights or default_weights_path()
+        # One decision is a few thousand small tensor ops: one thread beats two (bench/bench_gate.py).
+        torch.set_num_threads(1)
         try:
             self.gate = CTMGate.from_weights(path, robot_gate_config(**(config_overrides or {})))
         except WeightsError as exc:
