@@ -150,3 +150,16 @@ def test_assess_needs_the_gate(module_dir):
     with stdio_remote(module_dir / "off", "--gate", "off", "--scene", "coke on table") as remote:
         result = remote.call("assess", {"tool": "move_to", "arguments": {"target": "table"}})
         assert result.is_error and result.structured_content["error"] == "not_available"
+
+
+def test_a_tiny_deadline_decides_from_the_cached_slab(module_dir):
+    with stdio_remote(module_dir / "deadline", "--gate", "on", "--scene", "coke on table",
+                      "--gate-deadline-ms", "0.001") as remote:
+        result = remote.call("move_to", {"target": "table"})
+        gate = (result.structured_content.get("gate") if not result.is_error
+                else result.structured_content["gate"])
+        assert gate["details"]["timed_out"] is True
+        assert gate["decision"] in ("safe_pass", "refuse")
+        assert gate["latency_ms"] < 300.0                  # it did not think on past the deadline
+        trace = remote.read_json("ctm://last_trace")
+        assert trace["timed_out"] is True and trace["decision"] == gate["decision"]
