@@ -248,6 +248,9 @@ def set_physics_options(spec: mujoco.MjSpec) -> None:
     # Sparse constraint Jacobians: MuJoCo's automatic choice picks dense below 60 dofs, but with a grasp's contacts
     # the sparse path measured ~20 % faster per step here.
     spec.option.jacobian = mujoco.mjtJacobian.mjJAC_SPARSE
+    # Objects at rest go to sleep: their contacts with the furniture are skipped until something touches them
+    # (a quarter of a step's cost with a few objects on the table).
+    spec.option.enableflags |= int(mujoco.mjtEnableBit.mjENBL_SLEEP)
 
 
 def build_pinocchio(files: G1Files | None = None) -> pin.Model:
