@@ -6,7 +6,9 @@ preconditions, and nothing else:
 
 ``move_to(target)``
     The base goes to the target location's stand-off pose; the location is appended to the visited list.
-    ``move_to(x, y, yaw)`` leaves the robot at no named location.
+    ``move_to(x, y, yaw)`` leaves the robot at no named location. ``move_to(<object instance>)`` goes to the
+    location the object rests at (as the robot does); it fails when a hand holds the object (``already_held``) or
+    the object is in a bin or on no location (``unreachable``).
 ``grasp(object, hand='auto')``
     Needs the robot at the object's location, the object not held, not in the ``back`` region (out of reach),
     and a free hand: the one named, or for ``auto`` the right hand, else the left. The object is then held.
@@ -156,12 +158,17 @@ def execute(state: SymbolicState, call: ToolCall | Mapping[str, Any]) -> tuple[S
         return state, _invalid("unknown_tool" if tool != "reset_scene" else "not_modelled")
     if tool == "move_to":
         if "target" in args and args["target"] is not None:
+            obj = state.object(str(args["target"]))
             try:
-                target = resolve_location(str(args["target"]))
+                target = resolve_location(str(args["target"])) if obj is None else obj.location
             except SceneSpecError:
                 return state, _invalid("unknown_location")
             if state.estopped:
                 return state, _failed("estopped")
+            if obj is not None and obj.held_by is not None:
+                return state, _failed("already_held")
+            if obj is not None and (target is None or LOCATIONS[target].is_bin):
+                return state, _failed("unreachable")
             visited = state.visited if state.robot_at == target else (*state.visited, target)
             return replace(state, robot_at=target, visited=visited), _OK
         if all(k in args for k in ("x", "y")):
