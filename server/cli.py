@@ -72,6 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gate-deadline-ms", type=float, default=None, metavar="MS",
                    help="wall-clock deadline of one gate decision; on expiry it decides from the last completed "
                         "slab (safe pass) (default 300)")
+    p.add_argument("--joint-state-hz", type=float, default=None, metavar="HZ",
+                   help="rate of /robot/joint_states in sim time while anything moves (default 100, at least 50)")
     p.add_argument("--log-level", default=None, choices=["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"],
                    type=str.upper, help="stderr log level (default WARNING)")
     return p
@@ -152,7 +154,8 @@ def _run(config: Any, gate: Any, sock: Any) -> int:
     try:
         with _stdout_to_stderr():
             session = RobotSession.open(scene=config.scene, seed=config.seed, log_dir=config.log_dir, gate=gate,
-                                        extra_metadata={"transport": transport})
+                                        extra_metadata={"transport": transport},
+                                        joint_state_hz=config.joint_state_hz)
     except SceneSpecError as exc:
         return _fail(f"bad --scene: {exc}", 2)
     except ModelNotFoundError as exc:

@@ -62,6 +62,8 @@ class ServerConfig(BaseModel):
                                 description="Certainty an execute needs; None: the weights' config (0.45).")
     gate_deadline_ms: float | None = Field(default=None, gt=0.0,
                                            description="Wall-clock deadline of one decision; None: 300 ms.")
+    joint_state_hz: float = Field(default=100.0, ge=50.0, le=500.0,
+                                  description="Rate of /robot/joint_states in sim time while anything moves.")
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = "WARNING"
 
     @field_validator("host")

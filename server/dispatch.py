@@ -211,7 +211,8 @@ class Dispatcher:
     """The rules between the tools and one robot. Create it on the event loop's side; ``start()`` once."""
 
     def __init__(self, robot: Any, thread: RobotThread, *, log: Any | None = None, gate: MotionGate | None = None,
-                 scene_text: str | None = None, seed: int | None = None) -> None:
+                 scene_text: str | None = None, seed: int | None = None,
+                 joint_period_s: float = JOINT_PERIOD_S) -> None:
         self.robot = robot
         self.thread = thread
         self.log = log  # a SessionLog or None
@@ -227,6 +228,7 @@ class Dispatcher:
         self._scene_text = scene_text
         self._seed = seed
         self._telemetry_errors: set[str] = set()
+        self.joint_period_s = joint_period_s
 
     # ------------------------------------------------------------------------------------------- lifecycle
 
@@ -235,7 +237,7 @@ class Dispatcher:
         self.thread.call(self._start_on_robot)
 
     def _start_on_robot(self) -> None:
-        self.robot.add_observer(JOINT_PERIOD_S, self._on_joint_tick)
+        self.robot.add_observer(self.joint_period_s, self._on_joint_tick)
         self.robot.add_observer(SCENE_PERIOD_S, self._on_scene_tick)
         self._scene_text = getattr(self.robot, "scene_text", self._scene_text)
         self._seed = int(getattr(self.robot, "seed", self._seed or 0))

@@ -37,7 +37,8 @@ class RobotSession:
 
     @classmethod
     def open(cls, *, scene: str | None = None, seed: int = 0, log_dir: Path | str | None = "runs",
-             gate: MotionGate | None = None, extra_metadata: dict[str, Any] | None = None) -> RobotSession:
+             gate: MotionGate | None = None, extra_metadata: dict[str, Any] | None = None,
+             joint_state_hz: float = 100.0) -> RobotSession:
         """Build the robot (raises ``SceneSpecError``, ``ModelNotFoundError`` before anything is written), open the
         session log in ``log_dir`` (None: no log) and start the telemetry."""
         from ctm_mcp.robot import KitchenRobot
@@ -57,7 +58,8 @@ class RobotSession:
                                        model_hashes=hashes, gate_mode=gate.mode,
                                        scene_source=getattr(robot, "scene_source", scene), **(extra_metadata or {}))
                 log = SessionLog.open(Path(log_dir), meta.to_mcap())
-            dispatcher = Dispatcher(robot, thread, log=log, gate=gate, scene_text=robot.scene_text, seed=robot.seed)
+            dispatcher = Dispatcher(robot, thread, log=log, gate=gate, scene_text=robot.scene_text, seed=robot.seed,
+                                    joint_period_s=1.0 / joint_state_hz)
             dispatcher.start()
         except BaseException:
             if log is not None:
