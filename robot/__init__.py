@@ -15,8 +15,13 @@ from typing import TYPE_CHECKING, Any
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from .catalog import LOCATIONS, OBJECT_KINDS  # noqa: E402
-from .exceptions import (InvalidArgumentError, ModelNotFoundError, RobotError, SimulationDivergedError,  # noqa: E402
-                         UnknownTargetError)
+from .exceptions import (  # noqa: E402
+    InvalidArgumentError,
+    ModelNotFoundError,
+    RobotError,
+    SimulationDivergedError,
+    UnknownTargetError,
+)
 from .outcome import OUTCOME_CLASSES, Reason, SkillOutcome  # noqa: E402
 from .scene_spec import SceneSpec, SceneSpecError, parse_scene_spec  # noqa: E402
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from .catalog import LOCATIONS, OBJECT_KINDS, Location, ObjectKind
+from .catalog import LOCATIONS, Location, ObjectKind
 from .model import FLOOR_CONTACT, FURNITURE_CONTACT, OBJECT_CONTACT
 
 ROOM_HALF_EXTENT_M = (3.6, 2.6)       # the walls, around the origin
@@ -182,6 +182,3 @@ def add_object(spec: mujoco.MjSpec, name: str, kind: ObjectKind, pos: np.ndarray
         friction=[kind.friction, 0.01, 0.01 if rolls else 0.0005],
     )
 
-
-def object_kind(name: str) -> ObjectKind:
-    return OBJECT_KINDS[name]

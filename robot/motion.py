@@ -14,7 +14,12 @@ import numpy as np
 import pinocchio as pin
 
 from .catalog import LOCATIONS, Location
-from .control.trajectory import JointTrajectory, PlanarPath, PoseTrajectory, min_jerk_duration
+from .control.trajectory import (
+    JointTrajectory,
+    PlanarPath,
+    PoseTrajectory,
+    min_jerk_duration,
+)
 from .kitchen import STANDOFF_M, surface_frame
 from .model import FINGER_JOINTS, HANDS
 from .sim import Simulation

@@ -1,4 +1,4 @@
-"""Base path planning on a floor grid: furniture footprints inflated by the robot's radius, A*, line-of-sight smoothing."""
+"""Base path planning on a floor grid: furniture footprints grown by the robot's radius, A*, line-of-sight smoothing."""
 
 from __future__ import annotations
 

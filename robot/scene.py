@@ -1,4 +1,4 @@
-"""A kitchen scene from a text spec and a seed: where each object starts, and the compiled MuJoCo model holding it all."""
+"""A kitchen scene from a text spec and a seed: where each object starts, and the compiled MuJoCo model of it all."""
 
 from __future__ import annotations
 

@@ -12,7 +12,6 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import logging  # noqa: E402
-import math  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
@@ -27,8 +26,19 @@ from .catalog import LOCATIONS  # noqa: E402
 from .control.controller import ControllerState, WholeBodyController  # noqa: E402
 from .control.ik import ArmIK  # noqa: E402
 from .exceptions import SimulationDivergedError  # noqa: E402
-from .model import (ARM_JOINTS, BASE_JOINTS, FINGER_JOINTS, HANDS, PALM_BODY, REST_ARM_RAD,  # noqa: E402
-                    STANDING_POSTURE_RAD, TOUCH_LINKS, apply_armature, build_joint_map, build_pinocchio)
+from .model import (  # noqa: E402
+    ARM_JOINTS,
+    BASE_JOINTS,
+    FINGER_JOINTS,
+    HANDS,
+    PALM_BODY,
+    REST_ARM_RAD,
+    STANDING_POSTURE_RAD,
+    TOUCH_LINKS,
+    apply_armature,
+    build_joint_map,
+    build_pinocchio,
+)
 from .planner import FloorMap  # noqa: E402
 from .scene import Scene  # noqa: E402
 
@@ -162,7 +172,9 @@ class Simulation:
                 self.touch_adr[link] = sensor.adr[0]
 
     def _place_robot_at_start(self) -> None:
-        from .kitchen import standoff_pose  # local: kitchen imports model, which this module also imports
+        from .kitchen import (
+            standoff_pose,  # local: kitchen imports model, which this module also imports
+        )
 
         d, m = self.data, self.model
         pose = standoff_pose(LOCATIONS[self.scene.spec.robot_at])

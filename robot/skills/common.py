@@ -13,7 +13,14 @@ from ..kitchen import surface_frame
 from ..model import HANDS
 from ..motion import HandMissed, IKFailed, hold_still, surface_coords
 from ..outcome import Reason, SkillOutcome
-from ..sim import ContactPolicy, MotionStopped, ObjectDropped, Simulation, TorqueLimitExceeded, UnsafeContact
+from ..sim import (
+    ContactPolicy,
+    MotionStopped,
+    ObjectDropped,
+    Simulation,
+    TorqueLimitExceeded,
+    UnsafeContact,
+)
 
 
 class SkillFailed(Exception):

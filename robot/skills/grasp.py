@@ -11,15 +11,32 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from ..catalog import LOCATIONS
+from ..catalog import LOCATIONS, ObjectKind
 from ..kitchen import STANDOFF_M, WORK_STANDOFF_M, standoff_pose
-from ..motion import (IKFailed, Progress, base_frame_pose, location_of_base, move_arm, move_base, move_hand, rot_z,
-                      set_hand, solve_hand_ik, surface_coords)
+from ..motion import (
+    IKFailed,
+    Progress,
+    base_frame_pose,
+    location_of_base,
+    move_arm,
+    move_base,
+    move_hand,
+    rot_z,
+    set_hand,
+    solve_hand_ik,
+    surface_coords,
+)
 from ..outcome import Reason, SkillOutcome
-from ..catalog import ObjectKind
 from ..scene import NOMINAL_OBJECT_IN_BASE_M, grasp_offset
 from ..sim import ContactPolicy, Simulation
-from .common import SkillFailed, base_coords, free_hand, lateral_limit, object_location, run_skill
+from .common import (
+    SkillFailed,
+    base_coords,
+    free_hand,
+    lateral_limit,
+    object_location,
+    run_skill,
+)
 from .posture import carry_arm
 
 APPROACH_M = 0.10        # the palm starts this far behind its grasp pose and advances

@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 
 from ..kitchen import Pose2D
-from ..motion import (BASE_TOLERANCE_M, BASE_YAW_TOLERANCE_RAD, Progress, move_base, wrap_angle)
+from ..motion import (
+    BASE_TOLERANCE_M,
+    BASE_YAW_TOLERANCE_RAD,
+    Progress,
+    move_base,
+    wrap_angle,
+)
 from ..outcome import Reason, SkillOutcome
 from ..sim import Simulation
 from .common import SkillFailed, run_skill

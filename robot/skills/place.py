@@ -11,8 +11,19 @@ import pinocchio as pin
 
 from ..catalog import LOCATIONS, Location
 from ..kitchen import STANDOFF_M, WORK_STANDOFF_M, standoff_pose, surface_frame
-from ..motion import (IKFailed, Progress, location_of_base, move_arm, move_base, move_hand, rot_z, set_hand,
-                      solve_hand_ik, surface_coords, surface_point)
+from ..motion import (
+    IKFailed,
+    Progress,
+    location_of_base,
+    move_arm,
+    move_base,
+    move_hand,
+    rot_z,
+    set_hand,
+    solve_hand_ik,
+    surface_coords,
+    surface_point,
+)
 from ..outcome import Reason, SkillOutcome
 from ..sim import ContactPolicy, Simulation
 from .common import SkillFailed, holding_hand, object_location, run_skill
