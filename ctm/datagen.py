@@ -53,12 +53,15 @@ def random_scene(rng: np.random.Generator) -> str:
     from ctm_mcp.robot.catalog import OBJECT_KINDS
 
     kinds = list(OBJECT_KINDS)
-    n = int(rng.integers(1, 5))
+    n = int(rng.integers(1, 6))
     parts = [f"robot at {rng.choice(START_AT)}"]
     locs, weights = list(LOCATION_WEIGHTS), np.array(list(LOCATION_WEIGHTS.values()))
+    loc = locs[int(rng.choice(len(locs), p=weights / weights.sum()))]
     for _ in range(n):
         kind = kinds[int(rng.integers(len(kinds)))]
-        loc = locs[int(rng.choice(len(locs), p=weights / weights.sum()))]
+        # Objects often share a surface, as in the SayCan start states (two-object plans pick both up there).
+        if rng.random() > 0.5:
+            loc = locs[int(rng.choice(len(locs), p=weights / weights.sum()))]
         region = " at back" if loc != "user" and rng.random() < 0.15 else ""
         parts.append(f"{kind} on {loc}{region}")
     return ", ".join(parts)
@@ -90,13 +93,20 @@ def propose_call(robot: Any, rng: np.random.Generator) -> tuple[str, dict[str, A
     free = [o for o in state["objects"] if o["held_by"] is None]
     names = [o["name"] for o in state["objects"]]
     locations = list(LOCATIONS)
-    if rng.random() < 0.55:
-        # A sensible next step.
+    if rng.random() < 0.6:
+        # A sensible next step, the kind a SayCan plan takes: go to an object's place, pick it up (with the free hand
+        # while the other holds something: two-object plans), go where it belongs, put it down.
+        local = [o["name"] for o in free if o["location"] == here]
+        hands = state["robot"]["holding"]
+        free_hands = [h for h in ("right", "left") if hands.get(h) is None]
+        if holding and here is not None and local and free_hands and rng.random() < 0.4:
+            return "grasp", {"object": str(rng.choice(local)), "hand": free_hands[0]}, True
         if holding and (here is None or rng.random() < 0.35):
             return "move_to", {"target": str(rng.choice(locations))}, True
         if holding and here is not None:
-            return "place", {"location": here, "hand": "auto"}, True
-        local = [o["name"] for o in free if o["location"] == here]
+            full = [h for h in ("right", "left") if hands.get(h) is not None]
+            hand = str(rng.choice(full)) if len(full) > 1 or rng.random() < 0.5 else "auto"
+            return "place", {"location": here, "hand": hand}, True
         if local and rng.random() < 0.7:
             return "grasp", {"object": str(rng.choice(local)), "hand": str(rng.choice(["auto", "auto", "left",
                                                                                      "right"]))}, True
@@ -220,7 +230,7 @@ def generate(n_scenes: int, calls_per_scene: int, seed: int, workers: int, out: 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="ctm-mcp-datagen", description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, required=True, help="dataset .npz to write")
-    p.add_argument("--scenes", type=int, default=160)
+    p.add_argument("--scenes", type=int, default=200)
     p.add_argument("--calls", type=int, default=12, help="calls tried per scene")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2)
