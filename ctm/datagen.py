@@ -231,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="ctm-mcp-datagen", description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, required=True, help="dataset .npz to write")
     p.add_argument("--scenes", type=int, default=200)
-    p.add_argument("--calls", type=int, default=12, help="calls tried per scene")
+    p.add_argument("--calls", type=int, default=20, help="calls tried per scene")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--no-progress", action="store_true")

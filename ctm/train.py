@@ -254,7 +254,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--data", type=Path, help="an existing dataset .npz (see ctm.dataset); generated when absent")
     p.add_argument("--data-out", type=Path, help="where a generated dataset goes (default: beside --out)")
     p.add_argument("--scenes", type=int, default=200, help="scenes to generate")
-    p.add_argument("--calls", type=int, default=12, help="calls tried per generated scene")
+    p.add_argument("--calls", type=int, default=20, help="calls tried per generated scene")
     p.add_argument("--workers", type=int, default=2, help="simulation processes for generation")
     p.add_argument("--seed", type=int, default=0, help="seed of the generated scenes")
     p.add_argument("--out", required=True, type=Path, help="weights file to write (.pt)")
