@@ -50,19 +50,24 @@ class Scene:
         rng = np.random.default_rng(seed)
         scene = cls(spec=spec, text=text, seed=int(seed))
         occupied: dict[str, list[tuple[np.ndarray, float]]] = {}
-        for placement in spec.objects:
-            start = _sample_start(placement, rng, occupied.setdefault(placement.location, []))
-            scene.objects[start.name] = start
+        held_starts: list[ObjectStart] = []
         for held in spec.holding:
             # A held object starts on the surface where the robot stands, right at the hand's grasp position;
-            # the robot picks it up for real when the scene is reset.
+            # the robot picks it up for real when the scene is reset. Its spot is reserved before the other
+            # objects are placed, with the same free space around it, so the closing hand touches nothing else.
             loc = LOCATIONS[spec.robot_at]
             if loc.is_bin:
                 raise SceneSpecError(f"the robot cannot start at {loc.name!r} holding {held.kind!r}: "
                                      "start it at a surface, e.g. 'robot at table'")
             kind = OBJECT_KINDS[held.kind]
             pos, yaw = _grasp_spot(loc, kind, held.hand)
-            scene.objects[held.name] = ObjectStart(held.name, kind, loc.name, pos, yaw)
+            held_starts.append(ObjectStart(held.name, kind, loc.name, pos, yaw))
+            occupied.setdefault(loc.name, []).append((pos[:2], kind.footprint_radius_m))
+        for placement in spec.objects:
+            start = _sample_start(placement, rng, occupied.setdefault(placement.location, []))
+            scene.objects[start.name] = start
+        for start in held_starts:
+            scene.objects[start.name] = start
         return scene
 
     def build(self) -> mujoco.MjModel:

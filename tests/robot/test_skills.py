@@ -147,3 +147,16 @@ def test_scene_spec_starts_with_an_object_in_hand():
     assert state["robot"]["holding"]["right"] == "coke"
     assert state["robot"]["location"] == "table"
     assert robot.sim.object_position("coke")[2] > LOCATIONS["table"].height_m + 0.1
+
+
+def test_objects_beside_a_held_start_leave_the_hand_room():
+    # Seed 6 used to drop the apple 6 cm from the coke's grasp spot; the closing hand knocked it and the scene
+    # could not be built. The held object's spot is now reserved before anything else is placed.
+    robot = KitchenRobot("robot at table, coke in hand, apple on table", seed=6)
+    state = robot.scene_state()
+    assert state["robot"]["holding"]["right"] == "coke"
+    apple = robot.sim.object_position("apple")
+    assert apple[2] < LOCATIONS["table"].height_m + 0.1                     # still resting on the table
+    start = robot.sim.scene.objects
+    gap = np.linalg.norm(start["apple"].position[:2] - start["coke"].position[:2])
+    assert gap >= start["apple"].kind.footprint_radius_m + start["coke"].kind.footprint_radius_m + 0.09
