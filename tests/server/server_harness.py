@@ -8,7 +8,6 @@ import contextlib
 import json
 import os
 import re
-import signal
 import subprocess
 import sys
 import time
@@ -35,12 +34,6 @@ def _gate_args(args: tuple[str, ...]) -> list[str]:
     return [] if "--gate" in args else ["--gate", "off"]
 TOKEN = "test-token-0123456789abcdef"
 START_TIMEOUT_S = 90.0
-
-
-def default_sigint() -> None:
-    """``preexec_fn`` for a child that must see SIGINT: a shell that starts the tests in the background (``cmd &``
-    without job control) makes them ignore SIGINT, and an ignored signal stays ignored across exec."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def server_env(**extra: str) -> dict[str, str]:

@@ -28,7 +28,6 @@ from ctm_mcp.schemas.log import (
 )
 from ctm_mcp.server.mcap_log import SessionLog, install_signal_handlers, read_raw, recover
 from ctm_mcp.server.replay import read_session
-from server_harness import default_sigint
 
 PNG_1x1 = bytes.fromhex(
     "89504e470d0a1a0a0000000d49484452000000010000000108060000001f15c489"
@@ -437,7 +436,7 @@ finally:
 
 def _spawn(code: str, log_dir: Path) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-c", textwrap.dedent(code), str(log_dir)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, preexec_fn=default_sigint)
+                            stderr=subprocess.PIPE, text=True)
 
 
 def _wait_line(proc: subprocess.Popen, word: str, timeout: float = 20.0) -> None:

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from ctm_mcp.server.replay import read_session
-from server_harness import INITIALIZE, SERVER, default_sigint, server_env
+from server_harness import INITIALIZE, SERVER, server_env
 
 
 def _run(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
@@ -100,8 +100,7 @@ class RawStdio:
         log_dir.parent.mkdir(parents=True, exist_ok=True)
         self._err = open(self.stderr_path, "wb")
         self.proc = subprocess.Popen([*SERVER, "--sim", "--log-dir", str(log_dir), *args], stdin=subprocess.PIPE,
-                                     stdout=subprocess.PIPE, stderr=self._err, env=server_env(), bufsize=0,
-                                     preexec_fn=default_sigint)
+                                     stdout=subprocess.PIPE, stderr=self._err, env=server_env(), bufsize=0)
         self.lines: list[str] = []
         self._next_id = 100
 
