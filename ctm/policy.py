@@ -32,7 +32,7 @@ class GateDecision(BaseModel):
 def policy_gate(verdict: Verdict, gamma: float, refuse_on_timeout: bool = False) -> GateDecision:
     """Execute only a predicted success whose certainty reaches γ."""
     common = dict(predicted=verdict.predicted, certainty=verdict.certainty, gamma=gamma, safe_pass=verdict.safe_pass)
-    if verdict.timed_out and refuse_on_timeout:
+    if verdict.timed_out and (refuse_on_timeout or verdict.source == "none"):
         return GateDecision(decision="refuse", reason="timeout", **common)
     if verdict.predicted != "success":
         return GateDecision(decision="refuse", reason=verdict.predicted, **common)

@@ -9,8 +9,9 @@ One decision (``CTMGate.decide``):
    S_merged of that last slab. Without a winner the thinking stops at the slab limit (the extra slab counts against
    the limit, which is hard);
 4. a wall-clock deadline is checked before every tick; on expiry the verdict comes from the last completed slab's
-   S_merged, or, if none completed, from the cache of the previous decision (seeded from the start state, so there
-   is always one), flagged ``timed_out`` and ``safe_pass``;
+   S_merged of *this* call, flagged ``timed_out`` and ``safe_pass``; if no slab completed there is no evidence
+   about this call at all, and the verdict says so (``source="none"``, uniform probabilities, certainty 0), which
+   the policy refuses with reason ``timeout``: the robot holds still rather than act on another call's thinking;
 5. with ``commit=True`` the gated carry advances the session's thought state in neuron space,
    z ← β z + (1 − β) z_merged and H ← β H + (1 − β) H_merged, with the consensus weights of the verdict's slab.
 
@@ -90,7 +91,6 @@ class CTMGate:
     def reset(self) -> None:
         """Return to the learned start state (call when the scene resets)."""
         self._state = self.model.start_state(1)                               # z (1, D), history (1, D, M)
-        self._cache_sync = self.model.synchrony.of_state(self._state.z[0])    # (P,)
         self._committed = 0
 
     @property
@@ -200,12 +200,11 @@ class CTMGate:
             logits, certainty = record.logits, record.certainty
             epsilon, affect, slabs = record.epsilon, record.affect, record.slab
             chosen: int | None = winner if win_slab >= 0 else record.best_branch
-        else:
-            source = "previous_call_cache"
-            logits, c = self.model.readout(self._cache_sync)
-            certainty = float(c)
-            affect = self.model.affect(self._cache_sync)
-            epsilon, slabs, chosen = float(self.modulator(affect)), 0, None
+        else:  # the deadline expired before the first slab: nothing is known about this call
+            source = "none"
+            logits, certainty = torch.zeros(len(OUTCOMES)), 0.0
+            affect = torch.zeros(self.config.affect_dim)
+            epsilon, slabs, chosen = float(self.modulator.epsilon0), 0, None   # no affect read: the base ε0
         probs = torch.softmax(logits, dim=-1).tolist()
         timed_out = final is None
         return Verdict(
@@ -213,13 +212,14 @@ class CTMGate:
             probabilities=dict(zip(OUTCOMES, probs, strict=True)),
             certainty=certainty, epsilon=epsilon, slabs=slabs, ticks=ticks, branches=self.config.n_branches,
             winner=chosen, halted=win_slab >= 0, halt_slab=win_slab + 1 if win_slab >= 0 else None,
-            latency_ms=latency_ms, timed_out=timed_out, safe_pass=timed_out, source=source, committed=False,
+            latency_ms=latency_ms, timed_out=timed_out, safe_pass=timed_out and record is not None, source=source,
+            committed=False,
             affect=affect.tolist(), trace=trace,
         )
 
     def _commit(self, record: _SlabRecord | None) -> None:
-        """Gated carry z ← βz + (1 − β) z_merged (and the same for the history); cache S_merged for the safe-pass.
-        A decision that completed no slab has nothing to carry and leaves the state as it was."""
+        """Gated carry z ← βz + (1 − β) z_merged (and the same for the history). A decision that completed no slab
+        has nothing to carry and leaves the state as it was."""
         if record is None:
             return
         beta = self.config.carry_beta
@@ -227,5 +227,4 @@ class CTMGate:
             z=beta * self._state.z + (1.0 - beta) * record.z.unsqueeze(0),
             history=beta * self._state.history + (1.0 - beta) * record.history.unsqueeze(0),
         )
-        self._cache_sync = record.sync.clone()
         self._committed += 1

@@ -36,9 +36,12 @@ class Verdict(BaseModel):
     halt_slab: int | None = Field(None, description="1-based slab at which the winner crossed ε")
     latency_ms: float
     timed_out: bool = Field(description="the wall-clock deadline expired before the decision finished")
-    safe_pass: bool = Field(description="decided from a cached synchrony vector (the timeout safe-pass)")
-    source: Literal["consensus", "slab_cache", "previous_call_cache"] = Field(
-        description="where the synchrony vector read out came from")
+    safe_pass: bool = Field(description="the deadline expired after a slab of this call completed, and the verdict "
+                                        "was read from that slab (the timeout safe-pass)")
+    source: Literal["consensus", "slab_cache", "none"] = Field(
+        description="where the synchrony vector read out came from: the consensus of the finished thinking, the "
+                    "last completed slab of this call, or none (the deadline expired before the first slab: no "
+                    "evidence, uniform probabilities, and the policy refuses with reason 'timeout')")
     committed: bool = Field(description="the persistent thought state advanced with this decision")
     affect: list[float] = Field(description="the affect vector e at the last completed slab")
     trace: list[SlabTrace]

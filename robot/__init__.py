@@ -18,6 +18,8 @@ from .catalog import LOCATIONS, OBJECT_KINDS  # noqa: E402
 from .exceptions import (  # noqa: E402
     InvalidArgumentError,
     ModelNotFoundError,
+    RenderError,
+    ResetCancelledError,
     RobotError,
     SimulationDivergedError,
     UnknownTargetError,
@@ -31,8 +33,8 @@ if TYPE_CHECKING:
 
 __all__ = [
     "LOCATIONS", "OBJECT_KINDS", "OUTCOME_CLASSES", "InvalidArgumentError", "KitchenRobot", "LookResult",
-    "ModelNotFoundError", "Reason", "RobotError", "SceneSpec", "SceneSpecError", "SimulationDivergedError",
-    "SkillOutcome", "UnknownTargetError", "parse_scene_spec",
+    "ModelNotFoundError", "Reason", "RenderError", "ResetCancelledError", "RobotError", "SceneSpec", "SceneSpecError",
+    "SimulationDivergedError", "SkillOutcome", "UnknownTargetError", "parse_scene_spec",
 ]
 
 

@@ -27,3 +27,11 @@ class UnknownTargetError(RobotError, KeyError):
 
 class SimulationDivergedError(RobotError):
     """The physics produced NaN or MuJoCo warned of instability; the state was restored to the last good snapshot."""
+
+
+class RenderError(RobotError):
+    """Offscreen rendering failed or is not available (no EGL, no framebuffer); nothing in the world changed."""
+
+
+class ResetCancelledError(RobotError):
+    """A scene rebuild was halted (a cancellation or its time budget) before it finished; the old world stays."""

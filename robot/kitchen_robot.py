@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import difflib
 import math
+import threading
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
@@ -17,7 +18,7 @@ import pinocchio as pin
 
 from .assets import find_g1_files
 from .catalog import LOCATIONS
-from .exceptions import InvalidArgumentError, RobotError, UnknownTargetError
+from .exceptions import InvalidArgumentError, RenderError, ResetCancelledError, RobotError, UnknownTargetError
 from .kitchen import STANDOFF_M, Pose2D, standoff_pose
 from .model import HANDS, TOUCH_LINKS
 from .motion import Progress, location_of_base, surface_coords
@@ -38,6 +39,9 @@ if TYPE_CHECKING:
     from .sensors import SensorFrame
 
 HAND_CHOICES = ("left", "right", "auto")
+#: Wall-clock budget of one scene rebuild (s). Building a world takes well under a second, plus about 2.5 s for
+#: each object the scene starts holding (it is picked up for real); anything slower is halted and refused.
+RESET_BUDGET_S = 10.0
 
 
 def _finite(name: str, value: Any) -> float:
@@ -56,31 +60,60 @@ class KitchenRobot:
     def __init__(self, scene: str | None = None, seed: int = 0) -> None:
         self._observers: list[tuple[float, Callable[[KitchenRobot], None]]] = []
         self.sim: Simulation
-        self._build(scene, seed)
+        self._building: Simulation | None = None     # the world a reset is building, until it replaces self.sim
+        self._halt_build = threading.Event()          # request_stop() during a rebuild halts the rebuild
+        self._build(scene, seed, None)
 
     # --- scene ---------------------------------------------------------------------------------------------------
 
-    def _build(self, scene: str | None, seed: int) -> None:
+    def _build(self, scene: str | None, seed: int, budget_s: float | None) -> None:
         seed = int(_finite("seed", seed)) if not isinstance(seed, int) else seed
         built = Scene.from_text(scene, seed)          # raises SceneSpecError before anything changes
         sim = Simulation(built)
-        sim.settle(0.4, monitor=False)                # objects come to rest on their surfaces
-        for held in built.spec.holding:
-            # Held-at-start objects are picked up for real, from the surface the robot stands at.
-            outcome = grasp_skill(sim, held.name, held.hand)
-            if not outcome.success:
-                raise RobotError(f"the scene starts with {held.name} in the {held.hand} hand, but picking it up "
-                                 f"failed: {outcome.message}")
+        self._building = sim
+        # A rebuild over its wall-clock budget is halted like a cancelled one: the watchdog asks the new world's
+        # simulation to stop, and the held-at-start pick-up ends at its next control step.
+        watchdog = threading.Timer(budget_s, sim.request_stop) if budget_s is not None else None
+        try:
+            if self._halt_build.is_set():
+                sim.request_stop()
+            if watchdog is not None:
+                watchdog.daemon = True
+                watchdog.start()
+            sim.settle(0.4, monitor=False)                # objects come to rest on their surfaces
+            for held in built.spec.holding:
+                # Held-at-start objects are picked up for real, from the surface the robot stands at.
+                outcome = grasp_skill(sim, held.name, held.hand)
+                self._check_halted(sim, budget_s, f" (picking up {held.name})")
+                if not outcome.success:
+                    raise RobotError(f"the scene starts with {held.name} in the {held.hand} hand, but picking it "
+                                     f"up failed: {outcome.message}")
+            self._check_halted(sim, budget_s, "")
+        finally:
+            if watchdog is not None:
+                watchdog.cancel()
+            self._building = None
         sim.mark_good()
         self.sim = sim
         self.cameras = CameraRig(sim)
         for period, fn in self._observers:
             sim.add_observer(period, lambda _s, fn=fn: fn(self))
 
-    def reset(self, scene: str | None = None, seed: int = 0) -> None:
-        """Rebuild the world from ``scene`` (default kitchen when None) and ``seed``; on error the old one stays."""
+    def _check_halted(self, sim: Simulation, budget_s: float | None, doing: str) -> None:
+        if not sim.stop_requested:
+            return
+        if self._halt_build.is_set() or budget_s is None:
+            raise ResetCancelledError("the scene rebuild was cancelled; the world was left as it was")
+        raise ResetCancelledError(f"rebuilding the scene took longer than its {budget_s:g} s budget{doing}; the "
+                                  "world was left as it was")
+
+    def reset(self, scene: str | None = None, seed: int = 0, budget_s: float | None = RESET_BUDGET_S) -> None:
+        """Rebuild the world from ``scene`` (default kitchen when None) and ``seed``; on error the old one stays.
+
+        The rebuild is halted by :meth:`request_stop` (raising :class:`ResetCancelledError`), and by itself once it
+        has taken ``budget_s`` seconds of wall time (None: no budget)."""
         previous = self.cameras
-        self._build(scene, seed)
+        self._build(scene, seed, budget_s)
         previous.close()
 
     @property
@@ -192,12 +225,16 @@ class KitchenRobot:
         return reach_skill(self.sim, hand, pin.SE3(pin.rpy.rpyToMatrix(r), p), progress)
 
     def look(self, camera: str = "head", width: int = 320, height: int = 240) -> LookResult:
+        """One head-camera frame of ``width`` x ``height`` (at most MAX_WIDTH x MAX_HEIGHT); raises
+        :class:`InvalidArgumentError` for a bad camera or size and :class:`RenderError` when rendering fails."""
         if camera not in CAMERAS:
             raise InvalidArgumentError(f"unknown camera {camera!r}; cameras: {', '.join(CAMERAS)}")
-        for name, v in (("width", width), ("height", height)):
-            if not isinstance(v, int) or not 16 <= v <= 1280:
-                raise InvalidArgumentError(f"{name} must be an integer from 16 to 1280, got {v!r}")
-        return self.cameras.render(camera, width, height)
+        try:
+            return self.cameras.render(camera, width, height)
+        except RobotError:
+            raise
+        except Exception as exc:  # a GL or MuJoCo rendering fault: nothing in the world changed
+            raise RenderError(f"rendering the {camera} camera failed: {type(exc).__name__}: {exc}") from exc
 
     def hold(self) -> SkillOutcome:
         return hold_skill(self.sim)
@@ -209,6 +246,12 @@ class KitchenRobot:
     def request_stop(self) -> None:
         """Thread-safe: halt the running motion within one control step."""
         self.sim.request_stop()
+
+    def request_stop_at(self, sim_time_s: float | None) -> None:
+        """Halt the next motion at the control step that starts at ``sim_time_s`` of sim time, as if a stop request
+        had been noticed there (the re-run of a log halts a stopped motion at its logged ``halted_at_s``); fires
+        once, survives :meth:`clear_stop`; None disarms it."""
+        self.sim.request_stop_at(sim_time_s)
 
     def clear_stop(self) -> None:
         self.sim.clear_stop()
@@ -238,6 +281,11 @@ class KitchenRobot:
     def object_poses(self) -> dict[str, list[float]]:
         return {n: [*map(float, self.sim.object_position(n)), *map(float, self.sim.object_quat(n))]
                 for n in self.sim.object_names}
+
+    def pelvis_pose(self) -> list[float]:
+        """The pelvis in the world frame: x, y, z (m) and the quaternion w, x, y, z."""
+        body = self.sim.data.body("pelvis")
+        return [*map(float, body.xpos), *map(float, body.xquat)]
 
     def object_info(self) -> dict[str, dict[str, Any]]:
         held = {o: h for h, o in self.sim.held.items() if o is not None}

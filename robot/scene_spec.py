@@ -12,7 +12,7 @@ clauses and trailing commas are ignored)::
     held      := [count] KIND "in" [the] ["right" | "left"] "hand"
                | "holding" [count] KIND ["in" [the] ("right" | "left") "hand"]
     robot     := "robot at" [the] LOCATION
-    count     := a | an | one | another | two | ... | ten | 1 | 2 | 3 ...   (a held clause takes one object)
+    count     := a | an | one | another | two | ... | ten | 1 | 2 | ... | 10   (a held clause takes one object)
     REGION    := front | back | left | right | center
 
 * ``KIND`` is a name or alias of :data:`ctm_mcp.robot.catalog.OBJECT_KINDS`, or its plural (``cokes``,
@@ -30,6 +30,8 @@ clauses and trailing commas are ignored)::
 * ``robot at L`` starts the robot at L's stand-off pose (default: ``user``). Held objects go to the hand named,
   else to the right hand, else the left; explicit hands are assigned first.
 * ``nav only`` (or the empty string) is an empty world; it cannot be combined with objects.
+* Limits, checked before anything is expanded: at most :data:`MAX_SPEC_CHARS` characters, :data:`MAX_COUNT` objects
+  per clause and :data:`MAX_OBJECTS` in all; the error names the limit.
 
 Instances of one kind are named in spec order, held objects included: ``coke``, ``coke_2``, ``coke_3``; a kind
 whose name has spaces gets underscores (``water_bottle``, ``water_bottle_2``), see :func:`instance_name`.
@@ -58,9 +60,24 @@ _COUNT_WORDS: dict[str, int] = {
 }
 _SUFFIXES = ("can", "cans", "bag", "bags")
 
+#: Bounds on what a client may ask for, checked before anything is expanded or placed. Counts: the SayCan start
+#: states ask for at most three of a kind; a surface region holds about six cans. Total: about what the four
+#: surfaces and the bin hold when every region is used.
+MAX_SPEC_CHARS = 4000
+MAX_COUNT = 10
+MAX_OBJECTS = 30
+
 
 class SceneSpecError(ValueError):
     """A scene spec that cannot be parsed; the message quotes the offending text and lists what is known."""
+
+    MAX_MESSAGE_CHARS = 600
+
+    def __init__(self, message: str) -> None:
+        # The message quotes client text, which may be long; a bounded message is still a clear one.
+        if len(message) > self.MAX_MESSAGE_CHARS:
+            message = message[: self.MAX_MESSAGE_CHARS - 1] + "…"
+        super().__init__(message)
 
 
 @dataclass(frozen=True)
@@ -214,11 +231,17 @@ def _count_and_kind(words: list[str], clause: str) -> tuple[int, str]:
     count = 1
     if words and words[0] == "the":
         words = words[1:]
-    if words and (words[0] in _COUNT_WORDS or words[0].isdigit()):
-        count = _COUNT_WORDS[words[0]] if words[0] in _COUNT_WORDS else int(words[0])
+    if words and (words[0] in _COUNT_WORDS or (words[0].isascii() and words[0].isdigit())):
+        word = words[0]
+        # A count of many digits is over the limit before it is read as a number.
+        count = _COUNT_WORDS[word] if word in _COUNT_WORDS else MAX_COUNT + 1 if len(word) > 6 else int(word)
         words = words[1:]
         if count < 1:
             raise SceneSpecError(f"a count must be at least one, in {clause!r}")
+        if count > MAX_COUNT:
+            shown = word if len(word) <= 12 else word[:12] + "…"
+            raise SceneSpecError(f"at most {MAX_COUNT} objects per clause (the MAX_COUNT limit); a clause asks for "
+                                 f"{shown}, in {clause!r}")
     if words and words[0] == "the":
         words = words[1:]
     if not words:
@@ -306,6 +329,9 @@ def parse_scene_spec(text: str) -> SceneSpec:
 
     Raises :class:`SceneSpecError` (a ``ValueError``) for anything it cannot place, quoting the text.
     """
+    if len(text) > MAX_SPEC_CHARS:
+        raise SceneSpecError(f"a scene spec is at most {MAX_SPEC_CHARS} characters (the MAX_SPEC_CHARS limit); this "
+                             f"one has {len(text)}")
     normal = " ".join(text.lower().split())
     clauses = [c.strip() for c in re.split(r"\s*(?:,|;|\band\b)\s*", normal)]
     items: list[_Item] = []
@@ -323,6 +349,10 @@ def parse_scene_spec(text: str) -> SceneSpec:
             nav_only = True
     if nav_only and items:
         raise SceneSpecError(f"'nav only' is an empty world, but {text!r} also names {[i.clause for i in items]}")
+    total = sum(item.count for item in items)
+    if total > MAX_OBJECTS:
+        raise SceneSpecError(f"a scene holds at most {MAX_OBJECTS} objects (the MAX_OBJECTS limit); this spec asks "
+                             f"for {total}")
     _share_locations(items)
     _assign_hands(items)
 

@@ -142,10 +142,6 @@ def _joint_state(sample: dict[str, Any]) -> L.JointStateMsg:
     return L.JointStateMsg(**{k: v for k, v in sample.items() if k in _JOINT_FIELDS})
 
 
-def _yaw_quat_wxyz(yaw: float) -> list[float]:
-    return [math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0)]
-
-
 def _png(rgb: np.ndarray) -> bytes:
     from PIL import Image
 
@@ -320,9 +316,7 @@ class Dispatcher:
         self._scene_cache = robot.scene_state()
         self._robot_state_cache = robot.robot_state()
         if log and self.log is not None:
-            base = self._scene_cache.get("robot", {}).get("base", {})
-            base_z = _float((self._robot_state_cache.get("base") or {}).get("z"), 0.0)
-            base_pose = [_float(base.get("x")), _float(base.get("y")), base_z, *_yaw_quat_wxyz(_float(base.get("yaw")))]
+            base_pose = [_float(v) for v in robot.pelvis_pose()]
             self.log.log_objects(robot.object_poses(), self._sim_time_s, base_pose=base_pose,
                                  info=robot.object_info())
 
@@ -427,18 +421,27 @@ class Dispatcher:
             self.estop_latched = False
             self.robot.clear_stop()
 
-    def _arm_on_robot(self) -> bool:
+    def _arm_on_robot(self, token: JobToken) -> bool:
         """Robot thread, right before a motion or reset: False if the e-stop is latched; else clear any stop left
-        by a cancelled call, so it cannot halt this job."""
+        by an earlier call, so it cannot halt this job, but keep this job's own cancellation: a cancel that came
+        between the job's start and this point halts it at its first control step."""
         with self._stop_lock:
             if self.estop_latched:
                 return False
             self.robot.clear_stop()
+            if token.cancelled:
+                self.robot.request_stop()
             return True
+
+    def _cancel(self, token: JobToken) -> None:
+        """Event loop: the job's call was cancelled; halt it now (the e-stop is not latched)."""
+        with self._stop_lock:
+            token.cancelled = True
+            self.robot.request_stop()
 
     # ------------------------------------------------------------------------------------------- exclusive jobs
 
-    async def _exclusive_job(self, tool: str, wait: bool, job: Callable[[], Any], *,
+    async def _exclusive_job(self, tool: str, wait: bool, job: Callable[[JobToken], Any], *,
                              stoppable: bool, needs_release: bool, progress: _ProgressBridge | None = None) -> Any:
         if needs_release and self.estop_latched:
             raise failure(tool, "estop_latched", f"{tool} refused: the emergency stop is latched.")
@@ -450,13 +453,14 @@ class Dispatcher:
                 raise failure(tool, "estop_latched", f"{tool} refused: the emergency stop is latched.")
             self._running = tool
             try:
-                on_cancel = self.robot.request_stop if stoppable else None
+                token = JobToken()
+                on_cancel = (lambda: self._cancel(token)) if stoppable else None
                 if progress is None:
-                    return await self.thread.run(job, on_cancel=on_cancel)
+                    return await self.thread.run(job, token, on_cancel=on_cancel)
                 async with anyio.create_task_group() as tg:
                     tg.start_soon(progress.pump)
                     try:
-                        return await self.thread.run(job, on_cancel=on_cancel)
+                        return await self.thread.run(job, token, on_cancel=on_cancel)
                     finally:
                         tg.cancel_scope.cancel()
             finally:
@@ -472,8 +476,8 @@ class Dispatcher:
         bridge = _ProgressBridge(progress)
         call_id = trace.call_id
 
-        def job() -> _MotionResult:
-            result = self._motion_on_robot(call_id, tool, args, bridge)
+        def job(token: JobToken) -> _MotionResult:
+            result = self._motion_on_robot(call_id, tool, args, bridge, token)
             trace.partial_result = self._partial(tool, result)
             return result
 
@@ -492,9 +496,10 @@ class Dispatcher:
         except Exception:
             return None
 
-    def _motion_on_robot(self, call_id: int, tool: str, args: BaseModel, bridge: _ProgressBridge) -> _MotionResult:
+    def _motion_on_robot(self, call_id: int, tool: str, args: BaseModel, bridge: _ProgressBridge,
+                         token: JobToken) -> _MotionResult:
         out = _MotionResult()
-        if not self._arm_on_robot():
+        if not self._arm_on_robot(token):
             out.refused = True
             out.error = _Latched()
             return out
@@ -509,6 +514,7 @@ class Dispatcher:
                 damp_if_halted(self.robot, out.outcome)
         except Exception as exc:  # RobotError subclasses, and bugs: reported, the server carries on
             out.error = exc
+            self._hold_still_after(tool, exc)
         finally:
             try:
                 self._end_of_job_sample()
@@ -522,6 +528,19 @@ class Dispatcher:
         except Exception:
             _log.exception("gate.after_motion failed")
         return out
+
+    def _hold_still_after(self, tool: str, exc: BaseException) -> None:
+        """A skill that raised may have left trajectories running toward its goal: drop them and damp the robot
+        to rest where it is. Input errors raise before anything moves, and leave nothing to stop."""
+        from ctm_mcp.robot import InvalidArgumentError, SimulationDivergedError, UnknownTargetError
+
+        # A divergence has already put the last good state back.
+        if isinstance(exc, (InvalidArgumentError, UnknownTargetError, SimulationDivergedError)):
+            return
+        try:
+            self.robot.stop()
+        except Exception:
+            _log.exception("holding still after %s raised failed", tool)
 
     def _run_skill(self, tool: str, args: Any, progress: Callable[[float, str], None]) -> Any:
         robot = self.robot
@@ -537,7 +556,7 @@ class Dispatcher:
         if verdict is None or self.gate.mode == "off":
             return None
         fields = dict(verdict.details.get("gate") or {})
-        trace = {k: fields.pop(k) for k in ("trace", "timed_out", "halted") if k in fields}
+        trace = {k: fields.pop(k) for k in ("trace", "timed_out", "halted", "reason") if k in fields}
         return T.GateReport(mode=self.gate.mode, decision=verdict.decision, predicted=verdict.predicted,
                             certainty=verdict.certainty, probabilities=verdict.probabilities,
                             latency_ms=verdict.latency_ms, epsilon=fields.get("epsilon"), gamma=fields.get("gamma"),
@@ -559,7 +578,7 @@ class Dispatcher:
         except Exception as exc:
             raise failure(T.TOOL_ASSESS, "invalid_arguments", f"invalid arguments for {args.tool}: {exc}") from None
 
-        def job() -> dict[str, Any]:
+        def job(token: JobToken) -> dict[str, Any]:
             from ctm_mcp.robot import InvalidArgumentError, UnknownTargetError
 
             try:
@@ -638,15 +657,15 @@ class Dispatcher:
     # ------------------------------------------------------------------------------------------- look
 
     async def look(self, args: T.LookArgs) -> LookFrame:
-        return await self._exclusive_job(T.TOOL_LOOK, args.wait, lambda: self._look_on_robot(args),
+        return await self._exclusive_job(T.TOOL_LOOK, args.wait, lambda token: self._look_on_robot(args),
                                          stoppable=False, needs_release=False)
 
     def _look_on_robot(self, args: T.LookArgs) -> LookFrame:
-        from ctm_mcp.robot import InvalidArgumentError, RobotError
+        from ctm_mcp.robot import InvalidArgumentError, RenderError, RobotError
 
         try:
             frame = self.robot.look(args.camera, args.width, args.height)
-        except InvalidArgumentError as exc:
+        except (InvalidArgumentError, RenderError) as exc:
             raise failure(T.TOOL_LOOK, "not_available", str(exc)) from None
         except RobotError as exc:
             raise failure(T.TOOL_LOOK, "failed", str(exc), hint_key="internal") from None
@@ -672,25 +691,30 @@ class Dispatcher:
     # ------------------------------------------------------------------------------------------- reset
 
     async def reset_scene(self, args: T.ResetSceneArgs, trace: CallTrace | None = None) -> T.ResetReport:
-        """Rebuild the world. A reset cannot be halted: if the call is cancelled, the rebuild still completes, and
-        ``trace.partial_result`` holds its report."""
+        """Rebuild the world. Cancelling the call halts the rebuild (the old world stays, and
+        ``trace.partial_result`` says so); a rebuild over its wall-clock budget is refused the same way."""
 
-        def job() -> T.ResetReport:
-            report = self._reset_on_robot(args)
+        def job(token: JobToken) -> T.ResetReport:
+            try:
+                report = self._reset_on_robot(args, token)
+            except ToolRejection as exc:
+                if trace is not None:
+                    trace.partial_result = exc.failure.model_dump(mode="json")
+                raise
             if trace is not None:
                 trace.partial_result = report.model_dump(mode="json")
             return report
 
-        report: T.ResetReport = await self._exclusive_job(T.TOOL_RESET_SCENE, args.wait, job, stoppable=False,
+        report: T.ResetReport = await self._exclusive_job(T.TOOL_RESET_SCENE, args.wait, job, stoppable=True,
                                                           needs_release=True)
         robot = report.robot.model_copy(update={"busy": self._running, "estop_latched": self.estop_latched})
         return report.model_copy(update={"robot": robot})
 
-    def _reset_on_robot(self, args: T.ResetSceneArgs) -> T.ResetReport:
-        from ctm_mcp.robot import RobotError
+    def _reset_on_robot(self, args: T.ResetSceneArgs, token: JobToken) -> T.ResetReport:
+        from ctm_mcp.robot import ResetCancelledError, RobotError
         from ctm_mcp.robot.scene_spec import SceneSpecError
 
-        if not self._arm_on_robot():
+        if not self._arm_on_robot(token):
             raise failure(T.TOOL_RESET_SCENE, "estop_latched", "reset_scene refused: the emergency stop is latched.")
         scene = args.scene if args.scene is not None else self._scene_text
         seed = args.seed if args.seed is not None else int(self._seed or 0)
@@ -703,6 +727,11 @@ class Dispatcher:
             raise failure(T.TOOL_RESET_SCENE, "invalid_arguments", f"bad scene spec: {exc}",
                           hint="Write the scene as e.g. 'coke on table, sponge on far counter, robot at user'; "
                           "the world was left as it was.") from None
+        except ResetCancelledError as exc:
+            code = "stopped" if token.cancelled or self.estop_latched else "failed"
+            raise failure(T.TOOL_RESET_SCENE, code, f"reset_scene halted: {exc}.",
+                          hint="The old world is unchanged (query_scene). Ask for a scene with fewer objects held "
+                          "at the start, or call reset_scene again.") from None
         except RobotError as exc:
             raise failure(T.TOOL_RESET_SCENE, "failed", str(exc), hint_key="internal") from None
         self._scene_text = getattr(self.robot, "scene_text", scene)
@@ -712,6 +741,16 @@ class Dispatcher:
         return T.ResetReport(scene=self._scene_text or "", seed=self._seed, sim_time_s=self._sim_time_s,
                              objects=[o["name"] for o in scene_state.get("objects", [])],
                              robot=self._summary(scene_state))
+
+
+class JobToken:
+    """One exclusive job's cancellation flag: set on the event loop by a cancelled call, read by that job alone on
+    the robot thread, so a cancel can neither be lost to the job's own stop-clearing nor leak into the next job."""
+
+    __slots__ = ("cancelled",)
+
+    def __init__(self) -> None:
+        self.cancelled = False
 
 
 class _Latched(Exception):

@@ -73,10 +73,14 @@ class ThinkingGate:
         gate_decision = "execute" if decision.decision == "execute" else "refuse"
         if gate_decision == "execute" and verdict.safe_pass:
             gate_decision = "safe_pass"
-        fields = self._fields(verdict, gate_decision, sense_ms)
+        fields = self._fields(verdict, gate_decision, sense_ms, decision.reason)
         self._pending[call_id] = (verdict, fields, robot.sim_time_s, sense_ms)
         message = ""
-        if gate_decision == "refuse":
+        if gate_decision == "refuse" and decision.reason == "timeout":
+            message = (f"refused by the thinking layer: its {self.deadline_s * 1e3:.0f} ms deadline expired before "
+                       "it completed one slab of thought on this call, so it has no evidence either way; the robot "
+                       "held still. Call again (the deadline is --gate-deadline-ms).")
+        elif gate_decision == "refuse":
             reason = decision.reason or verdict.predicted
             message = (f"refused by the thinking layer: it predicts '{verdict.predicted}' with certainty "
                        f"{verdict.certainty:.2f} (γ = {self.gamma:.2f}); {REFUSAL_HINTS.get(reason, '')}").rstrip("; ")
@@ -107,7 +111,8 @@ class ThinkingGate:
         """The verdict on a call without running it and without advancing the thinking state."""
         verdict, sense_ms = self._think(tool, arguments, robot, commit=False)
         decision = policy_gate(verdict, self.gamma)
-        return self._fields(verdict, "execute" if decision.decision == "execute" else "refuse", sense_ms)
+        return self._fields(verdict, "execute" if decision.decision == "execute" else "refuse", sense_ms,
+                            decision.reason)
 
     def reset(self) -> None:
         """A new scene: the thinking starts over from the learned start state."""
@@ -125,7 +130,7 @@ class ThinkingGate:
         verdict = self.gate.decide(inputs, deadline_s=self.deadline_s, commit=commit)
         return verdict, sense_ms
 
-    def _fields(self, verdict: Verdict, decision: str, sense_ms: float) -> dict[str, Any]:
+    def _fields(self, verdict: Verdict, decision: str, sense_ms: float, reason: str | None = None) -> dict[str, Any]:
         """The verdict as it appears in a tool result's ``gate`` field."""
         return {
             "decision": decision, "predicted": verdict.predicted, "certainty": round(verdict.certainty, 4),
@@ -133,6 +138,6 @@ class ThinkingGate:
             "ticks": verdict.ticks, "branches": verdict.branches, "winner": verdict.winner,
             "latency_ms": round(verdict.latency_ms, 3), "sense_ms": round(sense_ms, 3),
             "probabilities": {k: round(v, 4) for k, v in verdict.probabilities.items()},
-            "timed_out": verdict.timed_out, "halted": verdict.halted, "mode": self.mode,
+            "timed_out": verdict.timed_out, "halted": verdict.halted, "mode": self.mode, "reason": reason,
             "trace": [t.model_dump() for t in verdict.trace],
         }

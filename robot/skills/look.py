@@ -1,16 +1,28 @@
-"""look: RGB and depth from the head camera (offscreen, headless with MUJOCO_GL=egl), and which objects are in view."""
+"""look: RGB and depth from the head camera (offscreen, headless with MUJOCO_GL=egl), and which objects are in view.
+
+Memory is fixed whatever sizes clients ask for: one OpenGL context per process and one MuJoCo render context per
+simulation, whose offscreen framebuffer is sized once to :data:`MAX_WIDTH` x :data:`MAX_HEIGHT`. A frame of any
+size up to that is rendered into a viewport of exactly that size (``mjr_render`` with an ``MjrRect``), so the
+image is what a ``mujoco.Renderer`` made for that size would give, pixel for pixel.
+"""
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 
+from ..exceptions import InvalidArgumentError, RenderError
 from ..sim import Simulation
 
 CAMERAS = ("head",)
 MIN_VISIBLE_PIXELS = 12
+#: The largest frame any call may ask for; the offscreen framebuffer is this size.
+MAX_WIDTH, MAX_HEIGHT = 1280, 960
+MIN_SIZE = 16
+_MAX_GEOM = 10000
 
 
 @dataclass
@@ -22,51 +34,145 @@ class LookResult:
     sim_time_s: float
 
 
+class _GLContext:
+    """One offscreen OpenGL context per rendering thread, made on first use.
+
+    An EGL context costs tens of milliseconds and megabytes to make, and belongs to the thread that made it: every
+    :class:`CameraRig` (one per scene) rendering on a thread shares that thread's, so a reset never makes another."""
+
+    _local = threading.local()
+
+    @classmethod
+    def current(cls) -> mujoco.GLContext:
+        context = getattr(cls._local, "context", None)
+        if context is None:
+            try:
+                context = mujoco.GLContext(MAX_WIDTH, MAX_HEIGHT)
+            except Exception as exc:
+                raise RenderError(f"offscreen rendering is not available (MUJOCO_GL=egl): {exc}") from exc
+            cls._local.context = context
+        context.make_current()
+        return context
+
+
+def _check_size(width: int, height: int) -> None:
+    for name, v, top in (("width", width, MAX_WIDTH), ("height", height, MAX_HEIGHT)):
+        if isinstance(v, bool) or not isinstance(v, int) or not MIN_SIZE <= v <= top:
+            raise InvalidArgumentError(f"{name} must be an integer from {MIN_SIZE} to {top}, got {v!r}")
+
+
 class CameraRig:
-    """Renderers for one simulation, made on first use and kept (an EGL context costs tens of milliseconds)."""
+    """Renders one simulation's cameras: one MuJoCo render context and scene, and buffers of the largest size,
+    all made on first use and reused for every frame."""
 
     def __init__(self, sim: Simulation) -> None:
         self.sim = sim
-        self._renderers: dict[tuple[int, int, str], mujoco.Renderer] = {}
+        self._context: mujoco.MjrContext | None = None
+        self._gl: mujoco.GLContext | None = None
+        self._scene: mujoco.MjvScene | None = None
+        self._option = mujoco.MjvOption()
+        self._perturb = mujoco.MjvPerturb()
+        self._camera = mujoco.MjvCamera()
+        # Flat buffers of the largest frame; a frame of w x h uses their first w*h pixels, contiguous.
+        self._rgb = np.empty(MAX_WIDTH * MAX_HEIGHT * 3, dtype=np.uint8)
+        self._depth = np.empty(MAX_WIDTH * MAX_HEIGHT, dtype=np.float32)
+        self._closed = False
 
-    def _renderer(self, width: int, height: int, mode: str) -> mujoco.Renderer:
-        key = (width, height, mode)
-        if key not in self._renderers:
-            r = mujoco.Renderer(self.sim.model, height=height, width=width)
-            # Software rendering (Mesa llvmpipe here) pays for every effect: no shadows, reflections or skybox.
-            for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
-                         mujoco.mjtRndFlag.mjRND_SKYBOX):
-                r.scene.flags[flag] = False
-            if mode == "depth":
-                r.enable_depth_rendering()
-            elif mode == "segmentation":
-                r.enable_segmentation_rendering()
-            self._renderers[key] = r
-        return self._renderers[key]
+    def _ensure(self) -> None:
+        if self._closed:
+            raise RenderError("this camera rig was closed (the scene was reset)")
+        gl = _GLContext.current()
+        if self._context is not None and self._gl is gl:
+            return
+        # First frame, or a frame from another thread: a render context lives in the GL context it was made in.
+        model = self.sim.model
+        # The framebuffer is sized by the model's offscreen size when the render context is made.
+        model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), MAX_WIDTH)
+        model.vis.global_.offheight = max(int(model.vis.global_.offheight), MAX_HEIGHT)
+        try:
+            context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
+            mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, context)
+        except Exception as exc:  # no EGL, no framebuffer: the caller reports not_available
+            raise RenderError(f"offscreen rendering is not available: {exc}") from exc
+        context.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+        scene = mujoco.MjvScene(model, maxgeom=_MAX_GEOM)
+        # Software rendering (Mesa llvmpipe here) pays for every effect: no shadows, reflections or skybox.
+        for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
+                     mujoco.mjtRndFlag.mjRND_SKYBOX):
+            scene.flags[flag] = False
+        self._context, self._scene, self._gl = context, scene, gl
+
+    def _update(self, camera: str) -> None:
+        cam_id = mujoco.mj_name2id(self.sim.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        if cam_id < 0:
+            raise InvalidArgumentError(f"unknown camera {camera!r}; cameras: {', '.join(CAMERAS)}")
+        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._camera.fixedcamid = cam_id
+        mujoco.mjv_updateScene(self.sim.model, self.sim.data, self._option, self._perturb, self._camera,
+                               mujoco.mjtCatBit.mjCAT_ALL, self._scene)
+
+    def _metric_depth(self, ndc: np.ndarray) -> np.ndarray:
+        """OpenGL's reversed-Z depth buffer to metres along the optical axis (as ``mujoco.Renderer`` computes it)."""
+        m = self.sim.model
+        zfar = np.float32(m.vis.map.zfar * m.stat.extent)
+        znear = np.float32(m.vis.map.znear * m.stat.extent)
+        c = np.float32(-0.5) * (-(zfar + znear) / (zfar - znear)) - np.float32(0.5)
+        d = np.float32(-0.5) * (-(np.float32(2) * zfar * znear) / (zfar - znear))
+        return (d / (ndc.astype(np.float64) + c)).astype(np.float32)
+
+    def _visible(self, seg_rgb: np.ndarray) -> list[str]:
+        """The objects with at least MIN_VISIBLE_PIXELS pixels in a segmented frame, most visible first."""
+        scene, sim = self._scene, self.sim
+        segid = (seg_rgb[..., 0].astype(np.int64) + (seg_rgb[..., 1].astype(np.int64) << 8)
+                 + (seg_rgb[..., 2].astype(np.int64) << 16))            # 0: background, else segid + 1
+        geom_of_seg = np.full(scene.ngeom + 1, -1, dtype=np.int64)
+        for g in scene.geoms[:scene.ngeom]:
+            if g.segid >= 0 and g.objtype == int(mujoco.mjtObj.mjOBJ_GEOM):
+                geom_of_seg[g.segid + 1] = g.objid
+        ids = geom_of_seg[np.clip(segid, 0, scene.ngeom)]
+        counts = np.bincount(ids[ids >= 0], minlength=sim.model.ngeom)
+        pixels = {name: int(counts[g]) for name, g in sim.object_geom.items()}
+        return [name for name, c in sorted(pixels.items(), key=lambda kv: -kv[1]) if c >= MIN_VISIBLE_PIXELS]
 
     def render(self, camera: str, width: int, height: int, segment: bool = True) -> LookResult:
-        sim = self.sim
-        rgb_r = self._renderer(width, height, "rgb")
-        rgb_r.update_scene(sim.data, camera=camera)
-        rgb = rgb_r.render().copy()
-        depth_r = self._renderer(width, height, "depth")
-        depth_r.update_scene(sim.data, camera=camera)
-        depth = depth_r.render().astype(np.float32)
-        visible: list[str] = []
-        if segment:
-            seg_r = self._renderer(width, height, "segmentation")
-            seg_r.update_scene(sim.data, camera=camera)
-            seg = seg_r.render()
-            ids = seg[..., 0][seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)]
-            counts = np.bincount(ids[ids >= 0], minlength=sim.model.ngeom) if ids.size else np.zeros(0)
-            pixels = {n: int(counts[g]) if g < len(counts) else 0 for n, g in sim.object_geom.items()}
-            visible = [n for n, c in sorted(pixels.items(), key=lambda kv: -kv[1]) if c >= MIN_VISIBLE_PIXELS]
+        """One frame of ``width`` x ``height``: colour from a lit pass; depth and, when ``segment``, the objects in
+        view from a segmented one."""
+        _check_size(width, height)
+        if camera not in CAMERAS:
+            raise InvalidArgumentError(f"unknown camera {camera!r}; cameras: {', '.join(CAMERAS)}")
+        self._ensure()
+        sim, scene, context = self.sim, self._scene, self._context
+        rect = mujoco.MjrRect(0, 0, width, height)
+        n = width * height
+        rgb_buf = self._rgb[:3 * n].reshape(height, width, 3)
+        depth_buf = self._depth[:n].reshape(height, width)
+        self._update(camera)
+        mujoco.mjr_render(rect, scene, context)
+        mujoco.mjr_readPixels(rgb_buf, None, rect, context)
+        rgb = np.flipud(rgb_buf).copy()          # OpenGL's rows run bottom-up
+        # Depth comes from a segmented pass (flat colours, no lighting or blending), as mujoco.Renderer takes it:
+        # the gate's weights were trained on that depth; the same pass's colours say which geom each pixel shows.
+        flags = scene.flags.copy()
+        scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
+        scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
+        try:
+            mujoco.mjr_render(rect, scene, context)
+            mujoco.mjr_readPixels(rgb_buf if segment else None, depth_buf, rect, context)
+        finally:
+            np.copyto(scene.flags, flags)
+        depth = self._metric_depth(np.flipud(depth_buf))
+        visible = self._visible(np.flipud(rgb_buf)) if segment else []
         return LookResult(camera, rgb, depth, visible, sim.time_s)
 
     def close(self) -> None:
-        for r in self._renderers.values():
-            r.close()
-        self._renderers.clear()
+        """Free the render context (the shared OpenGL context stays for the next scene)."""
+        if self._context is not None and self._gl is getattr(_GLContext._local, "context", None):
+            try:
+                self._gl.make_current()
+                self._context.free()
+            except Exception:
+                pass
+        self._context, self._scene, self._gl, self._closed = None, None, None, True
 
 
 def look(rig: CameraRig, camera: str = "head", width: int = 320, height: int = 240) -> LookResult:

@@ -148,19 +148,26 @@ def test_affordance_batch_equals_single_dry_runs(config) -> None:
         gate.decide(batch)
 
 
-def test_tiny_deadline_gives_a_safe_pass_from_the_cache(config, inputs) -> None:
+def test_deadline_before_the_first_slab_refuses_with_timeout(config, inputs) -> None:
     gate = CTMGate(config=config)
+    # A committed decision first, so there is a previous call whose thinking a timed-out one must not borrow.
+    sure = gate_with_head(config, [30.0, 0.0, 0.0, 0.0])
+    done = sure.decide(inputs, deadline_s=10.0)
+    assert done.source == "consensus" and done.committed and policy_gate(done, 0.45).decision == "execute"
+    state_before = sure.state
     t = time.perf_counter()
-    v = gate.decide(inputs, deadline_s=1e-9)
+    v = sure.decide(inputs, deadline_s=1e-9)
     assert time.perf_counter() - t < 1.0
-    assert v.timed_out and v.safe_pass and v.source == "previous_call_cache"
-    assert v.ticks == 0 and v.slabs == 0 and v.winner is None and not v.committed
-    assert v.predicted in OUTCOMES and 0.0 <= v.certainty <= 1.0
-    # after a completed decision, the cache is that decision's synchrony
-    done = gate.decide(inputs, deadline_s=10.0)
-    again = gate.decide(inputs, deadline_s=1e-9)
-    assert again.source == "previous_call_cache" and again.probabilities == pytest.approx(done.probabilities)
-    assert policy_gate(again, 0.45).safe_pass
+    assert v.timed_out and not v.safe_pass and v.source == "none"
+    assert v.ticks == 0 and v.slabs == 0 and v.winner is None and not v.committed and v.trace == []
+    assert v.certainty == 0.0 and v.probabilities == pytest.approx({o: 0.25 for o in OUTCOMES})
+    decision = policy_gate(v, 0.45)
+    assert decision.decision == "refuse" and decision.reason == "timeout" and not decision.safe_pass
+    # Nothing was carried: the thought state is the one the committed decision left.
+    assert torch.equal(sure.state.z, state_before.z) and torch.equal(sure.state.history, state_before.history)
+    # The same on a fresh gate, which has no previous call at all.
+    fresh = gate.decide(inputs, deadline_s=1e-9)
+    assert fresh.source == "none" and policy_gate(fresh, 0.45).reason == "timeout"
 
 
 def test_deadline_mid_decision_uses_the_last_completed_slab(config, inputs, monkeypatch) -> None:

@@ -43,7 +43,7 @@ def _object(scene: dict, name: str) -> dict:
 def test_assess_is_listed_as_read_only(gated):
     tools = {t.name: t for t in gated.list_tools().tools}
     assert tools["assess"].annotations.read_only_hint is True
-    assert "p_success" in tools["assess"].output_schema["properties"]
+    assert "p_success" in tools["assess"].output_schema["$defs"]["AssessReport"]["properties"]
 
 
 def test_a_reachable_call_executes_with_its_verdict_in_the_result(gated):
@@ -152,14 +152,18 @@ def test_assess_needs_the_gate(module_dir):
         assert result.is_error and result.structured_content["error"] == "not_available"
 
 
-def test_a_tiny_deadline_decides_from_the_cached_slab(module_dir):
+def test_a_deadline_before_the_first_slab_refuses_and_nothing_moves(module_dir):
     with stdio_remote(module_dir / "deadline", "--gate", "on", "--scene", "coke on table",
                       "--gate-deadline-ms", "0.001") as remote:
+        before = remote.call("query_scene", {}).structured_content["robot"]["base"]
         result = remote.call("move_to", {"target": "table"})
-        gate = (result.structured_content.get("gate") if not result.is_error
-                else result.structured_content["gate"])
-        assert gate["details"]["timed_out"] is True
-        assert gate["decision"] in ("safe_pass", "refuse")
+        assert result.is_error and result.structured_content["error"] == "refused_by_gate"
+        gate = result.structured_content["gate"]
+        assert gate["decision"] == "refuse" and gate["slabs"] == 0
+        assert gate["details"]["timed_out"] is True and gate["details"]["reason"] == "timeout"
+        assert "deadline expired" in result.structured_content["message"]
         assert gate["latency_ms"] < 300.0                  # it did not think on past the deadline
+        after = remote.call("query_scene", {}).structured_content["robot"]["base"]
+        assert after == before                             # the robot held still
         trace = remote.read_json("ctm://last_trace")
-        assert trace["timed_out"] is True and trace["decision"] == gate["decision"]
+        assert trace["timed_out"] is True and trace["decision"] == "refuse" and trace["reason"] == "timeout"
