@@ -244,8 +244,12 @@ class KitchenRobot:
         return stop_skill(self.sim)
 
     def request_stop(self) -> None:
-        """Thread-safe: halt the running motion within one control step."""
+        """Thread-safe: halt the running motion, or the running scene rebuild, within one control step."""
+        self._halt_build.set()
         self.sim.request_stop()
+        building = self._building
+        if building is not None:
+            building.request_stop()
 
     def request_stop_at(self, sim_time_s: float | None) -> None:
         """Halt the next motion at the control step that starts at ``sim_time_s`` of sim time, as if a stop request
@@ -254,6 +258,7 @@ class KitchenRobot:
         self.sim.request_stop_at(sim_time_s)
 
     def clear_stop(self) -> None:
+        self._halt_build.clear()
         self.sim.clear_stop()
 
     # --- queries -------------------------------------------------------------------------------------------------
