@@ -19,8 +19,9 @@ tool                 arguments                result                     what it
 ===================  =======================  =========================  ==============================================
 
 A call that fails (unknown name, unreachable, e-stop latched, busy, ...) returns a result flagged ``isError`` whose
-text says what went wrong and what to try; its structured content is a :class:`ToolFailure` (clients do not check
-error results against the output schema).
+text says what went wrong and what to try; its structured content is a :class:`ToolFailure`. So the ``outputSchema``
+each tool publishes is "its result model or a ToolFailure" (:data:`TOOL_OUTPUTS`): some clients (the TypeScript SDK)
+check the structured content of error results against it too.
 """
 
 from __future__ import annotations
@@ -431,6 +432,18 @@ TOOL_RESULTS: dict[str, type[_Report]] = {
 }
 
 
+def _report_or_failure(report: type[_Report]) -> Any:
+    """The type a tool's structured content has: its report, or the :class:`ToolFailure` of a failed call. Its JSON
+    schema (pydantic's, from the two models) is an ``anyOf`` of the two, marked as an object at the top as
+    ``outputSchema`` must be."""
+    return Annotated[report | ToolFailure, Field(title=f"{report.__name__} or ToolFailure",
+                                                 json_schema_extra={"type": "object"})]
+
+
+#: The published output of each tool (its ``outputSchema``): the result model or a :class:`ToolFailure`.
+TOOL_OUTPUTS: dict[str, Any] = {name: _report_or_failure(model) for name, model in TOOL_RESULTS.items()}
+
+
 class LogStatus(_Report):
     """``log://current``: the session's MCAP file and what it holds so far."""
 
@@ -445,6 +458,7 @@ class LogStatus(_Report):
 __all__ = [
     "TOOL_QUERY_SCENE", "TOOL_MOVE_TO", "TOOL_GRASP", "TOOL_PLACE", "TOOL_LOOK", "TOOL_GET_ROBOT_STATE", "TOOL_STOP",
     "TOOL_RESUME", "TOOL_RESET_SCENE", "TOOL_NAMES", "MOTION_TOOLS", "EXCLUSIVE_TOOLS", "TOOL_ARGS", "TOOL_RESULTS",
+    "TOOL_OUTPUTS",
     "RESOURCE_ROBOT_STATE", "RESOURCE_SCENE_OBJECTS", "RESOURCE_LOG_CURRENT",
     "Hand", "HeldBy", "OutcomeClass", "FiniteFloat", "FailureCode",
     "QuerySceneArgs", "MoveToArgs", "GraspArgs", "PlaceArgs", "LookArgs", "RobotStateArgs", "StopArgs", "ResumeArgs",

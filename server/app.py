@@ -1,13 +1,15 @@
 """The MCP face of the robot: the ten tools and four resources on an ``MCPServer``.
 
 Each tool is registered from its pydantic argument and result models (:mod:`ctm_mcp.schemas.tools`): the argument
-model is the published ``inputSchema`` and validates every call before the dispatcher sees it, the result model
-is the ``outputSchema``. Every call, rejected ones included, is logged on ``/mcp/calls``.
+model is the published ``inputSchema`` and validates every call before the dispatcher sees it; the ``outputSchema``
+is "the result model or a ToolFailure" (:data:`~ctm_mcp.schemas.tools.TOOL_OUTPUTS`), so error results validate
+against it too (the TypeScript SDK checks them). Every call, rejected ones included, is logged on ``/mcp/calls``.
 
 Results: structured content (the result model), and a text block that says the same (one sentence, then the
 same JSON) for clients that read only text; ``look`` adds the PNG as image content. A failure is a result flagged
 ``isError`` whose text says what went wrong and what to try, with a :class:`~ctm_mcp.schemas.tools.ToolFailure`
-as structured content. JSON-RPC errors are left to the SDK for protocol faults.
+as structured content: ``invalid_arguments`` when the arguments fail their model, ``internal`` when the tool
+itself crashed (the server carries on). JSON-RPC errors are left to the SDK for protocol faults.
 """
 
 from __future__ import annotations
@@ -226,11 +228,11 @@ def _arg_model(name: str, args_model: type[BaseModel]) -> type[ArgModelBase]:
 
 def _make_tool(dispatcher: Dispatcher, name: str, handler: Any) -> RobotTool:
     title, description, annotations = TOOL_INFO[name]
-    args_model, result_model = T.TOOL_ARGS[name], T.TOOL_RESULTS[name]
+    args_model, output_model = T.TOOL_ARGS[name], T.TOOL_OUTPUTS[name]
     return RobotTool(
         fn=handler, name=name, title=title, description=description,
         parameters=args_model.model_json_schema(),
-        fn_metadata=FuncMetadata(arg_model=_arg_model(name, args_model), output_model=result_model),
+        fn_metadata=FuncMetadata(arg_model=_arg_model(name, args_model), output_model=output_model),
         is_async=True, context_kwarg="ctx", annotations=annotations, dispatcher=dispatcher,
     )
 

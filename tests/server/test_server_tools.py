@@ -104,7 +104,10 @@ def test_tools_are_listed_with_their_schemas(remote: Remote):
     for name, tool in tools.items():
         assert tool.input_schema == T.TOOL_ARGS[name].model_json_schema(), name
         assert tool.output_schema is not None and tool.output_schema["type"] == "object", name
-        assert set(tool.output_schema["properties"]) == set(T.TOOL_RESULTS[name].model_fields), name
+        report = tool.output_schema["$defs"][T.TOOL_RESULTS[name].__name__]  # the report, or a ToolFailure
+        assert tool.output_schema["anyOf"] == [{"$ref": f"#/$defs/{T.TOOL_RESULTS[name].__name__}"},
+                                               {"$ref": "#/$defs/ToolFailure"}], name
+        assert set(report["properties"]) == set(T.TOOL_RESULTS[name].model_fields), name
         assert tool.description and tool.annotations is not None and tool.annotations.open_world_hint is False
     for name in ("query_scene", "look", "get_robot_state"):
         assert tools[name].annotations.read_only_hint is True, name

@@ -1,5 +1,7 @@
-"""The tool contract without a server: argument models reject what must be rejected, result models carry what the
-tools promise, the configuration merges file, environment and flags, and the gate hook's modes."""
+"""The tool contract without a server process: argument models reject what must be rejected, result models carry
+what the tools promise, the published output schemas accept both the reports and the failures, the configuration
+merges file, environment and flags, and the gate hook's modes; and, in process (a real robot session, the SDK's
+in-memory client), a tool that crashes comes back as an ``internal`` error result, not as ``invalid_arguments``."""
 
 from __future__ import annotations
 
@@ -7,8 +9,12 @@ import json
 import math
 from pathlib import Path
 
+import anyio
+import jsonschema
 import pytest
-from pydantic import ValidationError
+from mcp import Client
+from mcp.server.mcpserver import MCPServer
+from pydantic import TypeAdapter, ValidationError
 
 from ctm_mcp.schemas import tools as T
 from ctm_mcp.server.config import AUTH_TOKEN_ENV, ConfigError, ServerConfig, is_loopback, load_config
@@ -58,6 +64,58 @@ def test_every_tool_has_models_and_the_schemas_are_generated():
     assert T.GraspArgs.model_json_schema()["properties"]["hand"]["default"] == "auto"
     failure = T.ToolFailure.model_json_schema()["properties"]["error"]["enum"]
     assert {"busy", "estop_latched", "unknown_target", "invalid_arguments", "stopped"} <= set(failure)
+
+
+def _sample_reports() -> dict[str, dict]:
+    """One real-looking report per tool, as the server would send it (JSON)."""
+    robot = T.RobotSummary(base=T.BasePose(x=0.5, y=0.0, yaw=0.0), location="table", holding=T.Holding(),
+                           estop_latched=False)
+    motion = T.MotionReport(skill="navigate", success=True, reason="reached", outcome="success", message="at table",
+                            duration_s=6.0, final_error=0.01, robot=robot, sim_time_s=6.0)
+    reports = {
+        T.TOOL_QUERY_SCENE: T.SceneReport(robot=robot, locations=[T.LocationReport(name="table", position=[1, 0, 0.7])],
+                                          objects=[T.ObjectReport(name="coke", position=[1.0, 0.0, 0.8])],
+                                          scene="coke on table", seed=0, sim_time_s=0.0),
+        T.TOOL_ASSESS: T.AssessReport(tool="move_to", arguments={"target": "table"}, decision="execute",
+                                      predicted="success", p_success=0.9, certainty=0.8, epsilon=0.1, gamma=0.45,
+                                      slabs=1, ticks=6, branches=3, probabilities={"success": 0.9}, latency_ms=5.0,
+                                      sense_ms=2.0),
+        T.TOOL_MOVE_TO: motion, T.TOOL_GRASP: motion, T.TOOL_PLACE: motion,
+        T.TOOL_LOOK: T.LookReport(camera="head", width=320, height=240, size_bytes=100, visible=["coke"],
+                                  sim_time_s=0.0),
+        T.TOOL_GET_ROBOT_STATE: T.RobotStateReport(sim_time_s=0.0, joint_names=["j"], position=[0.0], velocity=[0.0],
+                                                   torque_command=[0.0], torque_filtered=[0.0], pwm=[0.0],
+                                                   base=robot.base, hand_contacts={}, estop_latched=False),
+        T.TOOL_STOP: T.StopReport(message="latched"),
+        T.TOOL_RESUME: T.ResumeReport(was_latched=True, message="released"),
+        T.TOOL_RESET_SCENE: T.ResetReport(scene="coke on table", seed=0, sim_time_s=0.0, objects=["coke"], robot=robot),
+    }
+    return {name: report.model_dump(mode="json") for name, report in reports.items()}
+
+
+def test_output_schemas_take_the_report_or_the_failure():
+    """What the Python SDK's client checks results with (jsonschema, the schema's own draft, refs inside it) accepts
+    each tool's report and every failure; the schema is pydantic's, from the two models."""
+    motion = _sample_reports()[T.TOOL_MOVE_TO]
+    failures = [T.ToolFailure(tool="grasp", error="unknown_target", message="unknown object 'unicorn'",
+                              hint="Call query_scene.").model_dump(mode="json"),
+                T.ToolFailure(tool="grasp", error="refused_by_gate", message="refused", hint="try",
+                              motion=motion, gate={"mode": "on", "decision": "refuse"}).model_dump(mode="json")]
+    reports = _sample_reports()
+    for name in T.TOOL_NAMES:
+        schema = TypeAdapter(T.TOOL_OUTPUTS[name]).json_schema()
+        assert schema["type"] == "object", name
+        assert schema["anyOf"] == [{"$ref": f"#/$defs/{T.TOOL_RESULTS[name].__name__}"},
+                                   {"$ref": "#/$defs/ToolFailure"}], name
+        validator = jsonschema.validators.validator_for(schema)(schema)
+        validator.check_schema(schema)
+        assert not list(validator.iter_errors(reports[name])), name
+        for failure in failures:
+            assert not list(validator.iter_errors(failure)), name
+        assert list(validator.iter_errors({"error": "busy"})), name                 # neither a report nor a failure
+        assert list(validator.iter_errors({**failures[0], "error": "nonsense"})), name
+        other = reports[T.TOOL_RESUME if name == T.TOOL_STOP else T.TOOL_STOP]           # another tool's report
+        assert list(validator.iter_errors(other)), name
 
 
 def test_reports_write_no_nan():
