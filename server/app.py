@@ -21,7 +21,7 @@ import logging
 from typing import Any
 
 from mcp.server.mcpserver import Context, MCPServer
-from mcp.server.mcpserver.exceptions import ToolError
+from mcp.server.mcpserver.exceptions import ToolError, UnexpectedToolError
 from mcp.server.mcpserver.tools import Tool
 from mcp.server.mcpserver.utilities.func_metadata import ArgModelBase, FuncMetadata
 from mcp_types import CallToolResult, ImageContent, TextContent, ToolAnnotations
@@ -149,6 +149,16 @@ def _validation_failure(tool: str, exc: ValidationError) -> T.ToolFailure:
                          hint="Fix the arguments to match the tool's input schema (see tools/list).")
 
 
+def _internal_failure(tool: str, exc: ToolError) -> T.ToolFailure:
+    """A tool that crashed (a bug, not the caller's arguments): the exception's own text stays in the server log."""
+    cause = exc.__cause__ if exc.__cause__ is not None else exc
+    return T.ToolFailure(tool=tool, error="internal",
+                         message=f"{tool} failed with an internal error ({type(cause).__name__}); the server is "
+                         "still running.",
+                         hint="Call query_scene to see where the robot and the objects are now, then retry; the "
+                         "server's log has the details.")
+
+
 def _sentence(tool: str, report: BaseModel) -> str:
     if isinstance(report, T.MotionReport):
         return f"{tool}: {report.reason} ({report.message}) after {report.duration_s:.2f} s of sim time."
@@ -182,8 +192,10 @@ def _sentence(tool: str, report: BaseModel) -> str:
 
 
 class RobotTool(Tool):
-    """A tool whose every call, accepted or rejected, is logged on ``/mcp/calls``, and whose argument-validation
-    failures come back as a structured ``invalid_arguments`` error result."""
+    """A tool whose every call, accepted or rejected, is logged on ``/mcp/calls``, and whose failures all come back
+    as structured error results: ``invalid_arguments`` for arguments that fail the argument model (the SDK's plain
+    ``ToolError`` caused by a ``ValidationError``), ``internal`` for anything else (``UnexpectedToolError``: the tool
+    crashed, even when what it raised was a ``ValidationError`` of its own)."""
 
     dispatcher: Any = None
 
@@ -194,11 +206,11 @@ class RobotTool(Tool):
             try:
                 result = await super().run(arguments, context, convert_result=convert_result)
             except ToolError as exc:
-                if isinstance(exc.__cause__, ValidationError):
+                if not isinstance(exc, UnexpectedToolError) and isinstance(exc.__cause__, ValidationError):
                     result = error_result(_validation_failure(self.name, exc.__cause__))
                 else:
-                    self.dispatcher.end_call(trace, None, True, str(exc))
-                    raise
+                    _log.error("%s failed with an internal error", self.name, exc_info=exc.__cause__ or exc)
+                    result = error_result(_internal_failure(self.name, exc))
         except BaseException as exc:
             if not isinstance(exc, ToolError):  # cancelled (by the client or at shutdown), or an SDK crash
                 self.dispatcher.end_call(trace, trace.partial_result, True,

@@ -202,3 +202,74 @@ def test_gate_modes():
             make_gate(mode, weights=Path("/nonexistent/gate.pt"))
     with pytest.raises(GateUnavailableError, match="unknown gate mode"):
         make_gate("sometimes")
+
+
+# ------------------------------------------------------------------------------------------------------ crashes
+
+
+@pytest.fixture
+def session(tmp_path: Path):
+    """A real robot session (the sim built in process, its MCAP log in tmp_path)."""
+    from ctm_mcp.server.session import RobotSession
+
+    s = RobotSession.open(scene="coke on table", seed=0, log_dir=tmp_path / "runs")
+    yield s
+    s.close()
+
+
+def _call(server: MCPServer, *calls: tuple[str, dict]) -> list:
+    async def run() -> list:
+        async with Client(server) as client:
+            await client.list_tools()  # the client checks results against the listed output schemas
+            return [await client.call_tool(tool, args) for tool, args in calls]
+    return anyio.run(run)
+
+
+def _failure(result, code: str) -> dict:
+    text = result.content[-1].text
+    assert result.is_error and result.structured_content["error"] == code, text
+    assert text == (f"Error: {result.structured_content['message']} Try: {result.structured_content['hint']}\n"
+                    + json.dumps(result.structured_content, separators=(",", ":")))
+    return result.structured_content
+
+
+def test_a_tool_that_raises_a_validation_error_of_its_own_is_internal_not_invalid_arguments(session):
+    """The SDK wraps whatever a tool body raises in ``UnexpectedToolError``, a ``ToolError``; one whose cause is a
+    pydantic ``ValidationError`` (a report that does not validate: a bug) must not read as the caller's mistake."""
+    from ctm_mcp.server.app import _make_tool
+
+    async def broken_query_scene(args: T.QuerySceneArgs, ctx) -> None:
+        T.SceneReport.model_validate({"seed": "not a number"})
+
+    server = MCPServer("crash-test", tools=[_make_tool(session.dispatcher, T.TOOL_QUERY_SCENE, broken_query_scene)])
+    crashed, bad_args, again = _call(server, (T.TOOL_QUERY_SCENE, {}), (T.TOOL_QUERY_SCENE, {"verbose": True}),
+                                     (T.TOOL_QUERY_SCENE, {}))
+    failure = _failure(crashed, "internal")
+    assert failure["tool"] == "query_scene" and "internal error (ValidationError)" in failure["message"]
+    assert "invalid arguments" not in failure["message"] and "Nothing moved" not in failure["message"]
+    assert "not a number" not in crashed.content[-1].text          # the exception's own text stays on the server
+    assert "verbose: Extra inputs are not permitted" in _failure(bad_args, "invalid_arguments")["message"]
+    assert _failure(again, "internal") == failure
+
+
+def test_a_crash_in_the_real_dispatcher_is_an_internal_error_and_the_server_carries_on(session):
+    """The real server's tools on a real session whose robot thread has stopped (as at shutdown): the read fails in
+    the dispatcher, and the result is a structured ``internal`` failure, logged on /mcp/calls; stop still answers."""
+    from ctm_mcp.server.app import build_server
+    from ctm_mcp.server.replay import read_session
+
+    server = build_server(session.dispatcher)
+    before, = _call(server, (T.TOOL_QUERY_SCENE, {}))
+    assert not before.is_error and before.structured_content["robot"]["location"] == "user"
+    session.thread.shutdown()
+    crashed, bad_args, stopped = _call(server, (T.TOOL_QUERY_SCENE, {}), (T.TOOL_MOVE_TO, {"x": "nan", "y": 0}),
+                                       (T.TOOL_STOP, {}))
+    failure = _failure(crashed, "internal")
+    assert "internal error (RuntimeError)" in failure["message"] and failure["hint"]
+    assert "x: Input should be a finite number" in _failure(bad_args, "invalid_arguments")["message"]
+    assert not stopped.is_error and stopped.structured_content["estop_latched"] is True
+    path = session.log.path
+    session.close()
+    calls = read_session(path).calls
+    logged = [c for c in calls if c["tool"] == "query_scene" and c["is_error"]]
+    assert logged and logged[-1]["result"]["error"] == "internal"
