@@ -2,7 +2,7 @@
 
     ctm-mcp-server --sim                                   # stdio, the default kitchen
     ctm-mcp-server --sim --http                            # http://127.0.0.1:8765/mcp
-    ctm-mcp-server --sim --http --host 0.0.0.0 --allowed-host robot.local --auth-token "$TOKEN"
+    ctm-mcp-server --sim --http --host 0.0.0.0 --allowed-host robot.local --auth-token-file ~/.ctm-mcp-token
 
 A problem at start-up (bad flag or config file, missing model files, bad scene spec, port in use) ends with one
 line on stderr and a non-zero exit status: 2 for a usage or configuration error, 1 for anything else. On stdio
@@ -44,13 +44,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--http", action="store_true", default=None,
                    help=f"serve streamable HTTP at http://HOST:PORT{ENDPOINT} instead of stdio")
     p.add_argument("--host", default=None, help=f"HTTP bind address (default {DEFAULT_HOST}); anything but a loopback "
-                   "address needs --auth-token")
+                   "address needs a bearer token (--auth-token-file or --auth-token)")
     p.add_argument("--port", type=int, default=None, help=f"HTTP port (default {DEFAULT_PORT}; 0 picks a free one)")
     p.add_argument("--allowed-host", dest="allowed_hosts", action="append", default=None, metavar="NAME",
                    help="a Host header value clients may use besides the loopback names (repeatable; e.g. the "
                    "machine's name or address when binding 0.0.0.0; NAME:PORT to pin the port)")
     p.add_argument("--auth-token", default=None, metavar="TOKEN",
-                   help=f"bearer token every HTTP request must carry (or set {AUTH_TOKEN_ENV}); at least 16 characters")
+                   help=f"bearer token every HTTP request must carry (or set {AUTH_TOKEN_ENV}); at least 16 "
+                   "characters. Other local users can read it in the process list: prefer --auth-token-file")
+    p.add_argument("--auth-token-file", type=Path, default=None, metavar="PATH",
+                   help="read the bearer token from the first line of PATH (instead of --auth-token)")
     p.add_argument("--require-auth", action="store_true", default=None,
                    help="require the bearer token even on a loopback address")
     p.add_argument("--scene", default=None, metavar="SPEC",

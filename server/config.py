@@ -2,6 +2,9 @@
 
 Precedence, lowest first: the defaults below, the ``--config`` file, the environment (``CTM_MCP_AUTH_TOKEN`` for
 the token, ``CTM_MCP_ALLOWED_HOSTS`` for a comma-separated list of allowed Host names), the command-line flags.
+The token may also be read from a file (``auth-token-file``, ``--auth-token-file``: its first line, stripped),
+which keeps it out of the process list; a token and a token file from the same source are an error, and one from
+a higher source replaces the other from a lower one.
 File keys are the flags' names without the dashes, with ``-`` or ``_``
 (``log-dir`` or ``log_dir``)::
 
@@ -52,6 +55,7 @@ class ServerConfig(BaseModel):
     allowed_hosts: list[str] = Field(default_factory=list,
                                      description="Extra Host header values accepted (DNS-rebinding protection).")
     auth_token: SecretStr | None = Field(default=None, description="Bearer token clients must send over HTTP.")
+    auth_token_file: Path | None = Field(default=None, description="A file whose first line is the bearer token.")
     require_auth: bool = Field(default=False, description="Require the token even on a loopback address.")
     scene: str | None = Field(default=None, description="Scene spec; None: the default kitchen.")
     seed: int = Field(default=0, ge=0, le=2**32 - 1)
@@ -92,16 +96,17 @@ class ServerConfig(BaseModel):
         """Raise :class:`ConfigError` for a configuration that must not run."""
         if self.http and self.token is None and (not self.loopback or self.require_auth):
             why = "--require-auth is set" if self.loopback else f"binding {self.host} (not loopback)"
-            raise ConfigError(f"{why} needs a bearer token: pass --auth-token TOKEN or set {AUTH_TOKEN_ENV}")
+            raise ConfigError(f"{why} needs a bearer token: pass --auth-token-file PATH or --auth-token TOKEN, or "
+                              f"set {AUTH_TOKEN_ENV}")
         if self.token is not None and len(self.token) < 16:
             raise ConfigError("the auth token is too short: use at least 16 characters (e.g. openssl rand -hex 24)")
 
     def transport_hosts(self) -> tuple[list[str], list[str]]:
         """The Host and Origin header values the DNS-rebinding check accepts: the loopback names, ``allowed_hosts``
-        and the bind address itself when it is a concrete non-loopback address. A name without a port is accepted
-        with any port."""
+        and the bind address itself when it is a concrete address (any loopback one too, e.g. 127.0.0.2: a client
+        reaching the server there sends it as Host). A name without a port is accepted with any port."""
         names = ["127.0.0.1", "localhost", "[::1]", *self.allowed_hosts]
-        if self.host not in ("0.0.0.0", "::") and not self.loopback:
+        if self.host.strip("[]") not in ("0.0.0.0", "::"):
             names.append(self.host)
         hosts: list[str] = []
         origins: list[str] = []
@@ -162,27 +167,56 @@ def read_config_file(path: Path) -> dict[str, Any]:
     return _normalise_keys(data, str(path))
 
 
+def read_token_file(path: Path) -> str:
+    """The bearer token in ``path``: its first line, stripped; :class:`ConfigError` when it is missing, unreadable
+    or empty."""
+    try:
+        with Path(path).open("r", encoding="utf-8") as f:
+            line = f.readline(64 * 1024)
+    except (OSError, UnicodeDecodeError) as exc:
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise ConfigError(f"cannot read the auth token file {path}: {why}") from None
+    token = line.strip()
+    if not token:
+        raise ConfigError(f"the auth token file {path} is empty: put the token on its first line")
+    return token
+
+
 def load_config(file: Path | None, overrides: dict[str, Any], env: dict[str, str] | None = None) -> ServerConfig:
-    """Defaults < ``file`` < environment < ``overrides`` (the flags that were given)."""
+    """Defaults < ``file`` < environment < ``overrides`` (the flags that were given). A token file is read here."""
     env = os.environ if env is None else env
     merged: dict[str, Any] = {}
+    levels: list[tuple[str, dict[str, Any]]] = []
     if file is not None:
-        merged.update(read_config_file(file))
+        levels.append((str(file), read_config_file(file)))
+    from_env: dict[str, Any] = {}
     if env.get(AUTH_TOKEN_ENV):
-        merged["auth_token"] = env[AUTH_TOKEN_ENV]
+        from_env["auth_token"] = env[AUTH_TOKEN_ENV]
     if env.get(ALLOWED_HOSTS_ENV):
-        merged["allowed_hosts"] = [h for h in env[ALLOWED_HOSTS_ENV].replace(",", " ").split() if h]
-    merged.update({k: v for k, v in overrides.items() if v is not None})
+        from_env["allowed_hosts"] = [h for h in env[ALLOWED_HOSTS_ENV].replace(",", " ").split() if h]
+    flags = {k: v for k, v in overrides.items() if v is not None}
+    levels += [("the environment", from_env), ("the command line", flags)]
+    for source, level in levels:
+        given = [k for k in ("auth_token", "auth_token_file") if level.get(k) is not None]
+        if len(given) == 2:
+            raise ConfigError(f"{source}: give auth-token or auth-token-file, not both")
+        if given:  # a token from a higher source replaces a token file from a lower one, and the other way round
+            merged.pop("auth_token", None)
+            merged.pop("auth_token_file", None)
+        merged.update(level)
     try:
-        return ServerConfig.model_validate(merged)
+        config = ServerConfig.model_validate(merged)
     except ValidationError as exc:
         err = exc.errors()[0]
         where = ".".join(str(p) for p in err.get("loc", ())) or "config"
         msg = str(err.get("msg", "invalid")).removeprefix("Value error, ")
         extra = f" (and {len(exc.errors()) - 1} more)" if len(exc.errors()) > 1 else ""
         raise ConfigError(f"invalid setting {where.replace('_', '-')}: {msg}{extra}") from None
+    if config.auth_token_file is not None:
+        config = config.model_copy(update={"auth_token": SecretStr(read_token_file(config.auth_token_file))})
+    return config
 
 
 __all__ = ["ALLOWED_HOSTS_ENV", "AUTH_TOKEN_ENV", "ConfigError", "DEFAULT_HOST", "DEFAULT_PORT", "ENDPOINT",
            "ServerConfig",
-           "is_loopback", "load_config", "read_config_file"]
+           "is_loopback", "load_config", "read_config_file", "read_token_file"]

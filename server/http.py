@@ -2,12 +2,14 @@
 
 Security, as the SDK provides it:
 
-* a bearer token (``--auth-token`` or ``CTM_MCP_AUTH_TOKEN``) is required to bind anything but a loopback address;
+* a bearer token (``--auth-token-file``, ``--auth-token`` or ``CTM_MCP_AUTH_TOKEN``) is required to bind anything
+  but a loopback address;
   with a token set, a request without ``Authorization: Bearer <token>`` (or with a wrong one) gets ``401`` and
   nothing else (the SDK's ``RequireAuthMiddleware`` with a :class:`StaticTokenVerifier`);
-* Host and Origin headers are always checked (the SDK's ``TransportSecuritySettings``): loopback names are
-  accepted, plus each ``--allowed-host`` (needed when binding ``0.0.0.0``: list the names and addresses clients
-  use to reach the machine). A wrong Host gets ``421``, a wrong Origin ``403``.
+* Host and Origin headers are always checked (the SDK's ``TransportSecuritySettings``): the loopback names
+  (127.0.0.1, localhost, [::1]) and the bind address itself (e.g. 127.0.0.2) are accepted, plus each
+  ``--allowed-host`` (needed when binding ``0.0.0.0``: list the names and addresses clients use to reach the
+  machine). A wrong Host gets ``421``, a wrong Origin ``403``.
 """
 
 from __future__ import annotations

@@ -1,5 +1,6 @@
-"""HTTP security of the real server: the bearer token (401 and nothing else without it), the Host/Origin checks
-against DNS rebinding, and the refusal to bind a non-loopback address without a token."""
+"""HTTP security of the real server: the bearer token (401 and nothing else without it; from the command line, the
+environment or a file), the Host/Origin checks against DNS rebinding (also on a loopback address other than
+127.0.0.1), and the refusal to bind a non-loopback address without a token."""
 
 from __future__ import annotations
 
@@ -74,3 +75,49 @@ def test_the_token_may_come_from_the_environment(module_dir):
         assert "bearer token required" in server.stderr()
     finally:
         server.stop()
+
+
+def test_another_loopback_address_accepts_its_own_host_and_a_token_file(module_dir):
+    """Bound to 127.0.0.2 (loopback, but not one of the loopback names), the server accepts Host: 127.0.0.2:PORT;
+    the token comes from a file, so it is not on the command line."""
+    token_file = module_dir / "token"
+    token_file.write_text(f"  {TOKEN}  \nsecond line ignored\n")
+    server = start_http_server(module_dir / "loopback2", "--host", "127.0.0.2", "--require-auth",
+                               "--auth-token-file", str(token_file))
+    try:
+        assert server.url.startswith("http://127.0.0.2:")
+        port = server.url.rsplit(":", 1)[1].split("/")[0]
+        auth = {"Authorization": f"Bearer {TOKEN}"}
+        assert http_post(server.url, INITIALIZE).status_code == 401
+        r = http_post(server.url, INITIALIZE, {**auth, "Origin": f"http://127.0.0.2:{port}"})
+        assert r.status_code == 200, r.text                   # the Host httpx sends is 127.0.0.2:PORT
+        assert http_post(server.url, INITIALIZE, {**auth, "Host": f"127.0.0.3:{port}"}).status_code == 421
+        assert http_post(server.url, INITIALIZE, {**auth, "Origin": "http://127.0.0.3"}).status_code == 403
+        with http_remote(server.url, token=TOKEN) as remote:
+            assert not remote.call("query_scene").is_error
+        cmdline = open(f"/proc/{server.proc.pid}/cmdline", "rb").read().decode()
+        assert TOKEN not in cmdline and str(token_file) in cmdline
+    finally:
+        server.stop()
+
+
+@pytest.mark.parametrize("case", ["missing", "empty", "blank", "directory", "binary"])
+def test_a_bad_token_file_is_a_one_line_startup_error(tmp_path, case):
+    path = tmp_path / "token"
+    if case == "empty":
+        path.write_text("")
+    elif case == "blank":
+        path.write_text("   \n" + TOKEN + "\n")                # the token must be on the first line
+    elif case == "directory":
+        path.mkdir()
+    elif case == "binary":
+        path.write_bytes(b"\xff\xfe\x00token")
+    log_dir = tmp_path / "runs"
+    p = subprocess.run([*SERVER, "--http", "--auth-token-file", str(path), "--log-dir", str(log_dir)],
+                       capture_output=True, text=True, timeout=60, env=server_env(), stdin=subprocess.DEVNULL)
+    assert p.returncode == 2 and p.stdout == "", (p.returncode, p.stderr)
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
+    assert lines[0].startswith("ctm-mcp-server: error: ") and "auth token file" in lines[0] and str(path) in lines[0]
+    assert ("empty" in lines[0]) == (case in ("empty", "blank"))
+    assert not log_dir.exists(), "nothing is built or logged before the check"

@@ -185,6 +185,41 @@ def test_transport_hosts():
     assert {"http://robot.local:*", "https://robot.local", "http://10.0.0.5:9000"} <= set(origins)
     hosts, _ = ServerConfig(host="192.168.1.5").transport_hosts()
     assert "192.168.1.5:*" in hosts
+    for host in ("127.0.0.2", "127.10.20.30"):         # loopback, but not one of the loopback names: its own address
+        hosts, origins = ServerConfig(host=host).transport_hosts()
+        assert {host, f"{host}:*", "127.0.0.1:*", "localhost:*", "[::1]:*"} <= set(hosts)
+        assert f"http://{host}:*" in origins and "127.0.0.3:*" not in hosts
+    for host in ("0.0.0.0", "::", "[::]"):              # a wildcard is no Host a client sends
+        hosts, _ = ServerConfig(host=host).transport_hosts()
+        assert not any(h.startswith(("0.0.0.0", "::", "[::]")) for h in hosts), host
+
+
+def test_the_token_from_a_file(tmp_path: Path):
+    token = tmp_path / "token"
+    token.write_text("  file-token-0123456789abcdef \nnot this line\n")
+    toml = tmp_path / "server.toml"
+    toml.write_text(f'http = true\nauth-token-file = "{token}"\n')
+    assert load_config(toml, {}, env={}).token == "file-token-0123456789abcdef"
+    assert load_config(None, {"auth_token_file": token}, env={}).token == "file-token-0123456789abcdef"
+    # The higher source wins, whichever of the two forms each gives.
+    assert load_config(toml, {}, env={AUTH_TOKEN_ENV: "env-token-0123456789ab"}).token == "env-token-0123456789ab"
+    assert load_config(None, {"auth_token_file": token}, env={AUTH_TOKEN_ENV: "env-token-0123456789ab"}
+                       ).token == "file-token-0123456789abcdef"
+    assert load_config(toml, {"auth_token": "flag-token-0123456789"}, env={}).token == "flag-token-0123456789"
+    with pytest.raises(ConfigError, match="not both"):
+        load_config(None, {"auth_token": "flag-token-0123456789", "auth_token_file": token}, env={})
+    for bad, needle in ((tmp_path / "missing", "No such file"), (tmp_path, "Is a directory")):
+        with pytest.raises(ConfigError, match=f"cannot read the auth token file .*{needle}"):
+            load_config(None, {"auth_token_file": bad}, env={})
+    empty = tmp_path / "empty"
+    empty.write_text("\n\n")
+    with pytest.raises(ConfigError, match="is empty"):
+        load_config(None, {"auth_token_file": empty}, env={})
+    short = tmp_path / "short"
+    short.write_text("short\n")
+    with pytest.raises(ConfigError, match="too short"):
+        load_config(None, {"auth_token_file": short, "http": True}, env={}).check()
+    assert "file-token" not in repr(load_config(toml, {}, env={}))
 
 
 # ------------------------------------------------------------------------------------------------------ gate
