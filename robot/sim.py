@@ -122,6 +122,10 @@ class Simulation:
         self.held: dict[str, str | None] = {h: None for h in HANDS}
         self.contact_policy = ContactPolicy()
         self._stop = threading.Event()
+        self._stop_at_s: float | None = None    # a stop due at this sim time (see request_stop_at)
+        #: The sim time at which a monitor last halted a motion (a stop request, unsafe contact, a dropped object,
+        #: the torque limit, divergence); ``run_skill`` clears it before each skill and reports it.
+        self.halted_at_s: float | None = None
         self._observers: list[list] = []     # [period_s, next_time_s, fn]
         self._saturated_steps = 0
         self._step_count = 0
@@ -254,6 +258,19 @@ class Simulation:
         """Thread-safe: the running motion raises :class:`MotionStopped` at its next control step."""
         self._stop.set()
 
+    def request_stop_at(self, sim_time_s: float | None) -> None:
+        """Request a stop at a sim time: the first monitored control step that starts at or after ``sim_time_s``
+        (within half a step) makes it a :meth:`request_stop`, noticed there as one from another thread would be.
+        A re-run of a log uses it to halt a motion at the step the original noticed its stop (``halted_at_s``).
+        The trigger fires once; :meth:`clear_stop` leaves it armed (a job clears the flag when it starts); None
+        disarms it."""
+        self._stop_at_s = None if sim_time_s is None else float(sim_time_s)
+
+    @property
+    def stop_at_s(self) -> float | None:
+        """The sim time of a stop trigger that has not fired yet."""
+        return self._stop_at_s
+
     def clear_stop(self) -> None:
         self._stop.clear()
 
@@ -265,8 +282,13 @@ class Simulation:
         """Advance ``n`` control steps; with ``monitor`` the safety monitors may raise."""
         m, d, c = self.model, self.data, self.controller
         for _ in range(n):
-            if monitor and self._stop.is_set():
-                raise MotionStopped()
+            if monitor:
+                if self._stop_at_s is not None and d.time >= self._stop_at_s - 0.5 * m.opt.timestep:
+                    self._stop_at_s = None
+                    self._stop.set()
+                if self._stop.is_set():
+                    self.halted_at_s = float(d.time)
+                    raise MotionStopped()
             t = d.time
             c.step(t, d)
             w0 = time.perf_counter()
@@ -275,6 +297,7 @@ class Simulation:
             self._step_count += 1
             # MuJoCo answers a bad qpos/qvel/qacc by resetting the data, which sends time back to zero.
             if d.time <= t or (self._step_count % CONTACT_CHECK_EVERY == 0 and self._unstable()):
+                self.halted_at_s = float(max(d.time, t))
                 self._diverged()
             for obs in self._observers:
                 if d.time >= obs[1]:
@@ -284,9 +307,13 @@ class Simulation:
                     obs[2](self)
             if not monitor:
                 continue
-            if self._step_count % CONTACT_CHECK_EVERY == 0 and d.ncon:
-                self._check_contacts()
-            self._check_torque()
+            try:
+                if self._step_count % CONTACT_CHECK_EVERY == 0 and d.ncon:
+                    self._check_contacts()
+                self._check_torque()
+            except (UnsafeContact, ObjectDropped, TorqueLimitExceeded):
+                self.halted_at_s = float(d.time)
+                raise
 
     def settle(self, duration_s: float, monitor: bool = True) -> None:
         self.step(max(1, int(round(duration_s / self.model.opt.timestep))), monitor=monitor)

@@ -33,9 +33,19 @@ class SkillFailed(Exception):
         self.error = error
 
 
+#: The reasons a monitor ends a skill with; their outcomes carry ``details["halted_at_s"]``.
+HALTED_REASONS = frozenset({Reason.STOPPED, Reason.COLLISION, Reason.SLIPPED, Reason.TORQUE_LIMIT, Reason.DIVERGED})
+
+
 def run_skill(sim: Simulation, name: str, body: Callable[[], SkillOutcome]) -> SkillOutcome:
-    """Run a skill's motion; the monitors' exceptions end it with the robot holding still where it stopped."""
+    """Run a skill's motion; the monitors' exceptions end it with the robot holding still where it stopped.
+
+    A motion a monitor halted (a stop request or cancellation, unsafe contact, a dropped object, the torque limit,
+    divergence) says in ``details["halted_at_s"]`` the sim time of the control step where the monitor fired: the
+    skill's ``duration_s`` also counts the settling after it. A re-run of a log halts a stopped motion there.
+    """
     t0 = sim.time_s
+    sim.halted_at_s = None
     sim.mark_good()
     sim.arm_contact_baseline()
     try:
@@ -76,6 +86,8 @@ def run_skill(sim: Simulation, name: str, body: Callable[[], SkillOutcome]) -> S
         outcome = SkillOutcome(name, False, Reason.DIVERGED, str(exc))
     refresh_held(sim)
     outcome.duration_s = sim.time_s - t0
+    if sim.halted_at_s is not None and outcome.reason in HALTED_REASONS:
+        outcome.details = {**outcome.details, "halted_at_s": sim.halted_at_s}
     return outcome
 
 
