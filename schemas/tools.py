@@ -331,8 +331,21 @@ class MotionReport(_Report):
     robot: RobotSummary = Field(description="The robot after the motion.")
     sim_time_s: float
     gate: GateReport | None = None
+    halted_at_s: float | None = Field(
+        default=None, description="Sim time (s) of the control step where a stop, a cancellation or a safety monitor "
+        "halted the motion (duration_s also counts the settling after it); null when nothing halted it.")
 
     _floats = field_validator("duration_s", "final_error", mode="before")(lambda v: _finite_or_none(v) or 0.0)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _halted_from_details(cls, data: Any) -> Any:
+        # The robot reports the halt time in the skill's details; lift it to the typed field.
+        if isinstance(data, dict) and data.get("halted_at_s") is None:
+            halted = (data.get("details") or {}).get("halted_at_s") if isinstance(data.get("details"), dict) else None
+            if isinstance(halted, (int, float)) and not isinstance(halted, bool) and math.isfinite(halted):
+                data = {**data, "halted_at_s": float(halted)}
+        return data
 
 
 class LookReport(_Report):
