@@ -24,8 +24,12 @@ file is opened, and one named ``session_end`` (counts, end time) written when it
 
 Time
 ----
-* MCAP ``log_time`` and ``publish_time`` are the wall clock (``time.time_ns()``) when the message was logged.
-* Every ``timestamp`` field ({sec, nsec}, Foxglove's ``time``) is that same wall-clock instant, so Foxglove's
+* MCAP ``log_time`` and ``publish_time`` are the instant the message was logged (the ``log_*`` call, not the later
+  write), on a clock anchored to the wall clock once: ``time.time_ns()`` read when the session log is opened
+  (``start_wall_time_ns`` in the ``session`` record) plus the ``time.monotonic_ns()`` elapsed since. A step of the
+  system clock during the session (NTP, a manual change) can therefore neither reorder the log nor make it jump
+  back; log times read as wall time and differ from the system clock only by how much it was stepped since.
+* Every ``timestamp`` field ({sec, nsec}, Foxglove's ``time``) is that same instant, so Foxglove's
   timeline, its transform lookups and its image sync all agree (sim time restarts on ``reset_scene``; a
   ``timestamp`` that jumps back would make Foxglove's transform tree show stale poses).
 * ``sim_time_s`` (seconds of simulated time) is carried inside our own messages and is **authoritative for rates**
@@ -36,8 +40,12 @@ Time
 
 Encoding rules (:func:`encode_message`)
 ---------------------------------------
-* JSON has no NaN or infinity: every non-finite float is written as ``null`` (so float fields of our own schemas
-  are ``number | null``; in the two Foxglove schemas a NaN pose component also becomes ``null``).
+* JSON has no NaN or infinity. In our own schemas every float field is declared ``number`` or ``null``
+  (``anyOf``), and ``null`` means *not a finite number* (NaN, +inf or -inf) or not known: every non-finite float
+  is written as ``null``. The Foxglove schemas declare plain ``number``\\ s, so nothing non-finite goes into them:
+  a transform with a NaN or infinite component is left out of its ``/scene/objects`` message, and its frame is
+  named in ``non_finite_frames`` of the ``/scene/objects_info`` message logged with it. Every message validates
+  against its channel's schema.
 * ``bytes`` are standard base64 strings (RFC 4648 with ``+/`` and padding), Foxglove's JSON convention for its
   ``bytes`` fields (the schema marks them ``"contentEncoding": "base64"``).
 * numpy arrays and scalars, tuples, sets, enums, paths, dataclasses and nested pydantic models in the free-form
@@ -84,7 +92,9 @@ METADATA_SESSION = "session"
 METADATA_SESSION_END = "session_end"
 
 #: Version of this log contract, written into the ``session`` metadata as ``log_format``.
-LOG_FORMAT_VERSION = "1"
+#: 2: non-finite poses are left out of /scene/objects (named in ObjectsInfo.non_finite_frames), ``log_error``
+#: fields, monotonic-anchored log times; files may come in parts (``session`` metadata ``part``).
+LOG_FORMAT_VERSION = "2"
 
 WORLD_FRAME = "world"
 #: Child frame of the robot's floating base in ``/scene/objects`` (the G1's root body).
@@ -305,6 +315,21 @@ class FrameTransforms(BaseModel):
 
     transforms: list[FrameTransform] = Field(description="Array of transforms")
 
+    def split_finite(self) -> tuple[FrameTransforms, list[str]]:
+        """The transforms whose numbers are all finite, and the child frames of the others (which this schema,
+        plain ``number``\\ s, cannot carry)."""
+        kept: list[FrameTransform] = []
+        bad: list[str] = []
+        for t in self.transforms:
+            v, q = t.translation, t.rotation
+            if all(isinstance(c, (int, float)) and math.isfinite(c) for c in (v.x, v.y, v.z, q.x, q.y, q.z, q.w)):
+                kept.append(t)
+            else:
+                bad.append(t.child_frame_id)
+        if not bad:
+            return self, []
+        return FrameTransforms.model_construct(transforms=kept), bad
+
 
 class CompressedImage(BaseModel):
     """Foxglove ``CompressedImage`` (on ``/camera/head/rgb``); ``data`` is base64 in the JSON encoding."""
@@ -328,7 +353,13 @@ class CompressedImage(BaseModel):
 # ctm_mcp messages
 # ---------------------------------------------------------------------------------------------------------------------
 
-OptFloat = float | None
+#: What ``null`` means in a float field of our own schemas.
+NULL_FLOAT_MEANING = "null: not a finite number (NaN, +inf or -inf), or not known"
+
+#: A float field that may carry a non-finite value: schema ``number`` or ``null`` (with :data:`NULL_FLOAT_MEANING`).
+OptFloat = Annotated[
+    float | None, WithJsonSchema({"anyOf": [{"type": "number"}, {"type": "null", "description": NULL_FLOAT_MEANING}]})
+]
 
 
 class _Msg(BaseModel):
@@ -436,6 +467,12 @@ class ObjectsInfo(_Msg):
 
     sim_time_s: OptFloat = None
     objects: list[ObjectInfo] = Field(default_factory=list)
+    non_finite_frames: list[str] = Field(
+        default_factory=list,
+        description="Frames whose pose had a NaN or infinite component: left out of the /scene/objects message "
+                    "logged with this one (its schema has no room for a non-number)")
+    log_error: str | None = Field(default=None, description="Why the poses given to the log could not be read "
+                                                             "(the /scene/objects message then has no transforms)")
 
     _scalar = field_validator("sim_time_s", mode="before")(lambda v: _opt_float(v))
 
@@ -452,6 +489,8 @@ class ImageInfo(_Msg):
     format: str = "png"
     frame_id: str = HEAD_CAMERA_FRAME
     size_bytes: int = 0
+    log_error: str | None = Field(default=None, description="Why the frame given to the log was not logged (the "
+                                                             "/camera/head/rgb message then has no data)")
 
     _scalar = field_validator("sim_time_s", mode="before")(lambda v: _opt_float(v))
 
@@ -675,6 +714,7 @@ __all__ = [
     "TOPIC_CALLS", "TOPIC_JOINT_STATES", "TOPIC_OBJECTS", "TOPIC_OBJECTS_INFO", "TOPIC_CAMERA", "TOPIC_CAMERA_INFO",
     "TOPIC_GATE", "TOPIC_MODELS", "MESSAGE_ENCODING", "SCHEMA_ENCODING", "METADATA_SESSION", "METADATA_SESSION_END",
     "LOG_FORMAT_VERSION", "WORLD_FRAME", "ROBOT_BASE_FRAME", "HEAD_CAMERA_FRAME", "GATE_DECISIONS",
+    "NULL_FLOAT_MEANING", "OptFloat",
     "Time", "Vector3", "Quaternion", "FrameTransform", "FrameTransforms", "CompressedImage",
     "WallSpanNs", "SimSpanS", "CallRecord", "JointStateMsg", "ObjectInfo", "ObjectsInfo", "ImageInfo", "SlabTrace",
     "GateMsg", "SessionMetadata", "metadata_to_strings", "to_jsonable", "dumps", "encode_message", "schema_name",

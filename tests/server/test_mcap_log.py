@@ -218,7 +218,7 @@ def test_session_metadata_record(log: SessionLog):
     assert meta["seed"] == "7" and meta["gate_mode"] == "shadow"
     assert json.loads(meta["model_hashes"]) == {"ctm.pt": "ab12"}
     assert json.loads(meta["scene"]) == {"objects": ["coke"]}
-    assert meta["package_version"] and meta["start_wall_time"].endswith("+00:00") and meta["log_format"] == "1"
+    assert meta["package_version"] and meta["start_wall_time"].endswith("+00:00") and meta["log_format"] == S.LOG_FORMAT_VERSION == "2"
     back = SessionMetadata.from_mcap(meta)
     assert back.seed == 7 and back.model_hashes == {"ctm.pt": "ab12"}
     assert json.loads(records["session_end"]["counts"])["/mcp/calls"] == 0
@@ -295,8 +295,11 @@ def test_nan_and_odd_content_never_raise(log: SessionLog):
     assert call["arguments"]["blob"] == "AP8=" and call["arguments"]["path"] == "/tmp/x"
     assert "unrepresentable" in call["arguments"]["obj"]
     assert call["result"] == {"score": None} and call["error"] == "ValueError: bad target"
-    tfs = {t["child_frame_id"]: t for t in msgs["/scene/objects"][0]["transforms"]}
-    assert tfs["coke"]["translation"]["x"] is None and tfs["short"]["translation"]["y"] is None
+    # a pose with a non-finite number has no place in foxglove.FrameTransform (plain numbers): left out, and named
+    assert msgs["/scene/objects"][0]["transforms"] == []
+    info = msgs["/scene/objects_info"][0]
+    assert info["non_finite_frames"] == ["coke", "broken", "short", S.ROBOT_BASE_FRAME]
+    assert [o["name"] for o in info["objects"]] == ["coke", "broken", "short"] and info["sim_time_s"] is None
     assert msgs["/ctm/gate"][0]["certainty"] is None
     assert msgs["/camera/head/rgb"][0]["data"] == "bm90IGEgcG5nIGF0IGFsbA=="  # kept, base64
     assert msgs["/camera/head/info"][0]["height"] is None and msgs["/camera/head/info"][0]["width"] is None
@@ -577,3 +580,313 @@ def test_flush_interval_bounds_loss(tmp_path: Path):
         assert [t for t, _ in got] == ["/robot/joint_states"]
     finally:
         lg.close()
+
+
+# ------------------------------------------------------------------------------------------ schemas agree with data
+
+
+def _file_schemas(path: Path) -> dict[str, dict]:
+    """Each topic's JSON schema as the file itself declares it (the channel's schema record)."""
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    return {c.topic: json.loads(summary.schemas[c.schema_id].data) for c in summary.channels.values()}
+
+
+def test_every_message_validates_against_its_channels_schema_nan_included(log: SessionLog):
+    jsonschema = pytest.importorskip("jsonschema")
+    nan, inf = float("nan"), float("inf")
+    log.log_joint_state(_js(1))
+    log.log_joint_state(JointStateMsg(sim_time_s=nan, names=["a", "b"], position=[nan, -inf], velocity=[inf, 1.0],
+                                      torque_command=np.array([np.nan, 2.0]), base_x=nan, base_yaw=inf))
+    log.log_objects({"coke": [0.5, 0.1, 0.8, 1.0, 0.0, 0.0, 0.0], "nan_can": [nan, 0, 0, 1, 0, 0, 0],
+                     "inf_quat": [0, 0, 0, inf, 0, 0, 0]}, nan, base_pose=[0.0, 0.0, 0.79, nan, 0, 0, 0],
+                    info={"coke": {"kind": "coke"}})
+    log.log_objects(None, 1.0)  # type: ignore[arg-type]  # not poses at all
+    log.log_image(PNG_1x1, 1, 1, nan)
+    log.log_image(np.zeros((2, 2, 3), np.uint8), 2, 2, 0.5)  # type: ignore[arg-type]  # not encoded: refused
+    log.log_call(_call(1, arguments={"x": nan, "v": [inf, 1.0]}, result={"score": np.float64(-inf)},
+                       sim_time_s=SimSpanS(start=nan, end=inf)))
+    log.log_gate(GateMsg(call_id=1, tool="grasp", decision="refuse", certainty=nan, epsilon=inf, latency_ms=nan,
+                         probabilities={"success": nan, "fail": 1.0}, affect=[nan, 0.5],
+                         trace=[SlabTrace(slab=1, certainty=[nan, 0.2], consensus_certainty=inf, epsilon=nan)]))
+    log.close()
+    schemas = _file_schemas(log.path)
+    msgs = _messages(log.path)
+    assert set(msgs) == set(S.TOPIC_MODELS)
+    for topic, items in msgs.items():
+        schema = schemas[topic]
+        validator = jsonschema.validators.validator_for(schema)(schema)
+        for m in items:
+            errors = [e.message for e in validator.iter_errors(m)]
+            assert not errors, (topic, m, errors)
+    # the NaNs are there, as null, where the schema says null means "not a finite number"
+    js = msgs["/robot/joint_states"][1]
+    assert js["position"] == [None, None] and js["base_x"] is None and js["sim_time_s"] is None
+    null_branch = schemas["/robot/joint_states"]["properties"]["position"]["items"]["anyOf"][1]
+    assert null_branch["type"] == "null" and "not a finite number" in null_branch["description"]
+    assert msgs["/ctm/gate"][0]["certainty"] is None and msgs["/ctm/gate"][0]["probabilities"]["success"] is None
+    info = msgs["/scene/objects_info"][0]
+    assert info["non_finite_frames"] == ["nan_can", "inf_quat", S.ROBOT_BASE_FRAME]
+    assert [t["child_frame_id"] for t in msgs["/scene/objects"][0]["transforms"]] == ["coke"]
+    assert msgs["/scene/objects"][1]["transforms"] == [] and msgs["/scene/objects_info"][1]["log_error"]
+    # the Foxglove schemas keep plain numbers: nothing non-finite was written into them
+    vec = schemas["/scene/objects"]["properties"]["transforms"]["items"]["properties"]["translation"]
+    assert vec["properties"]["x"]["type"] == "number"
+    assert log.errors == 2  # the None poses and the raw pixel array
+
+
+# ----------------------------------------------------------------------------------------------------- images
+
+
+def test_images_are_logged_exactly_as_given(log: SessionLog):
+    import base64
+    import io
+
+    from PIL import Image
+
+    rgb = np.random.default_rng(1).integers(0, 255, (24, 32, 3), dtype=np.uint8)
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="PNG")
+    png = buf.getvalue()
+    log.log_image(png, 32, 24, 1.5)
+    log.log_image(rgb, 32, 24, 1.6)  # type: ignore[arg-type]  # raw pixels are never logged
+    log.close()
+    msgs = _messages(log.path)
+    img, refused = msgs["/camera/head/rgb"]
+    assert base64.b64decode(img["data"]) == png and img["format"] == "png"
+    info, refused_info = msgs["/camera/head/info"]
+    assert (info["size_bytes"], info["width"], info["height"], info["log_error"]) == (len(png), 32, 24, None)
+    assert refused["data"] == "" and refused_info["size_bytes"] == 0
+    assert "not an encoded image" in refused_info["log_error"] and log.errors == 1
+
+
+# ------------------------------------------------------------------------------------------- off the control step
+
+
+def _random_js(i: int, rng: np.random.Generator, *, moving: bool = True, t: float | None = None) -> JointStateMsg:
+    n = len(NAMES)
+    return JointStateMsg(sim_time_s=0.01 * i if t is None else t, names=NAMES, position=rng.random(n),
+                         velocity=rng.random(n) + 0.1 if moving else np.zeros(n), torque_command=rng.random(n),
+                         torque_filtered=rng.random(n), pwm=rng.random(n))
+
+
+def test_log_calls_never_wait_for_a_stalled_disk(tmp_path: Path):
+    """The file is a pipe nobody reads: the writer thread blocks in write(), the log calls do not."""
+    import os
+
+    from mcap.writer import CompressionType
+
+    fifo = tmp_path / "stalled.mcap"
+    os.mkfifo(fifo)
+    rfd = os.open(fifo, os.O_RDONLY | os.O_NONBLOCK)
+    lg = SessionLog(fifo, open(fifo, "wb"), chunk_size=16 * 1024, compression=CompressionType.ZSTD,
+                    flush_interval_s=0.05, flush_every=8, queue_max_mb=0.1, block_timeout_s=0.2)
+    lg._begin({"seed": "1"}, time.time_ns())
+    rng = np.random.default_rng(0)
+    msgs = [_random_js(i, rng) for i in range(3000)]
+    slowest = 0.0
+    t_all = time.perf_counter()
+    for m in msgs:
+        t0 = time.perf_counter()
+        lg.log_joint_state(m)
+        slowest = max(slowest, time.perf_counter() - t0)
+    t_all = time.perf_counter() - t_all
+    assert lg.dropped > 0, "the pipe holds 64 KiB: the queue must have filled"
+    assert slowest < 0.25 and t_all < 5.0, (slowest, t_all)  # generous: 2 loaded cores; typically ~20 us
+    t0 = time.perf_counter()
+    lg.log_call(_call(1))  # a call waits for room at most block_timeout_s
+    assert time.perf_counter() - t0 < 1.5
+
+    os.set_blocking(rfd, True)
+    chunks: list[bytes] = []
+
+    def drain() -> None:
+        while data := os.read(rfd, 1 << 16):
+            chunks.append(data)
+
+    reader = threading.Thread(target=drain)
+    reader.start()
+    lg.close()
+    reader.join(timeout=20)
+    os.close(rfd)
+    assert not reader.is_alive()
+    out = tmp_path / "drained.mcap"
+    out.write_bytes(b"".join(chunks))
+    got = _messages(out)
+    counts = lg.counts()
+    written = len(got["/robot/joint_states"])
+    assert written == counts["/robot/joint_states"] and written + lg.dropped == 3001 - counts["/mcp/calls"]
+    sent = {round(m.sim_time_s, 6): list(m.position) for m in msgs}
+    assert all(m["position"] == sent[round(m["sim_time_s"], 6)] for m in got["/robot/joint_states"])  # intact
+
+
+def test_close_writes_everything_queued(tmp_path: Path):
+    lg = SessionLog.open(tmp_path, {})
+    rng = np.random.default_rng(2)
+    n = 2000
+    for i in range(n):
+        lg.log_joint_state(_random_js(i, rng))
+        if i % 100 == 0:
+            lg.log_call(_call(i // 100 + 1))
+    lg.close()  # no sync before: close drains the queue
+    assert lg.dropped == 0 and lg.errors == 0
+    with open(lg.path, "rb") as f:
+        reader = make_reader(f)
+        js = [(m.sequence, json.loads(m.data)["sim_time_s"])
+              for _, _, m in reader.iter_messages(topics=["/robot/joint_states"], log_time_order=False)]
+    assert [s for s, _ in js] == list(range(1, n + 1))
+    assert [t for _, t in js] == pytest.approx([0.01 * i for i in range(n)])
+    assert len(_messages(lg.path)["/mcp/calls"]) == 20
+
+
+def test_log_time_is_monotonic_across_a_wall_clock_jump(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    lg = SessionLog.open(tmp_path, {})
+    try:
+        for i in range(5):
+            lg.log_joint_state(_js(i))
+        real = time.time_ns
+        monkeypatch.setattr(time, "time_ns", lambda: real() - 3600 * 10**9)  # the system clock steps back 1 h
+        for i in range(5, 10):
+            lg.log_joint_state(_js(i))
+            time.sleep(0.002)
+        monkeypatch.undo()
+    finally:
+        lg.close()
+    with open(lg.path, "rb") as f:
+        reader = make_reader(f)
+        start = int({m.name: m.metadata for m in reader.iter_metadata()}["session"]["start_wall_time_ns"])
+        items = [(m.log_time, json.loads(m.data)) for _, _, m in reader.iter_messages(log_time_order=False)]
+    times = [t for t, _ in items]
+    assert len(times) == 10 and times == sorted(times) and times[-1] - times[0] >= 4 * 2_000_000
+    assert all(start <= t < start + 60 * 10**9 for t in times)  # nothing an hour back
+    for t, m in items:  # the timestamp field is the same instant
+        assert m["timestamp"]["sec"] * 10**9 + m["timestamp"]["nsec"] == t
+    assert abs(lg.log_time_ns() - time.time_ns()) < 10**9
+
+
+# -------------------------------------------------------------------------------------------------------- size
+
+
+def test_rotation_into_parts(tmp_path: Path):
+    from ctm_mcp.server.mcap_log import read_raw_parts, session_parts
+
+    cap_mb = 0.2
+    lg = SessionLog.open(tmp_path, {"seed": "5"}, max_file_mb=cap_mb, chunk_size=64 * 1024)
+    rng = np.random.default_rng(3)
+    n = 600
+    for i in range(n):
+        lg.log_joint_state(_random_js(i, rng))
+        if i % 50 == 0:
+            lg.log_call(_call(i // 50 + 1))
+    lg.close()
+    parts = lg.paths
+    assert len(parts) >= 3 and parts == session_parts(parts[-1]) == session_parts(parts[0])
+    assert parts[0].name.endswith(f"-{__import__('os').getpid()}.mcap")
+    assert [p.name for p in parts[1:]] == [f"{parts[0].stem}-part{k}.mcap" for k in range(2, len(parts) + 1)]
+    cap = cap_mb * 1024 * 1024
+    seqs, total = [], 0
+    for k, p in enumerate(parts, 1):
+        assert p.stat().st_size <= cap * 1.05, (p.name, p.stat().st_size)
+        with open(p, "rb") as f:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            meta = {m.name: m.metadata for m in reader.iter_metadata()}
+            seqs += [m.sequence for _, _, m in reader.iter_messages(topics=["/robot/joint_states"])]
+        assert summary is not None and p.read_bytes().endswith(b"\x89MCAP0\r\n")  # every part finalised
+        session = meta["session"]
+        assert session["seed"] == "5" and session["part"] == str(k)  # the session metadata, repeated
+        assert session.get("previous_part") == (parts[k - 2].name if k > 1 else None)
+        assert meta["session_end"].get("next_part") == (parts[k].name if k < len(parts) else None)
+        total += summary.statistics.message_count
+    assert seqs == list(range(1, n + 1))  # sequence numbers go on across parts
+    assert total == n + 12 == sum(lg.counts().values())
+    raw = read_raw_parts(parts[1])
+    assert raw.finalised and len(raw.messages) == total and raw.paths == parts
+    assert [ch.topic for ch, _ in raw.messages].count("/mcp/calls") == 12
+    assert read_session(parts[-1]).finalised  # each part is a session log of its own
+
+
+def test_total_cap_stops_telemetry_but_not_calls_or_forced_samples(tmp_path: Path):
+    from ctm_mcp.server.mcap_log import read_raw_parts
+
+    lg = SessionLog.open(tmp_path, {}, max_file_mb=0.15, max_total_mb=0.4, chunk_size=32 * 1024)
+    rng = np.random.default_rng(4)
+    n, forced = 1500, []
+    for i in range(n):
+        if i % 50 == 49:
+            lg.log_joint_state(_random_js(i, rng), force=True)
+            forced.append(round(0.01 * i, 9))
+        else:
+            lg.log_joint_state(_random_js(i, rng))
+        if i % 30 == 0:
+            lg.log_objects({"coke": rng.random(7)}, 0.01 * i)
+            lg.log_call(_call(i // 30 + 1))
+    lg.close()
+    assert lg.telemetry_stopped and lg.suppressed > 0 and lg.dropped == 0
+    raw = read_raw_parts(lg.path)
+    topics = [ch.topic for ch, _ in raw.messages]
+    assert topics.count("/mcp/calls") == n // 30  # every call
+    logged = {round(json.loads(m.data)["sim_time_s"], 9) for ch, m in raw.messages if ch.topic == "/robot/joint_states"}
+    assert set(forced) <= logged and len(logged) < n - len(forced)  # every forced sample, not every other one
+    for end in (json.loads(m.metadata["counts"]) for m in raw.metadata if m.name == "session_end"):
+        assert end["/scene/objects"] == end["/scene/objects_info"]  # a snapshot's two messages share a part
+    assert len(lg.paths) >= 3
+    stops = [m for m in raw.metadata if m.name == "telemetry_stopped"]
+    assert len(stops) == 1 and stops[0].metadata["reason"] == "max_total_mb"
+    # past the cap only calls and forced samples: a few KB each
+    size = sum(p.stat().st_size for p in lg.paths)
+    assert 0.4 * 1024 * 1024 <= size <= 0.4 * 1024 * 1024 + 200 * 1024, size
+    assert all(json.loads(m.metadata["telemetry_stopped"]) for m in raw.metadata
+               if m.name == "session_end" and "telemetry_stopped" in m.metadata)
+
+
+def test_idle_decimation_keeps_motion_forced_samples_and_the_last_still_state(tmp_path: Path):
+    lg = SessionLog.open(tmp_path, {}, idle_hz=5)
+    rng = np.random.default_rng(5)
+    pose = [0.5, 0.1, 0.8, 1.0, 0.0, 0.0, 0.0]
+    sent: list[tuple[float, str]] = []
+
+    def step(i: int, moving: bool, *, force: bool = False, can_moves: bool = False) -> None:
+        t = round(0.01 * i, 6)
+        lg.log_joint_state(_random_js(i, rng, moving=moving, t=t), force=force)
+        sent.append((t, "moving" if moving else "still"))
+        if i % 5 == 0:  # objects at 20 Hz
+            can = [0.5 + (0.001 * i if can_moves else 0.0), *pose[1:]]
+            lg.log_objects({"coke": pose, "can": can}, t, force=force)
+
+    for i in range(0, 100):  # 1 s moving: everything kept
+        step(i, True)
+    for i in range(100, 196):  # ~1 s still: 5 Hz, and the last one before the call that ends it
+        step(i, False)
+    lg.log_call(_call(1))
+    for i in range(196, 300):  # still, but the can slides: its snapshots are all kept
+        step(i, False, can_moves=True)
+    step(300, False, force=True)  # the end-of-job sample
+    for i in range(301, 320):
+        step(i, True)
+    lg.close()
+    msgs = _messages(lg.path)
+    js = [round(m["sim_time_s"], 6) for m in msgs["/robot/joint_states"]]
+    moving = [t for t, kind in sent if kind == "moving"]
+    assert set(moving) <= set(js) and 3.0 in js and 1.95 in js  # motion, the forced one, the last before the call
+    still_1 = [t for t in js if 1.0 <= t < 1.96]
+    assert 4 <= len(still_1) <= 7, still_1  # ~5 Hz instead of 100 Hz
+    assert all(b - a >= 0.2 - 1e-6 for a, b in zip(still_1, still_1[1:-1]))
+    obj_t = [round(m["sim_time_s"], 6) for m in msgs["/scene/objects_info"]]
+    snapshots = len(range_t(0.0, 3.2, 0.05))
+    assert lg.decimated == (len(sent) - len(js)) + 2 * (snapshots - len(obj_t)) > 200 and lg.dropped == 0
+    assert set(range_t(0.0, 1.0, 0.05)) <= set(obj_t)  # the robot moves: every snapshot
+    assert len([t for t in obj_t if 1.0 <= t < 1.96]) <= 7  # still, nothing moves: ~5 Hz
+    assert set(range_t(2.0, 3.0, 0.05)) <= set(obj_t)  # still robot, but the can moves: every snapshot
+    assert 3.0 in obj_t
+    assert json.loads({m.name: m.metadata for m in make_reader(open(lg.path, "rb")).iter_metadata()}
+                      ["session_end"]["decimated"]) == lg.decimated
+
+
+def range_t(a: float, b: float, step: float) -> list[float]:
+    out, k = [], 0
+    while round(a + k * step, 6) < b:
+        out.append(round(a + k * step, 6))
+        k += 1
+    return out
+
