@@ -77,6 +77,16 @@ def build_parser() -> argparse.ArgumentParser:
                         "slab (safe pass) (default 300)")
     p.add_argument("--joint-state-hz", type=float, default=None, metavar="HZ",
                    help="rate of /robot/joint_states in sim time while anything moves (default 100, at least 50)")
+    p.add_argument("--log-max-mb", type=float, default=None, metavar="MB",
+                   help="size cap of one log file: past it the file is finalised and session-...-partN.mcap "
+                        "started, the session metadata repeated (default 256; 0: no cap)")
+    p.add_argument("--log-total-mb", type=float, default=None, metavar="MB",
+                   help="cap on all parts of the log together: past it joint states, object poses and camera "
+                        "frames stop, calls, gate decisions and end-of-job samples are still logged (default "
+                        "4096; 0: no cap)")
+    p.add_argument("--log-idle-hz", type=float, default=None, metavar="HZ",
+                   help="rate of joint states and object poses in sim time while the robot is still (default 5; "
+                        "0: the full rate)")
     p.add_argument("--log-level", default=None, choices=["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"],
                    type=str.upper, help="stderr log level (default WARNING)")
     return p
@@ -158,7 +168,10 @@ def _run(config: Any, gate: Any, sock: Any) -> int:
         with _stdout_to_stderr():
             session = RobotSession.open(scene=config.scene, seed=config.seed, log_dir=config.log_dir, gate=gate,
                                         extra_metadata={"transport": transport},
-                                        joint_state_hz=config.joint_state_hz)
+                                        joint_state_hz=config.joint_state_hz,
+                                        log_options={"max_file_mb": config.log_max_mb,
+                                                     "max_total_mb": config.log_total_mb,
+                                                     "idle_hz": config.log_idle_hz})
     except SceneSpecError as exc:
         return _fail(f"bad --scene: {exc}", 2)
     except ModelNotFoundError as exc:

@@ -68,6 +68,15 @@ class ServerConfig(BaseModel):
                                            description="Wall-clock deadline of one decision; None: 300 ms.")
     joint_state_hz: float = Field(default=100.0, ge=50.0, le=500.0,
                                   description="Rate of /robot/joint_states in sim time while anything moves.")
+    log_max_mb: float = Field(default=256.0, ge=0.0,
+                              description="Size cap of one session log file (MiB): past it the file is finalised "
+                                          "and the next part, ...-partN.mcap, started; 0: no cap.")
+    log_total_mb: float = Field(default=4096.0, ge=0.0,
+                                description="Cap on all parts of the session log together (MiB): past it telemetry "
+                                            "stops (calls, gate decisions, end-of-job samples go on); 0: no cap.")
+    log_idle_hz: float = Field(default=5.0, ge=0.0, le=500.0,
+                               description="Rate of joint states and object poses in sim time while the robot is "
+                                           "still; 0: the full rate.")
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = "WARNING"
 
     @field_validator("host")

@@ -38,9 +38,10 @@ class RobotSession:
     @classmethod
     def open(cls, *, scene: str | None = None, seed: int = 0, log_dir: Path | str | None = "runs",
              gate: MotionGate | None = None, extra_metadata: dict[str, Any] | None = None,
-             joint_state_hz: float = 100.0) -> RobotSession:
+             joint_state_hz: float = 100.0, log_options: dict[str, Any] | None = None) -> RobotSession:
         """Build the robot (raises ``SceneSpecError``, ``ModelNotFoundError`` before anything is written), open the
-        session log in ``log_dir`` (None: no log) and start the telemetry."""
+        session log in ``log_dir`` (None: no log; ``log_options``: keyword arguments of ``SessionLog.open``, e.g.
+        ``max_file_mb``, ``max_total_mb``, ``idle_hz``) and start the telemetry."""
         from ctm_mcp.robot import KitchenRobot
 
         gate = gate or NoGate()
@@ -57,7 +58,7 @@ class RobotSession:
                 meta = SessionMetadata(seed=robot.seed, scene=robot.scene_text, package_version=_package_version(),
                                        model_hashes=hashes, gate_mode=gate.mode,
                                        scene_source=getattr(robot, "scene_source", scene), **(extra_metadata or {}))
-                log = SessionLog.open(Path(log_dir), meta.to_mcap())
+                log = SessionLog.open(Path(log_dir), meta.to_mcap(), **(log_options or {}))
             dispatcher = Dispatcher(robot, thread, log=log, gate=gate, scene_text=robot.scene_text, seed=robot.seed,
                                     joint_period_s=1.0 / joint_state_hz)
             dispatcher.start()

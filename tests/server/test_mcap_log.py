@@ -890,3 +890,14 @@ def range_t(a: float, b: float, step: float) -> list[float]:
         k += 1
     return out
 
+
+def test_log_size_flags_reach_the_config():
+    from ctm_mcp.server.cli import build_parser
+    from ctm_mcp.server.config import ServerConfig, load_config
+
+    defaults = ServerConfig()
+    assert (defaults.log_max_mb, defaults.log_total_mb, defaults.log_idle_hz) == (256.0, 4096.0, 5.0)
+    args = build_parser().parse_args(["--log-max-mb", "64", "--log-total-mb", "0", "--log-idle-hz", "2"])
+    overrides = {k: v for k, v in vars(args).items() if k != "config" and v is not None}
+    config = load_config(None, overrides, env={})
+    assert (config.log_max_mb, config.log_total_mb, config.log_idle_hz) == (64.0, 0.0, 2.0)
