@@ -3,6 +3,7 @@
     ctm-mcp-replay runs/logs/session-....mcap                 # summary
     ctm-mcp-replay runs/logs/session-....mcap --plot out.png  # and a plot of the moving joints over sim time
     ctm-mcp-replay runs/logs/session-....mcap --rerun         # rebuild the scene, re-issue the calls, compare
+                                                              # every call's outcome and end state; exit 1 if any differ
 
 Files left by a killed server (no summary, no footer) are read up to the torn tail; the summary says so.
 :func:`read_session` is the reading API the tests and other tools use.
@@ -11,6 +12,7 @@ Files left by a killed server (no summary, no footer) are read up to the torn ta
 from __future__ import annotations
 
 import argparse
+import bisect
 import json
 import math
 import sys
@@ -446,24 +448,112 @@ class RerunError(RuntimeError):
     """The log cannot be re-run (no session metadata, a scene spec the robot cannot build, ...)."""
 
 
-#: Failures that mean the call never reached the robot's motion code: a re-run skips them.
+#: A re-run is exact when every joint position, base coordinate and object position at the end of every re-run call
+#: is within this of what the log holds for it (rad or m).
+EXACT_TOLERANCE = 1e-6
+
+#: Failures that mean the call never reached the robot's motion code: a re-run skips them (and still compares the
+#: state after them with the log where the log has one: a skipped call must not have moved anything).
 _NOT_RUN_ERRORS = frozenset({"busy", "estop_latched", "invalid_arguments", "refused_by_gate", "unknown_target",
                              "not_available", "internal"})
 _MOTION_TOOLS = ("move_to", "grasp", "place")
+_SIM_TIME_MATCH_S = 1e-9  # two logged sim times are the same instant
+_BASE_JOINTS = frozenset({"base_x", "base_y", "base_yaw"})  # in the joint arrays too; compared as the base pose
+
+
+@dataclass
+class StateDiff:
+    """How far the re-run's state is from the log's at one instant: the largest difference of each kind, and what
+    could not be compared (names or objects in only one of the two, a missing sample)."""
+
+    joint_rad: float = 0.0  # largest |dq| over the logged joint positions (the base's planar joints aside)
+    joint: str | None = None
+    base: float = 0.0  # largest of |dx|, |dy| (m), |dyaw| (rad)
+    base_axis: str | None = None
+    object_m: float = 0.0  # largest distance between logged and re-run object positions
+    object: str | None = None
+    problems: list[str] = field(default_factory=list)
+
+    @property
+    def largest(self) -> float:
+        return max(self.joint_rad, self.base, self.object_m)
+
+    def off(self, tolerance: float) -> list[str]:
+        """What is more than ``tolerance`` off, in words, plus what could not be compared."""
+        out = list(self.problems)
+        if self.joint_rad > tolerance:
+            out.append(f"joint {self.joint} off by {self.joint_rad:.3e} rad")
+        if self.base > tolerance:
+            out.append(f"base {self.base_axis} off by {self.base:.3e} {'rad' if self.base_axis == 'yaw' else 'm'}")
+        if self.object_m > tolerance:
+            out.append(f"object {self.object} off by {self.object_m:.3e} m")
+        return out
+
+
+@dataclass
+class CallCheck:
+    """One logged call in the re-run: what was done with it and how the result compares with the log."""
+
+    call_id: Any
+    tool: str
+    arguments: dict[str, Any]
+    rerun: bool  # re-issued (False: skipped, it never reached the robot in the recording)
+    logged: str  # the logged outcome (reason, error code), in words
+    outcome: str | None = None  # the re-run's outcome, in words (None when skipped)
+    halted_at_s: float | None = None  # where the re-run halted a motion the log says was stopped
+    state: StateDiff | None = None  # None: the log holds no end-of-call state for this call
+    differences: list[str] = field(default_factory=list)  # every way the re-run differs from the log
+
+    @property
+    def exact(self) -> bool:
+        return not self.differences
+
+    def describe(self) -> str:
+        shown = json.dumps(self.arguments, separators=(",", ":"), ensure_ascii=False)
+        return f"#{self.call_id} {self.tool} {shown}"
 
 
 @dataclass
 class RerunReport:
     """What :func:`rerun_session` did and how far the result is from the log."""
 
-    calls: int  # calls re-issued
-    skipped: int  # calls that did not reach the robot in the recording (refused, invalid, busy, ...)
-    differences_m: dict[str, float]  # object -> distance between logged and re-run final positions
-    missing: list[str]  # objects in only one of the two
+    checks: list[CallCheck]
+    tolerance: float
+    build: StateDiff | None = None  # the rebuilt scene against the first logged state (None: none at that time)
 
     @property
-    def max_difference_m(self) -> float:
-        return max(self.differences_m.values(), default=0.0) if not self.missing else math.inf
+    def calls(self) -> int:
+        """Calls re-issued."""
+        return sum(c.rerun for c in self.checks)
+
+    @property
+    def skipped(self) -> int:
+        """Motion and reset calls that never reached the robot in the recording (refused, invalid, busy, ...)."""
+        return sum(not c.rerun for c in self.checks)
+
+    @property
+    def compared(self) -> int:
+        """Calls whose end state was compared with the log."""
+        return sum(c.state is not None for c in self.checks)
+
+    @property
+    def mismatches(self) -> list[CallCheck]:
+        return [c for c in self.checks if not c.exact]
+
+    @property
+    def build_differences(self) -> list[str]:
+        return self.build.off(self.tolerance) if self.build is not None else []
+
+    @property
+    def exact(self) -> bool:
+        """Every re-run outcome as logged, and every compared state within the tolerance."""
+        return not self.mismatches and not self.build_differences
+
+    def largest(self) -> tuple[float, float, float]:
+        """The largest joint (rad), base and object (m) differences over the build and every compared call."""
+        states = [s for s in (self.build, *(c.state for c in self.checks)) if s is not None]
+        return (max((s.joint_rad for s in states), default=0.0), max((s.base for s in states), default=0.0),
+                max((s.object_m for s in states), default=0.0))
 
 
 def _motion_report(call: dict[str, Any]) -> dict[str, Any] | None:
@@ -478,98 +568,319 @@ def _motion_report(call: dict[str, Any]) -> dict[str, Any] | None:
 
 
 def _reissued(call: dict[str, Any]) -> bool:
-    """Whether the recorded call changed the world, so the re-run must issue it too."""
+    """Whether the recorded call reached the robot (and may have changed the world), so the re-run issues it too."""
     tool = call.get("tool")
     if tool not in (*_MOTION_TOOLS, "reset_scene"):
         return False
     result = call.get("result") if isinstance(call.get("result"), dict) else {}
     if call.get("is_error"):
-        if tool == "reset_scene":  # a reset that failed left the world as it was; a cancelled one still completed
+        if tool == "reset_scene":  # a reset that failed or was halted left the world as it was; one whose call
+            # was cancelled after the rebuild had completed holds the rebuilt world's report
             return "scene" in result and "seed" in result and "error" not in result
-        if result.get("error") in _NOT_RUN_ERRORS:
-            return False
-        return _motion_report(call) is not None  # ran (stopped, slipped, ...): its report says how far
+        if _motion_report(call) is not None:
+            return True  # ran (stopped, slipped, ...) or was refused by the robot itself: its report says how
+        return isinstance(result.get("error"), str) and result["error"] not in _NOT_RUN_ERRORS  # diverged, failed
     return True
 
 
-def _final_positions(rec: SessionRecording) -> dict[str, list[float]]:
-    objects = rec.topic(S.TOPIC_OBJECTS)
-    if not objects:
-        raise RerunError(f"{rec.path}: no {S.TOPIC_OBJECTS} message to compare with")
+def _outcome_words(result: Any, is_error: bool) -> tuple[tuple[Any, ...], str]:
+    """A comparable key of a call's outcome and its words: a motion's success and reason, else the error code (or
+    ``ok``); a reset's scene and seed."""
+    if not isinstance(result, dict):
+        return ("no result",), "no result"
+    motion = result if "skill" in result and "reason" in result else result.get("motion")
+    if isinstance(motion, dict):
+        ok = bool(motion.get("success"))
+        return ("motion", ok, motion.get("reason")), f"{motion.get('reason')} ({'success' if ok else 'failure'})"
+    if "scene" in result and "seed" in result and "error" not in result:
+        return ("reset", result["scene"], result["seed"]), f"reset to {result['scene']!r} (seed {result['seed']})"
+    if is_error or "error" in result:
+        return ("error", result.get("error")), f"error {result.get('error')}"
+    return ("ok",), "ok"
+
+
+def _halt_time(call: dict[str, Any]) -> float | None:
+    """The logged sim time where a stopped motion halted (``halted_at_s``), when it has one."""
+    report = _motion_report(call) or {}
+    for v in (report.get("halted_at_s"), (report.get("details") or {}).get("halted_at_s")):
+        if _num(v):
+            return float(v)
+    return None
+
+
+class _LoggedStates:
+    """The joint states and object snapshots of a log, found by call: the dispatcher logs one of each when a job
+    ends, at the sim time the call ended, before the call's own record. The end state of a call is the last one at
+    that sim time logged before its record and after the record of the ``reset_scene`` before it (sim time starts
+    over at a reset). Log times only order the messages (the writer stamps them in file order); they are not
+    compared with the records' wall times."""
+
+    def __init__(self, rec: SessionRecording) -> None:
+        self.joints = [(m, float(m.data["sim_time_s"])) for m in rec.messages.get(S.TOPIC_JOINT_STATES, [])
+                       if _num(m.data.get("sim_time_s"))]
+        infos = rec.messages.get(S.TOPIC_OBJECTS_INFO, [])
+        objects = rec.messages.get(S.TOPIC_OBJECTS, [])
+        # Each /scene/objects message comes with an /scene/objects_info of the same log time giving its sim time.
+        by_time = {m.log_time_ns: m.data.get("sim_time_s") for m in infos}
+        if len(infos) == len(objects):
+            times = [i.data.get("sim_time_s") for i in infos]
+        else:
+            times = [by_time.get(m.log_time_ns) for m in objects]
+        self.objects = [(o, float(t)) for o, t in zip(objects, times) if _num(t)]
+        self.joint_log_times = [m.log_time_ns for m, _ in self.joints]
+        self.object_log_times = [m.log_time_ns for m, _ in self.objects]
+        records = rec.messages.get(S.TOPIC_CALLS, [])
+        self.record_time = {m.data.get("call_id"): m.log_time_ns for m in records}
+        self.resets = sorted(m.log_time_ns for m in records if m.data.get("tool") == "reset_scene")
+
+    def _last(self, lo: int, hi: int, sim_t: float) -> tuple[dict[str, Any] | None, dict[str, Any] | None]:
+        """The last joint state and the last object snapshot logged in [lo, hi] (log time) at sim time ``sim_t``."""
+        found: list[dict[str, Any] | None] = []
+        for items, times in ((self.joints, self.joint_log_times), (self.objects, self.object_log_times)):
+            hit = None
+            for i in range(bisect.bisect_right(times, hi) - 1, bisect.bisect_left(times, lo) - 1, -1):
+                if abs(items[i][1] - sim_t) <= _SIM_TIME_MATCH_S:
+                    hit = items[i][0].data
+                    break
+            found.append(hit)
+        return found[0], found[1]
+
+    def end_of(self, call: dict[str, Any], after: Sequence[int] = ()) -> tuple[dict[str, Any] | None,
+                                                                            dict[str, Any] | None]:
+        """The joint state and object snapshot logged at the end of ``call`` (None where the log has none), logged
+        after the log times ``after`` that precede the call's record too (for a call refused without a job of its
+        own: the records of the re-run calls, so that it is not given the state another call ended with)."""
+        hi = self.record_time.get(call.get("call_id"))
+        sim_t = _end_sim_time(call)
+        if not isinstance(hi, int) or sim_t is None:
+            return None, None
+        lo = max((t for t in (*self.resets, *after) if t < hi), default=-1) + 1
+        return self._last(lo, hi, sim_t)
+
+    def at_start(self, sim_t: float) -> tuple[dict[str, Any] | None, dict[str, Any] | None]:
+        """The joint state and object snapshot logged at ``sim_t`` before the first call's record (the built
+        scene), where the log has them."""
+        return self._last(0, min(self.record_time.values(), default=1 << 62), sim_t)
+
+
+def _wall_span(call: dict[str, Any]) -> tuple[int, int] | None:
+    wall = call.get("wall_time_ns") or {}
+    start, end = wall.get("start"), wall.get("end")
+    return (start, end) if isinstance(start, int) and isinstance(end, int) else None
+
+
+def _overlaps(span: tuple[int, int] | None, others: Sequence[tuple[int, int] | None]) -> bool:
+    """Whether ``span`` overlaps one of ``others`` (other than itself)."""
+    if span is None:
+        return True  # unknown: do not compare
+    return any(o is not None and o != span and o[0] < span[1] and span[0] < o[1] for o in others)
+
+
+def _end_sim_time(call: dict[str, Any]) -> float | None:
+    """The sim time a call ended at: its report's (written by the job itself), else its record's span."""
+    result = call.get("result") if isinstance(call.get("result"), dict) else {}
+    report = _motion_report(call) or (result if "scene" in result else {})
+    if _num(report.get("sim_time_s")):
+        return float(report["sim_time_s"])
+    span = call.get("sim_time_s") or {}
+    return float(span["end"]) if isinstance(span, dict) and _num(span.get("end")) else None
+
+
+def _object_positions(frames: dict[str, Any]) -> dict[str, list[float]]:
     out = {}
-    for tf in objects[-1].get("transforms") or []:
+    for tf in frames.get("transforms") or []:
         child = tf.get("child_frame_id")
         t = tf.get("translation") or {}
         if child and child != S.ROBOT_BASE_FRAME:
-            out[str(child)] = [float(t.get(k) if _num(t.get(k)) else math.nan) for k in ("x", "y", "z")]
+            out[str(child)] = [float(t[k]) if _num(t.get(k)) else math.nan for k in ("x", "y", "z")]
     return out
 
 
-def rerun_session(rec: SessionRecording, *, out: TextIO | None = None) -> RerunReport:
-    """Rebuild the recorded scene and seed with ``KitchenRobot``, re-issue the recorded calls that changed the world
-    in ``call_id`` order (a motion that was halted is halted again at the same sim time, then damped like the
-    server does), and compare the final object positions with the last logged ``/scene/objects``."""
-    from ctm_mcp.robot import KitchenRobot, RobotError
-    from ctm_mcp.robot.scene_spec import SceneSpecError
-    from ctm_mcp.server.dispatch import damp_if_halted
+def _distance(a: Sequence[float], b: Sequence[float]) -> float:
+    d = math.dist(a, b)
+    return d if math.isfinite(d) else math.inf
+
+
+def _compare_objects(diff: StateDiff, logged: dict[str, Any], now: dict[str, list[float]]) -> None:
+    positions = _object_positions(logged)
+    for name in sorted(set(positions) ^ set(now)):
+        diff.problems.append(f"object {name} only in the {'log' if name in positions else 're-run'}")
+    for name in sorted(set(positions) & set(now)):
+        d = _distance(positions[name], now[name][:3])
+        if diff.object is None or d > diff.object_m:
+            diff.object_m, diff.object = d, name
+
+
+def _compare_state(logged_js: dict[str, Any] | None, logged_objects: dict[str, Any] | None,
+                   now_js: dict[str, Any], now_objects: dict[str, list[float]], *,
+                   joints_required: bool = True) -> StateDiff:
+    diff = StateDiff()
+    if logged_js is None:
+        if joints_required:
+            diff.problems.append("the log has no joint state for the end of this call")
+    else:
+        names, pos = logged_js.get("names") or [], logged_js.get("position") or []
+        now = dict(zip(now_js["names"], now_js["position"]))
+        if list(names) != list(now_js["names"]) or len(pos) != len(names):
+            diff.problems.append("the logged joint names differ from the robot's")
+        for name, q in zip(names, pos):
+            if name in _BASE_JOINTS:
+                continue
+            d = abs(q - now[name]) if _num(q) and name in now else math.inf
+            if diff.joint is None or d > diff.joint_rad:
+                diff.joint_rad, diff.joint = d, name
+        for axis in ("x", "y", "yaw"):
+            a, b = logged_js.get(f"base_{axis}"), now_js[f"base_{axis}"]
+            if not _num(a):
+                d = math.inf
+            elif axis == "yaw":
+                d = abs(math.remainder(a - b, math.tau))
+            else:
+                d = abs(a - b)
+            if diff.base_axis is None or d > diff.base:
+                diff.base, diff.base_axis = d, axis
+    if logged_objects is None:
+        diff.problems.append("the log has no object snapshot for the end of this call")
+    else:
+        _compare_objects(diff, logged_objects, now_objects)
+    return diff
+
+
+def rerun_session(rec: SessionRecording, *, out: TextIO | None = None,
+                  tolerance: float = EXACT_TOLERANCE) -> RerunReport:
+    """Rebuild the recorded scene and seed, re-issue the recorded calls that reached the robot in ``call_id`` order
+    through a :class:`~ctm_mcp.server.dispatch.Dispatcher` (no log, no gate; the server's own code path from the
+    arguments to the report), and after each one compare the outcome and the state (the base pose, every joint
+    position, every object position) with what the log holds for the end of that call.
+
+    A motion the log says was stopped (an e-stop or a cancelled call) is halted at the control step where the
+    original noticed its stop (the report's ``halted_at_s``; for logs written before it was logged, the start plus
+    ``duration_s`` less the settling after the halt), then damped like the server does."""
+    import anyio
 
     say = (lambda *a: print(*a, file=out)) if out is not None else (lambda *a: None)
+    return anyio.run(_rerun, rec, say, tolerance)
+
+
+async def _rerun(rec: SessionRecording, say: Any, tolerance: float) -> RerunReport:
+    from ctm_mcp.robot import KitchenRobot, RobotError
+    from ctm_mcp.robot.scene_spec import SceneSpecError
+    from ctm_mcp.server.dispatch import Dispatcher
+    from ctm_mcp.server.robot_thread import RobotThread
+
     meta = _session_metadata(rec)
     scene, seed = meta.get("scene"), meta.get("seed")
     if not scene or seed is None:
         raise RerunError(f"{rec.path}: the session metadata has no scene and seed to rebuild")
+    if not rec.topic(S.TOPIC_OBJECTS) or not rec.topic(S.TOPIC_JOINT_STATES):
+        raise RerunError(f"{rec.path}: no {S.TOPIC_OBJECTS} or {S.TOPIC_JOINT_STATES} message to compare with")
+    thread = RobotThread("rerun")
     try:
-        robot = KitchenRobot(scene, int(seed))
-    except (SceneSpecError, RobotError, ValueError) as exc:
-        raise RerunError(f"cannot rebuild the recorded scene {scene!r} (seed {seed}): {exc}") from None
-    halt_at: list[float | None] = [None]
+        try:
+            robot = thread.call(KitchenRobot, scene, int(seed))
+        except (SceneSpecError, RobotError, ValueError) as exc:
+            raise RerunError(f"cannot rebuild the recorded scene {scene!r} (seed {seed}): {exc}") from None
+        dispatcher = Dispatcher(robot, thread, scene_text=robot.scene_text, seed=robot.seed)
+        logged = _LoggedStates(rec)
 
-    def halt(r: Any) -> None:
-        if halt_at[0] is not None and r.sim_time_s >= halt_at[0] - 1e-9:
-            r.request_stop()
-            halt_at[0] = None
+        def state_now() -> tuple[dict[str, Any], dict[str, list[float]]]:
+            return robot.joint_state_sample(), robot.object_poses()
 
-    robot.add_observer(1e-6, halt)  # every control step
-    calls = rec.calls
-    issued = skipped = 0
-    for call in calls:
-        tool, args = call.get("tool"), call.get("arguments") or {}
-        if not _reissued(call):
-            skipped += tool in (*_MOTION_TOOLS, "reset_scene")
-            continue
-        issued += 1
+        build = None
+        js, objects = logged.at_start(robot.sim_time_s)
+        if objects is not None:  # the dispatcher logs the objects when it starts; a joint state maybe
+            build = _compare_state(js, objects, *thread.call(state_now), joints_required=False)
+        checks = []
+        jobs = [_wall_span(c) for c in rec.calls if _reissued(c)]
+        job_records = [logged.record_time[c.get("call_id")] for c in rec.calls
+                       if _reissued(c) and isinstance(logged.record_time.get(c.get("call_id")), int)]
+        for call in rec.calls:
+            tool = str(call.get("tool"))
+            if tool not in (*_MOTION_TOOLS, "reset_scene"):
+                continue
+            check = await _rerun_call(call, dispatcher, robot, thread)
+            if not check.rerun and _overlaps(_wall_span(call), jobs):
+                # Refused while another call's motion ran (busy, or right after a cancel): the log's state at
+                # its end is that motion half-way, not comparable; that call's own end is compared.
+                checks.append(check)
+                say(_check_line(check))
+                continue
+            js, objects = logged.end_of(call, () if check.rerun else job_records)
+            if check.rerun or js is not None or objects is not None:
+                check.state = _compare_state(js, objects, *thread.call(state_now))
+                check.differences.extend(check.state.off(tolerance))
+            checks.append(check)
+            say(_check_line(check))
+        return RerunReport(checks, tolerance, build)
+    finally:
+        thread.shutdown(wait=True)
+
+
+async def _rerun_call(call: dict[str, Any], dispatcher: Any, robot: Any, thread: Any) -> CallCheck:
+    """Re-issue one logged call through ``dispatcher`` (a stopped motion halted at its logged halt time) and
+    compare its outcome with the log's."""
+    from ctm_mcp.robot.skills.common import REST_SETTLE_S
+    from ctm_mcp.schemas import tools as T
+    from ctm_mcp.server.dispatch import ToolRejection
+
+    tool = str(call.get("tool"))
+    arguments = call.get("arguments") if isinstance(call.get("arguments"), dict) else {}
+    logged_key, logged_words = _outcome_words(call.get("result"), bool(call.get("is_error")))
+    check = CallCheck(call.get("call_id"), tool, arguments, _reissued(call), logged_words)
+    if not check.rerun:
+        return check
+    try:
         if tool == "reset_scene":  # the result holds the scene and seed as resolved (arguments may leave them out)
             result = call.get("result") or {}
-            robot.reset(result.get("scene") or args.get("scene") or robot.scene_text,
-                        int(result.get("seed", args.get("seed", robot.seed))))
-            say(f"  #{call.get('call_id')} reset_scene -> {robot.scene_text} (seed {robot.seed})")
-            continue
-        report = _motion_report(call) or {}
-        robot.clear_stop()
-        halt_at[0] = None
-        if report.get("reason") == "stopped":
-            duration_s = float(report.get("duration_s") or 0.0)
-            if duration_s > 0.0:
-                halt_at[0] = robot.sim_time_s + duration_s
-            else:  # stopped before its first control step
-                robot.request_stop()
-        if tool == "move_to":
-            outcome = robot.navigate(target=args.get("target"), x=args.get("x"), y=args.get("y"), yaw=args.get("yaw"))
-        elif tool == "grasp":
-            outcome = robot.grasp(args["object"], args.get("hand", "auto"))
+            args: Any = T.ResetSceneArgs(scene=result.get("scene"), seed=result.get("seed"))
         else:
-            outcome = robot.place(args["location"], args.get("hand", "auto"))
-        halt_at[0] = None
-        damp_if_halted(robot, outcome)
-        logged_reason = report.get("reason", "?")
-        mark = "" if outcome.reason.value == logged_reason else f"  (logged: {logged_reason})"
-        shown = json.dumps(args, separators=(",", ":"))
-        say(f"  #{call.get('call_id')} {tool} {shown} -> {outcome.reason.value}{mark}")
-    logged = _final_positions(rec)
-    now = {name: pose[:3] for name, pose in robot.object_poses().items()}
-    diffs = {n: math.dist(logged[n], now[n]) for n in sorted(set(logged) & set(now))}
-    missing = sorted(set(logged) ^ set(now))
-    return RerunReport(issued, skipped, diffs, missing)
+            args = T.TOOL_ARGS[tool].model_validate(arguments)
+    except Exception as exc:
+        check.differences.append(f"the logged arguments do not validate: {exc}")
+        return check
+    trace = dispatcher.begin_call(tool, arguments)
+    halt = None
+    report = _motion_report(call) or {}
+    if tool != "reset_scene" and report.get("reason") == "stopped":
+        halt = _halt_time(call)
+        if halt is None:  # a log from before halted_at_s: the skill's duration also counts the settling
+            halt = thread.call(lambda: robot.sim_time_s) + max(float(report.get("duration_s") or 0.0)
+                                                               - REST_SETTLE_S, 0.0)
+        thread.call(robot.request_stop_at, halt)
+    try:
+        if tool == "reset_scene":
+            done: Any = await dispatcher.reset_scene(args, trace)
+        else:
+            done = await dispatcher.motion(trace, tool, args)
+        result, is_error = done.model_dump(mode="json"), False
+    except ToolRejection as exc:
+        result, is_error = exc.failure.model_dump(mode="json"), True
+    except Exception as exc:  # a bug on the re-run's side: this call cannot be compared
+        result, is_error = {"error": f"the re-run raised {type(exc).__name__}: {exc}"}, True
+    finally:
+        pending = thread.call(lambda: robot.sim.stop_at_s)
+        thread.call(robot.request_stop_at, None)
+    key, check.outcome = _outcome_words(result, is_error)
+    if halt is not None:
+        check.halted_at_s = _halt_time({"result": result})
+        if pending is not None:
+            check.differences.append(f"the logged halt at {halt:.3f} s of sim time was never reached")
+    if key != logged_key:
+        check.differences.append(f"outcome {check.outcome}, logged {logged_words}")
+    return check
+
+
+def _check_line(c: CallCheck) -> str:
+    if not c.rerun:
+        head = f"  {c.describe()} -> skipped (logged {c.logged}: it never reached the robot)"
+    else:
+        halted = f" at {c.halted_at_s:.3f} s" if c.halted_at_s is not None else ""
+        head = f"  {c.describe()} -> {c.outcome}{halted}"
+    if not c.exact:
+        return head + ": DIFFERS: " + "; ".join(c.differences)
+    if c.state is None:
+        return head
+    return head + f": exact (largest difference {c.state.largest:.1e})"
 
 
 def _session_metadata(rec: SessionRecording) -> dict[str, Any]:
@@ -577,19 +888,27 @@ def _session_metadata(rec: SessionRecording) -> dict[str, Any]:
     return S.SessionMetadata.from_mcap(rec.session).model_dump()
 
 
-def rerun(path: Path | str) -> float:
-    """Re-run a session log (see :func:`rerun_session`), print what was re-issued and the per-object differences,
-    and return the largest difference in final object position (m; ``inf`` if the objects differ). The simulation
-    is deterministic, so expect 0 within 1e-6 m."""
+def rerun(path: Path | str, *, tolerance: float = EXACT_TOLERANCE) -> RerunReport:
+    """Re-run a session log (see :func:`rerun_session`), print one line per re-run call and a verdict: ``exact``
+    when every outcome is as logged and every compared state within ``tolerance``; else which calls differ, how and
+    by how much. The simulation is deterministic: expect exact."""
     rec = read_session(path)
     print(f"rerun of {rec.path}:")
-    report = rerun_session(rec, out=sys.stdout)
-    print(f"re-issued {report.calls} calls, skipped {report.skipped} that never reached the robot")
-    for name, d in report.differences_m.items():
-        print(f"  {name}: {d:.3e} m")
-    if report.missing:
-        print(f"  objects in only one of log and re-run: {', '.join(report.missing)}")
-    return report.max_difference_m
+    report = rerun_session(rec, out=sys.stdout, tolerance=tolerance)
+    print(f"re-issued {report.calls} calls, skipped {report.skipped} that never reached the robot; compared the "
+          f"state after {report.compared} of them with the log")
+    j, b, o = report.largest()
+    largest = f"joints {j:.3e} rad, base {b:.3e}, objects {o:.3e} m"
+    if report.exact:
+        print(f"rerun: exact: every outcome as logged, every state within {tolerance:g} of the log "
+              f"(largest differences: {largest})")
+        return report
+    print(f"rerun: NOT EXACT (tolerance {tolerance:g}; largest differences: {largest})")
+    if report.build_differences:
+        print(f"  the rebuilt scene: {'; '.join(report.build_differences)}")
+    for c in report.mismatches:
+        print(f"  {c.describe()}: {'; '.join(c.differences)}")
+    return report
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -611,7 +930,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="also write a plot of the moving joints' positions over sim time, with tool-call markers")
     parser.add_argument("--rerun", action="store_true",
                         help="rebuild the logged scene and seed, re-issue the logged motion and reset calls through "
-                        "the robot, and print the largest difference in final object positions (expect 0)")
+                        "the dispatcher (a stopped motion halts at its logged halted_at_s), and compare each call's "
+                        "outcome and end state (base, joints, objects) with the log; exit 1 unless all are exact "
+                        "(within 1e-6)")
     parser.add_argument("--quiet", action="store_true", help="do not print the summary")
     return parser
 
@@ -633,11 +954,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"plot: {out}")
     if args.rerun:
         try:
-            score = rerun(args.file)
+            report = rerun(args.file)
         except RerunError as exc:
             print(f"ctm-mcp-replay: --rerun: {exc}", file=sys.stderr)
             return 3
-        print(f"rerun: largest difference in final object positions: {score:.3e} m")
+        if not report.exact:
+            return 1
     return 0
 
 
