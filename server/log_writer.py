@@ -45,6 +45,9 @@ _log = logging.getLogger("ctm_mcp.server.mcap_log")
 #: Joint velocities (rad/s, and m/s for the base) under this, all of them, mean the robot is still (the same
 #: threshold as ``ctm_mcp.server.replay.MOTION_VEL_EPS``).
 IDLE_VELOCITY = 1e-2
+#: A joint state is decimated only if no position (rad, m; base included) moved by more than this since the last
+#: logged one (replay's ``MOTION_POS_EPS``: what replay does not count as motion).
+IDLE_POSITION_TOLERANCE = 1e-4
 #: An object snapshot is decimated only if no frame in it moved by more than this (m, and quaternion components)
 #: since the last logged one: a skipped snapshot holds nothing the last logged one does not.
 IDLE_POSE_TOLERANCE = 1e-6
@@ -260,7 +263,7 @@ class SessionLog:
         self._telemetry_stopped = False
         self._rotation_failed = False
         self._robot_still = False
-        self._last_js: tuple[float, int] | None = None  # (sim time, number of joints) of the last logged one
+        self._last_js: tuple | None = None  # (sim time, positions + base, still) of the last logged joint state
         self._last_obj: tuple[float, dict[str, tuple[float, ...]], list[tuple]] | None = None
         self._held_js: tuple | None = None  # the latest skipped joint state: (msg, log_ns, mono)
         self._held_obj: tuple | None = None  # the latest skipped snapshot: (tfs, info, log_ns, mono)
@@ -716,10 +719,14 @@ class SessionLog:
 
     # --- decimation
     #
-    # While the robot is still, a joint state (an object snapshot) less than 1 / idle_hz of sim time after the last
-    # logged one is skipped, but the latest skipped one is *held*: it is written after all as soon as the stillness
-    # ends (a moving sample, or a call, a gate decision, a flush, metadata, close), so the last state before any
-    # event is always in the log, also when the caller did not force it. A forced sample replaces the held one.
+    # A joint state is skipped when the robot is still and nothing changed: every velocity under idle_velocity, in
+    # it and in the last logged one, every position (base included) within IDLE_POSITION_TOLERANCE of the last
+    # logged one, and less than 1 / idle_hz of sim time since. So any two consecutive logged samples with skipped
+    # ones between them are still by replay's own test (ctm_mcp.server.replay.motion_intervals): the rates measured
+    # during motion are the full rate. The latest skipped sample is *held*: it is written after all as soon as
+    # anything else is (a moving or drifting sample, a forced one, a call, a gate decision, a flush, metadata,
+    # close), so the state just before any event is in the log even when the caller did not force it. Object
+    # snapshots follow the same scheme, with IDLE_POSE_TOLERANCE on every frame.
 
     def _still(self, msg: Any) -> bool:
         v = getattr(msg, "velocity", None)
@@ -731,32 +738,43 @@ class SessionLog:
                 return False
         return True
 
+    @staticmethod
+    def _pose_of(msg: Any) -> tuple[float | None, ...]:
+        return (*(getattr(msg, "position", None) or ()), getattr(msg, "base_x", None), getattr(msg, "base_y", None),
+                getattr(msg, "base_yaw", None))
+
     def _joint_state(self, msg: Any, log_ns: int, mono: int, flags: int) -> None:
         force = bool(flags & _F_FORCE)
         still = self._still(msg)
         self._robot_still = still
-        t = getattr(msg, "sim_time_s", None)
-        n = len(getattr(msg, "names", None) or ())
         last = self._last_js
-        periodic = still and self._idle_period_s > 0 and not force
-        if (periodic and last is not None and isinstance(t, float) and last[1] == n
-                and 0.0 <= t - last[0] < self._idle_period_s - 1e-6):
-            self._decimated += 1
-            self._held_js = (msg, log_ns, mono)  # the latest skipped one replaces the one before
-            return
-        if periodic or force:
-            self._held_js = None  # the periodic sample, or a forced one, supersedes it: it stays skipped
+        unchanged = False
+        if still and not force and self._idle_period_s > 0 and last is not None and last[2]:
+            pose = self._pose_of(msg)
+            tol = IDLE_POSITION_TOLERANCE
+            unchanged = len(pose) == len(last[1]) and all(
+                (p is None and q is None) or (p is not None and q is not None and abs(p - q) <= tol)
+                for p, q in zip(pose, last[1]))
+        if unchanged:
+            t = getattr(msg, "sim_time_s", None)
+            if isinstance(t, float) and 0.0 <= t - last[0] < self._idle_period_s - 1e-6:
+                self._decimated += 1
+                self._held_js = (msg, log_ns, mono)  # the latest skipped one replaces the one before
+                return
+            self._held_js = None  # the idle rate's periodic sample: the held one stays skipped
         else:
-            self._release_held(objects=False)  # moving again: the last still state before the motion
-        self._emit_joint_state(msg, log_ns, mono, force)
+            self._release_held(objects=False)  # something changed: first the last state before the change
+        self._emit_joint_state(msg, log_ns, mono, force, still)
 
-    def _emit_joint_state(self, msg: Any, log_ns: int, mono: int, force: bool) -> None:
+    def _emit_joint_state(self, msg: Any, log_ns: int, mono: int, force: bool, still: bool | None = None) -> None:
         if self._telemetry_stopped and not force:
             self._suppressed += 1
             return
         t = getattr(msg, "sim_time_s", None)
-        self._last_js = (t, len(getattr(msg, "names", None) or ())) if isinstance(t, float) and math.isfinite(t) \
-            else None
+        if isinstance(t, float) and math.isfinite(t):
+            self._last_js = (t, self._pose_of(msg), self._still(msg) if still is None else still)
+        else:
+            self._last_js = None
         self._write(S.TOPIC_JOINT_STATES, self._encode(msg, log_ns), log_ns, mono, False)
 
     def _release_held(self, *, joints: bool = True, objects: bool = True) -> None:
@@ -765,7 +783,7 @@ class SessionLog:
             msg, log_ns, mono = self._held_js
             self._held_js = None
             self._decimated -= 1
-            self._emit_joint_state(msg, log_ns, mono, False)
+            self._emit_joint_state(msg, log_ns, mono, False, True)
         if objects and self._held_obj is not None:
             tfs, info, log_ns, mono = self._held_obj
             self._held_obj = None
@@ -840,10 +858,10 @@ class SessionLog:
             self._decimated += 2  # both messages
             self._held_obj = (tfs, info_msg, log_ns, mono)
             return
-        if verdict == "periodic" or force:
-            self._held_obj = None
+        if verdict == "periodic":
+            self._held_obj = None  # the idle rate's periodic snapshot: the held one stays skipped
         else:
-            self._release_held(joints=False)  # something moves again: the last still snapshot before it
+            self._release_held(joints=False)  # something changed (or forced): first the last snapshot before it
         self._emit_objects(tfs, info_msg, log_ns, mono, force)
 
     def _write_image(self, args: tuple, log_ns: int, mono: int) -> None:
@@ -1106,4 +1124,5 @@ def install_signal_handlers(
     return uninstall
 
 
-__all__ = ["SessionLog", "install_signal_handlers", "pose_transform", "IDLE_VELOCITY", "IDLE_POSE_TOLERANCE"]
+__all__ = ["SessionLog", "install_signal_handlers", "pose_transform", "IDLE_VELOCITY", "IDLE_POSITION_TOLERANCE",
+           "IDLE_POSE_TOLERANCE"]

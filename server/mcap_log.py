@@ -42,9 +42,11 @@ An episode of the coke task is about 8 MB: joint states at 100 Hz of sim time as
   they are what ``ctm-mcp-replay --rerun`` and the evaluation need, and a few KB per call. Nothing is deleted: the
   oldest parts hold the session's first calls, without which a re-run is impossible.
 * ``idle_hz`` (``--log-idle-hz``, server default 5): while the robot is still (every joint velocity, base included,
-  under 1e-2 rad/s or m/s) joint states are kept at this rate of sim time instead of the full rate, and object
-  snapshots too when, besides, no frame moved by more than 1e-6 since the last one logged (so a skipped snapshot
-  holds nothing new). Counted in :attr:`SessionLog.decimated`. **Forced samples** are never decimated nor stopped:
+  under 1e-2 rad/s or m/s, and no position more than 1e-4 from the last logged sample: what replay does not count
+  as motion) joint states are kept at this rate of sim time instead of the full rate, and object snapshots too when,
+  besides, no frame moved by more than 1e-6 since the last one logged (so a skipped snapshot holds nothing new).
+  The latest skipped sample is written after all as soon as anything else happens (motion, a call, a gate
+  decision), so the state just before every event is in the log. Counted in :attr:`SessionLog.decimated`. **Forced samples** are never decimated nor stopped:
   ``log_joint_state(msg, force=True)`` and ``log_objects(..., force=True)`` for the first state and the state at the
   end of every job, the ones a re-run compares against.
 
@@ -91,6 +93,7 @@ from ctm_mcp.server.log_common import best_compression
 from ctm_mcp.server.log_reader import RawSession, read_raw, read_raw_parts, recover, session_parts
 from ctm_mcp.server.log_writer import (
     IDLE_POSE_TOLERANCE,
+    IDLE_POSITION_TOLERANCE,
     IDLE_VELOCITY,
     SessionLog,
     install_signal_handlers,
@@ -115,7 +118,8 @@ def _main(argv: Sequence[str] | None = None) -> int:
 
 
 __all__ = ["SessionLog", "install_signal_handlers", "pose_transform", "best_compression", "RawSession", "read_raw",
-           "read_raw_parts", "recover", "session_parts", "IDLE_VELOCITY", "IDLE_POSE_TOLERANCE"]
+           "read_raw_parts", "recover", "session_parts", "IDLE_VELOCITY", "IDLE_POSITION_TOLERANCE",
+           "IDLE_POSE_TOLERANCE"]
 
 if __name__ == "__main__":
     raise SystemExit(_main())

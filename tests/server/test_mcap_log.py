@@ -663,9 +663,11 @@ def test_images_are_logged_exactly_as_given(log: SessionLog):
 # ------------------------------------------------------------------------------------------- off the control step
 
 
-def _random_js(i: int, rng: np.random.Generator, *, moving: bool = True, t: float | None = None) -> JointStateMsg:
+def _random_js(i: int, rng: np.random.Generator, *, moving: bool = True, t: float | None = None,
+               position: np.ndarray | None = None) -> JointStateMsg:
     n = len(NAMES)
-    return JointStateMsg(sim_time_s=0.01 * i if t is None else t, names=NAMES, position=rng.random(n),
+    return JointStateMsg(sim_time_s=0.01 * i if t is None else t, names=NAMES,
+                         position=rng.random(n) if position is None else position,
                          velocity=rng.random(n) + 0.1 if moving else np.zeros(n), torque_command=rng.random(n),
                          torque_filtered=rng.random(n), pwm=rng.random(n))
 
@@ -846,9 +848,12 @@ def test_idle_decimation_keeps_motion_forced_samples_and_the_last_still_state(tm
     pose = [0.5, 0.1, 0.8, 1.0, 0.0, 0.0, 0.0]
     sent: list[tuple[float, str]] = []
 
-    def step(i: int, moving: bool, *, force: bool = False, can_moves: bool = False) -> None:
+    rest = rng.random(len(NAMES))
+
+    def step(i: int, moving: bool, *, force: bool = False, can_moves: bool = False, creep: float = 0.0) -> None:
         t = round(0.01 * i, 6)
-        lg.log_joint_state(_random_js(i, rng, moving=moving, t=t), force=force)
+        q = None if moving else rest + creep * i
+        lg.log_joint_state(_random_js(i, rng, moving=moving, t=t, position=q), force=force)
         sent.append((t, "moving" if moving else "still"))
         if i % 5 == 0:  # objects at 20 Hz
             can = [0.5 + (0.001 * i if can_moves else 0.0), *pose[1:]]
@@ -864,6 +869,8 @@ def test_idle_decimation_keeps_motion_forced_samples_and_the_last_still_state(tm
     step(300, False, force=True)  # the end-of-job sample
     for i in range(301, 320):
         step(i, True)
+    for i in range(320, 340):  # velocities under 1e-2 but creeping 5e-5 a sample: every other one is kept
+        step(i, False, creep=5e-5)
     lg.close()
     msgs = _messages(lg.path)
     js = [round(m["sim_time_s"], 6) for m in msgs["/robot/joint_states"]]
@@ -872,8 +879,15 @@ def test_idle_decimation_keeps_motion_forced_samples_and_the_last_still_state(tm
     still_1 = [t for t in js if 1.0 <= t < 1.96]
     assert 4 <= len(still_1) <= 7, still_1  # ~5 Hz instead of 100 Hz
     assert all(b - a >= 0.2 - 1e-6 for a, b in zip(still_1, still_1[1:-1]))
+    creeping = [t for t in js if t >= 3.2]
+    assert len(creeping) >= 9, creeping  # a drift past 1e-4 is logged, with the sample before it
+    # replay's own motion test sees no long gap: every skipped stretch lies between two still, unchanged samples
+    from ctm_mcp.server.replay import joint_state_rate
+
+    rate = joint_state_rate(msgs["/robot/joint_states"])
+    assert rate.min_hz is not None and rate.min_hz >= 99.0, rate.describe()
     obj_t = [round(m["sim_time_s"], 6) for m in msgs["/scene/objects_info"]]
-    snapshots = len(range_t(0.0, 3.2, 0.05))
+    snapshots = len(range_t(0.0, 3.4, 0.05))
     assert lg.decimated == (len(sent) - len(js)) + 2 * (snapshots - len(obj_t)) > 200 and lg.dropped == 0
     assert set(range_t(0.0, 1.0, 0.05)) <= set(obj_t)  # the robot moves: every snapshot
     assert len([t for t in obj_t if 1.0 <= t < 1.96]) <= 7  # still, nothing moves: ~5 Hz
