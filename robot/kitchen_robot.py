@@ -24,6 +24,7 @@ from .model import HANDS, TOUCH_LINKS
 from .motion import Progress, location_of_base, surface_coords
 from .outcome import Reason, SkillOutcome
 from .scene import DEFAULT_SCENE, Scene
+from .scene_spec import RESET_BUDGET_S
 from .sim import Simulation, Snapshot
 from .skills import grasp as grasp_skill
 from .skills import hold as hold_skill
@@ -39,9 +40,6 @@ if TYPE_CHECKING:
     from .sensors import SensorFrame
 
 HAND_CHOICES = ("left", "right", "auto")
-#: Wall-clock budget of one scene rebuild (s). Building a world takes well under a second, plus about 2.5 s for
-#: each object the scene starts holding (it is picked up for real); anything slower is halted and refused.
-RESET_BUDGET_S = 10.0
 
 
 def _finite(name: str, value: Any) -> float:

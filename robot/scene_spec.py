@@ -66,6 +66,9 @@ _SUFFIXES = ("can", "cans", "bag", "bags")
 MAX_SPEC_CHARS = 4000
 MAX_COUNT = 10
 MAX_OBJECTS = 30
+#: Wall-clock budget of one scene rebuild (s). Building a world takes well under a second, plus about 2.5 s for
+#: each object the scene starts holding (it is picked up for real); anything slower is halted and refused.
+RESET_BUDGET_S = 10.0
 
 
 class SceneSpecError(ValueError):

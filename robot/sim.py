@@ -419,6 +419,9 @@ class Simulation:
         self.held = dict(snap.held)
         self._step_count = snap.step_count
         self._saturated_steps = 0
+        # Time went back: an observer due later than one period from now would stay silent until time caught up.
+        for obs in self._observers:
+            obs[1] = min(obs[1], self.time_s + obs[0])
 
     def mark_good(self) -> None:
         """Remember the current state as the one to go back to if the physics diverges."""

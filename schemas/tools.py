@@ -184,7 +184,7 @@ class AssessArgs(_Args):
     """A motion call to judge without running it: the tool and the arguments it would be called with."""
 
     tool: Literal["move_to", "grasp", "place"] = Field(description="The motion tool to assess.")
-    arguments: dict[str, Any] = Field(default_factory=dict,
+    arguments: dict[str, Any] = Field(default_factory=dict, max_length=16,
                                       description="Its arguments, exactly as the tool would take them.")
     wait: bool = Field(default=False, description=_WAIT_DESCRIPTION)
 

@@ -38,6 +38,7 @@ import anyio
 import numpy as np
 from pydantic import BaseModel
 
+from ctm_mcp.robot.scene_spec import RESET_BUDGET_S
 from ctm_mcp.schemas import log as L
 from ctm_mcp.schemas import tools as T
 from ctm_mcp.server.gate import GateVerdict, MotionGate, NoGate
@@ -208,7 +209,7 @@ class Dispatcher:
 
     def __init__(self, robot: Any, thread: RobotThread, *, log: Any | None = None, gate: MotionGate | None = None,
                  scene_text: str | None = None, seed: int | None = None,
-                 joint_period_s: float = JOINT_PERIOD_S) -> None:
+                 joint_period_s: float = JOINT_PERIOD_S, reset_budget_s: float | None = RESET_BUDGET_S) -> None:
         self.robot = robot
         self.thread = thread
         self.log = log  # a SessionLog or None
@@ -225,6 +226,7 @@ class Dispatcher:
         self._seed = seed
         self._telemetry_errors: set[str] = set()
         self.joint_period_s = joint_period_s
+        self._reset_budget = reset_budget_s   # wall-clock budget of a scene rebuild; None: none (the re-run)
 
     # ------------------------------------------------------------------------------------------- lifecycle
 
@@ -237,7 +239,7 @@ class Dispatcher:
         self.robot.add_observer(SCENE_PERIOD_S, self._on_scene_tick)
         self._scene_text = getattr(self.robot, "scene_text", self._scene_text)
         self._seed = int(getattr(self.robot, "seed", self._seed or 0))
-        self._snapshot(log=True)
+        self._end_of_job_sample()        # the start state, at full fidelity
 
     def shutdown(self) -> None:
         """Halt whatever runs and stop the robot thread (blocking; for the end of the process)."""
@@ -272,15 +274,19 @@ class Dispatcher:
 
     # ------------------------------------------------------------------------------------------- call records
 
+    def _now_ns(self) -> int:
+        """Wall time on the log's clock (its monotonic-anchored time), so call spans order with the messages."""
+        return self.log.log_time_ns() if self.log is not None else time.time_ns()
+
     def begin_call(self, tool: str, arguments: dict[str, Any]) -> CallTrace:
-        return CallTrace(next(self._call_ids), tool, dict(arguments or {}), time.time_ns(), self._sim_time_s)
+        return CallTrace(next(self._call_ids), tool, dict(arguments or {}), self._now_ns(), self._sim_time_s)
 
     def end_call(self, trace: CallTrace, result: dict[str, Any] | None, is_error: bool, error: str | None) -> None:
         if self.log is None:
             return
         self.log.log_call(L.CallRecord(
             call_id=trace.call_id, tool=trace.tool, arguments=trace.arguments, result=result, is_error=is_error,
-            error=error, wall_time_ns=L.WallSpanNs(start=trace.wall_start_ns, end=time.time_ns()),
+            error=error, wall_time_ns=L.WallSpanNs(start=trace.wall_start_ns, end=self._now_ns()),
             sim_time_s=L.SimSpanS(start=trace.sim_start_s, end=self._sim_time_s),
         ))
 
@@ -289,12 +295,12 @@ class Dispatcher:
     # The observers run inside the control loop: whatever goes wrong in them is logged (once) and swallowed, so
     # telemetry can never break a motion.
 
-    def _on_joint_tick(self, robot: Any) -> None:
+    def _on_joint_tick(self, robot: Any, force: bool = False) -> None:
         try:
             sample = robot.joint_state_sample()
             self._sim_time_s = _float(sample.get("sim_time_s"), self._sim_time_s)
             if self.log is not None:
-                self.log.log_joint_state(_joint_state(sample))
+                self.log.log_joint_state(_joint_state(sample), force=force)
         except Exception:
             self._telemetry_failed("joint state")
 
@@ -309,7 +315,7 @@ class Dispatcher:
             self._telemetry_errors.add(what)
             _log.exception("telemetry (%s) failed; the motion carries on", what)
 
-    def _snapshot(self, *, log: bool) -> None:
+    def _snapshot(self, *, log: bool, force: bool = False) -> None:
         """Read the scene and the robot state (robot thread): the cache queries use during a motion, and the log."""
         robot = self.robot
         self._sim_time_s = _float(robot.sim_time_s, self._sim_time_s)
@@ -318,12 +324,13 @@ class Dispatcher:
         if log and self.log is not None:
             base_pose = [_float(v) for v in robot.pelvis_pose()]
             self.log.log_objects(robot.object_poses(), self._sim_time_s, base_pose=base_pose,
-                                 info=robot.object_info())
+                                 info=robot.object_info(), force=force)
 
     def _end_of_job_sample(self) -> None:
-        """One joint state and one object snapshot when a job ends, so the log holds the final state."""
-        self._on_joint_tick(self.robot)
-        self._snapshot(log=True)
+        """One joint state and one object snapshot when a job ends (and at the start), at full fidelity: never
+        decimated or dropped, they are what ``--rerun`` compares each call's end state against."""
+        self._on_joint_tick(self.robot, force=True)
+        self._snapshot(log=True, force=True)
 
     # ------------------------------------------------------------------------------------------- reports
 
@@ -719,7 +726,7 @@ class Dispatcher:
         scene = args.scene if args.scene is not None else self._scene_text
         seed = args.seed if args.seed is not None else int(self._seed or 0)
         try:
-            self.robot.reset(scene, seed)
+            self.robot.reset(scene, seed, budget_s=self._reset_budget)
             reset_gate = getattr(self.gate, "reset", None)
             if reset_gate is not None:
                 reset_gate()          # a new world: the thinking starts over

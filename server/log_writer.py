@@ -64,6 +64,25 @@ _F_KEEP = 1  # not telemetry: never dropped for a full queue unless past the sec
 _F_FLUSH = 2  # flush to the OS right after writing
 _F_FORCE = 4  # a forced (full-fidelity) sample: never decimated, never stopped by the total cap
 
+#: Periodic joint states are written rounded to this many decimals (1 µrad, 1 µrad/s, 1 µN m, 1e-6 duty): JSON
+#: then carries about 8 characters a number instead of 18, a quarter of the bytes, far below what any joint
+#: sensor resolves. Forced samples (the start state and the end of every job, which ``--rerun`` compares to
+#: 1e-6) keep full double precision.
+PERIODIC_DECIMALS = 6
+_ROUNDED_ARRAYS = ("position", "velocity", "torque_command", "torque_filtered", "pwm")
+
+
+def _rounded_joint_state(msg: Any) -> Any:
+    def r(v: Any) -> Any:
+        return round(v, PERIODIC_DECIMALS) if isinstance(v, float) and math.isfinite(v) else v
+
+    try:
+        update = {k: [r(v) for v in getattr(msg, k)] for k in _ROUNDED_ARRAYS if getattr(msg, k, None)}
+        update.update({k: r(getattr(msg, k)) for k in ("base_x", "base_y", "base_yaw") if hasattr(msg, k)})
+        return msg.model_copy(update=update)
+    except Exception:  # a message of another shape: write it as it is
+        return msg
+
 
 def _utc_stamp(ns: int) -> str:
     t = _dt.datetime.fromtimestamp(ns / 1e9, tz=_dt.timezone.utc)
@@ -775,6 +794,8 @@ class SessionLog:
             self._last_js = (t, self._pose_of(msg), self._still(msg) if still is None else still)
         else:
             self._last_js = None
+        if not force:
+            msg = _rounded_joint_state(msg)
         self._write(S.TOPIC_JOINT_STATES, self._encode(msg, log_ns), log_ns, mono, False)
 
     def _release_held(self, *, joints: bool = True, objects: bool = True) -> None:

@@ -780,7 +780,8 @@ async def _rerun(rec: SessionRecording, say: Any, tolerance: float) -> RerunRepo
             robot = thread.call(KitchenRobot, scene, int(seed))
         except (SceneSpecError, RobotError, ValueError) as exc:
             raise RerunError(f"cannot rebuild the recorded scene {scene!r} (seed {seed}): {exc}") from None
-        dispatcher = Dispatcher(robot, thread, scene_text=robot.scene_text, seed=robot.seed)
+        # No wall-clock budget on rebuilds: a re-run on a loaded machine must not refuse a reset the log holds.
+        dispatcher = Dispatcher(robot, thread, scene_text=robot.scene_text, seed=robot.seed, reset_budget_s=None)
         logged = _LoggedStates(rec)
 
         def state_now() -> tuple[dict[str, Any], dict[str, list[float]]]:

@@ -169,10 +169,7 @@ def test_a_reset_can_be_cancelled_and_the_old_world_stays(session):
 
 
 def test_a_reset_over_its_budget_is_refused(session, monkeypatch):
-    from ctm_mcp.robot import kitchen_robot
-
-    monkeypatch.setattr(kitchen_robot, "RESET_BUDGET_S", 0.3)
-    monkeypatch.setattr(type(session.robot).reset, "__defaults__", (None, 0, 0.3))
+    monkeypatch.setattr(session.dispatcher, "_reset_budget", 0.3)   # the server's budget is 10 s
     before = _scene(session)
     t0 = time.perf_counter()
     r = _calls(session, ("reset_scene", {"scene": "water bottle in right hand"}))[0]

@@ -719,7 +719,9 @@ def test_log_calls_never_wait_for_a_stalled_disk(tmp_path: Path):
     written = len(got["/robot/joint_states"])
     assert written == counts["/robot/joint_states"] and written + lg.dropped == 3001 - counts["/mcp/calls"]
     sent = {round(m.sim_time_s, 6): list(m.position) for m in msgs}
-    assert all(m["position"] == sent[round(m["sim_time_s"], 6)] for m in got["/robot/joint_states"])  # intact
+    # intact (periodic samples are written to 1e-6: PERIODIC_DECIMALS)
+    assert all(max((abs(a - b) for a, b in zip(m["position"], sent[round(m["sim_time_s"], 6)], strict=True)),
+                   default=0.0) <= 5e-7 for m in got["/robot/joint_states"])
 
 
 def test_close_writes_everything_queued(tmp_path: Path):
@@ -739,6 +741,25 @@ def test_close_writes_everything_queued(tmp_path: Path):
     assert [s for s, _ in js] == list(range(1, n + 1))
     assert [t for _, t in js] == pytest.approx([0.01 * i for i in range(n)])
     assert len(_messages(lg.path)["/mcp/calls"]) == 20
+
+
+def test_periodic_joint_states_are_rounded_and_forced_ones_exact(tmp_path: Path):
+    from ctm_mcp.server.log_writer import PERIODIC_DECIMALS
+
+    lg = SessionLog.open(tmp_path, {})
+    rng = np.random.default_rng(5)
+    periodic, forced = _random_js(1, rng), _random_js(2, rng)
+    lg.log_joint_state(periodic)
+    lg.log_joint_state(forced, force=True)
+    lg.close()
+    got = _messages(lg.path)["/robot/joint_states"]
+    assert len(got) == 2
+    for field in ("position", "velocity", "torque_command"):
+        sent, logged = getattr(periodic, field), got[0][field]
+        assert logged == [round(v, PERIODIC_DECIMALS) for v in sent] and logged != sent
+        assert got[1][field] == getattr(forced, field)       # bit for bit: what --rerun compares against
+    # the rounding is what makes periodic telemetry small: about a quarter of the bytes
+    assert len(json.dumps(got[0])) < 0.6 * len(json.dumps(got[1]))
 
 
 def test_log_time_is_monotonic_across_a_wall_clock_jump(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
