@@ -46,8 +46,10 @@ _log = logging.getLogger("ctm_mcp.server.mcap_log")
 #: threshold as ``ctm_mcp.server.replay.MOTION_VEL_EPS``).
 IDLE_VELOCITY = 1e-2
 #: A joint state is decimated only if no position (rad, m; base included) moved by more than this since the last
-#: logged one (replay's ``MOTION_POS_EPS``: what replay does not count as motion).
-IDLE_POSITION_TOLERANCE = 1e-4
+#: logged one: half of replay's ``MOTION_POS_EPS``, so two logged samples on either side of a skipped run never
+#: read as motion to replay, the 1e-6 rounding of periodic samples included (a slow creep is logged before it
+#: adds up to what replay counts).
+IDLE_POSITION_TOLERANCE = 5e-5
 #: An object snapshot is decimated only if no frame in it moved by more than this (m, and quaternion components)
 #: since the last logged one: a skipped snapshot holds nothing the last logged one does not.
 IDLE_POSE_TOLERANCE = 1e-6

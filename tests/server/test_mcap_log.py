@@ -901,7 +901,7 @@ def test_idle_decimation_keeps_motion_forced_samples_and_the_last_still_state(tm
     assert 4 <= len(still_1) <= 7, still_1  # ~5 Hz instead of 100 Hz
     assert all(b - a >= 0.2 - 1e-6 for a, b in zip(still_1, still_1[1:-1]))
     creeping = [t for t in js if t >= 3.2]
-    assert len(creeping) >= 9, creeping  # a drift past 1e-4 is logged, with the sample before it
+    assert len(creeping) >= 9, creeping  # a drift past 5e-5 is logged, with the sample before it
     # replay's own motion test sees no long gap: every skipped stretch lies between two still, unchanged samples
     from ctm_mcp.server.replay import joint_state_rate
 
