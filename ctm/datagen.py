@@ -8,13 +8,18 @@ plausible plan, so later calls see the robot holding things and standing elsewhe
 The calls mix the steps of plausible plans with deliberately bad ones: objects out of reach (``at back``), objects
 at another location, goals inside the furniture or outside the room, grasps with full hands, places with empty
 ones, and near-limit loads (an object made several times heavier for one grasp).
+
+The scenes run as Ray tasks (:mod:`ctm_mcp.cluster`): locally one per core, or across a cluster
+(``--ray-address``). A scene is a function of (base seed, scene id) alone (:func:`scene_seed`), whichever worker
+runs it and in whatever order, and the dataset lists the scenes by id, so the arrays are the same for any number of
+workers. A worker that dies is rerun (up to ``MAX_RETRIES`` times); a scene that still fails fails the run.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
-import multiprocessing as mp
+import sys
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -137,8 +142,15 @@ def _run(robot: Any, tool: str, args: dict[str, Any]) -> Any:
     return robot.place(args["location"], args.get("hand", "auto"))
 
 
+def scene_seed(base_seed: int, scene_id: int) -> int:
+    """The seed of scene ``scene_id``'s world (object placement) under ``base_seed``: a function of the two ids
+    alone. With base seed 0 it is the scene id, as it was before base seeds entered it."""
+    return (int(base_seed) * 1_000_003 + int(scene_id)) % (2**31)
+
+
 def generate_scene(scene_id: int, calls: int, base_seed: int) -> SceneReport:
-    """One scene's session of labelled calls (deterministic in ``scene_id`` and ``base_seed``)."""
+    """One scene's session of labelled calls (deterministic in ``scene_id`` and ``base_seed``: its call draws come
+    from ``default_rng([base_seed, scene_id])`` and its world from :func:`scene_seed`)."""
     from ctm_mcp.ctm.sensors import pack_rgbd
     from ctm_mcp.robot import KitchenRobot, RobotError
 
@@ -147,7 +159,7 @@ def generate_scene(scene_id: int, calls: int, base_seed: int) -> SceneReport:
     spec = random_scene(rng)
     report = SceneReport(scene_id, spec)
     try:
-        robot = KitchenRobot(spec, seed=scene_id)
+        robot = KitchenRobot(spec, seed=scene_seed(base_seed, scene_id))
     except (RobotError, ValueError):
         report.wall_s = time.perf_counter() - started
         return report
@@ -186,29 +198,57 @@ def generate_scene(scene_id: int, calls: int, base_seed: int) -> SceneReport:
     return report
 
 
-def _worker(job: tuple[int, int, int]) -> SceneReport:
+def _scene_job(scene_id: int, calls: int, base_seed: int) -> SceneReport:
+    """A Ray task: one scene, on one CPU (torch on one thread, so that one worker per core fills the cores)."""
     import torch
 
     torch.set_num_threads(1)
-    return generate_scene(*job)
+    return generate_scene(scene_id, calls, base_seed)
 
 
-def generate(n_scenes: int, calls_per_scene: int, seed: int, workers: int, out: Path,
-             progress: bool = True) -> dict[str, Any]:
-    """Generate ``n_scenes`` scenes' worth of examples with ``workers`` processes and write the dataset."""
+def generate_reports(n_scenes: int, calls_per_scene: int, seed: int, workers: int | None = None,
+                     progress: bool = True, ray_address: str | None = None) -> tuple[list[SceneReport], int]:
+    """Every scene's report, in scene-id order, from Ray tasks (at most ``workers`` at once; default one per CPU of
+    the cluster), and how many ran at once. A scene whose worker died more than ``MAX_RETRIES`` times, or that
+    raised, stops the run with a :class:`RuntimeError` naming it."""
+    import ray
     from tqdm import tqdm
 
-    from .dataset import write_dataset
+    from ctm_mcp.cluster import MAX_RETRIES, ray_session, runtime_env, worker_count
 
     jobs = [(scene_id, calls_per_scene, seed) for scene_id in range(n_scenes)]
     reports: list[SceneReport] = []
-    started = time.perf_counter()
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(workers) as pool:
-        for report in tqdm(pool.imap_unordered(_worker, jobs), total=len(jobs), disable=not progress,
-                           desc="scenes", unit="scene"):
-            reports.append(report)
+    with ray_session(ray_address):
+        task = ray.remote(_scene_job).options(num_cpus=1, max_retries=MAX_RETRIES, runtime_env=runtime_env())
+        limit = worker_count(workers, len(jobs))
+        todo = list(reversed(jobs))
+        pending: dict[Any, tuple[int, int, int]] = {}
+        with tqdm(total=len(jobs), disable=not progress, desc="scenes", unit="scene") as bar:
+            while todo or pending:
+                while todo and len(pending) < limit:      # at most `limit` scenes in flight: --workers caps it
+                    job = todo.pop()
+                    pending[task.remote(*job)] = job
+                (ref,), _ = ray.wait(list(pending), num_returns=1)
+                job = pending.pop(ref)
+                try:
+                    reports.append(ray.get(ref))
+                except ray.exceptions.RayError as exc:
+                    for other in pending:
+                        ray.cancel(other, force=True)
+                    raise RuntimeError(f"scene {job[0]} failed (a dead worker is rerun up to {MAX_RETRIES} times): "
+                                       f"{type(exc).__name__}: {exc}") from exc
+                bar.update(1)
     reports.sort(key=lambda r: r.scene_id)
+    return reports, limit
+
+
+def generate(n_scenes: int, calls_per_scene: int, seed: int, workers: int | None, out: Path,
+             progress: bool = True, ray_address: str | None = None) -> dict[str, Any]:
+    """Generate ``n_scenes`` scenes' worth of examples on Ray (:func:`generate_reports`) and write the dataset."""
+    from .dataset import write_dataset
+
+    started = time.perf_counter()
+    reports, used = generate_reports(n_scenes, calls_per_scene, seed, workers, progress, ray_address)
     examples = [e for r in reports for e in r.examples]
     if not examples:
         raise RuntimeError("no examples were generated")
@@ -218,7 +258,8 @@ def generate(n_scenes: int, calls_per_scene: int, seed: int, workers: int, out: 
         label=np.array([e.label for e in examples]), scene_id=np.array([e.scene_id for e in examples]),
     )
     summary = {
-        "examples": len(examples), "scenes": n_scenes, "wall_s": round(time.perf_counter() - started, 1),
+        "examples": len(examples), "scenes": n_scenes, "workers": used,
+        "wall_s": round(time.perf_counter() - started, 1),
         "labels": dict(Counter(OUTCOMES[e.label] for e in examples)),
         "reasons": dict(Counter(e.reason for e in examples)),
         "tools": dict(Counter(e.tool for e in examples)),
@@ -233,10 +274,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenes", type=int, default=200)
     p.add_argument("--calls", type=int, default=20, help="calls tried per scene")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--workers", type=int, default=None,
+                   help="scenes at once (Ray workers); default one per CPU of the Ray cluster (locally: per core)")
+    p.add_argument("--ray-address", default=None, metavar="ADDRESS",
+                   help="join this Ray cluster (e.g. HEAD:6379) instead of starting Ray on this machine")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
-    summary = generate(args.scenes, args.calls, args.seed, args.workers, args.out, not args.no_progress)
+    if args.workers is not None and args.workers < 1:
+        p.error("--workers must be at least 1")
+    try:
+        summary = generate(args.scenes, args.calls, args.seed, args.workers, args.out, not args.no_progress,
+                           args.ray_address)
+    except RuntimeError as exc:
+        print(f"ctm-mcp-datagen: error: {exc}", file=sys.stderr)
+        return 1
     print(__import__("json").dumps(summary, indent=2))
     return 0
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -255,7 +256,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--data-out", type=Path, help="where a generated dataset goes (default: beside --out)")
     p.add_argument("--scenes", type=int, default=200, help="scenes to generate")
     p.add_argument("--calls", type=int, default=20, help="calls tried per generated scene")
-    p.add_argument("--workers", type=int, default=2, help="simulation processes for generation")
+    p.add_argument("--workers", type=int, default=None,
+                   help="scenes generated at once (Ray workers); default one per CPU of the Ray cluster")
+    p.add_argument("--ray-address", default=None, metavar="ADDRESS",
+                   help="generate on this Ray cluster (e.g. HEAD:6379) instead of starting Ray on this machine")
     p.add_argument("--seed", type=int, default=0, help="seed of the generated scenes")
     p.add_argument("--out", required=True, type=Path, help="weights file to write (.pt)")
     p.add_argument("--config", type=Path, help="CTM config file (JSON or TOML)")
@@ -282,7 +286,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         from .datagen import generate
 
         data_path = args.data_out or args.out.with_name(args.out.stem + "_data.npz")
-        summary = generate(args.scenes, args.calls, args.seed, args.workers, data_path, not args.no_progress)
+        try:
+            summary = generate(args.scenes, args.calls, args.seed, args.workers, data_path, not args.no_progress,
+                               args.ray_address)
+        except RuntimeError as exc:       # a scene failed for good (its worker died past the retries, or it raised)
+            print(f"ctm-mcp-train: error: data generation failed: {exc}", file=sys.stderr)
+            return 1
         print(json.dumps(summary, indent=2))
     data = GateDataset.load(data_path, config)
     train_idx, test_idx = split_by_scene(data.scene_id, args.test_fraction, args.split_seed)

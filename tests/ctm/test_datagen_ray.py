@@ -1,0 +1,121 @@
+"""The gate's data generation on Ray: the real simulation, on one local Ray shared by the module's tests.
+
+A tiny dataset (3 scenes x 2 calls) comes out the same, array for array, from one worker and from two; and again
+when a worker's process is killed in the middle of a scene (Ray reruns the scene).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from ctm_mcp.ctm.datagen import generate, scene_seed
+
+SCENES, CALLS, SEED = 3, 2, 0
+
+
+@pytest.fixture(scope="module")
+def local_ray() -> Any:
+    """One local Ray (two CPUs, whatever the machine) for the module; generate() uses it and leaves it up."""
+    import ray
+
+    from ctm_mcp.cluster import init_ray
+
+    if ray.is_initialized():
+        yield ray
+        return
+    init_ray(num_cpus=2)
+    yield ray
+    ray.shutdown()
+
+
+def _arrays(path: Path) -> dict[str, np.ndarray]:
+    with np.load(path) as data:
+        return {k: data[k] for k in data.files}
+
+
+def _assert_same(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> None:
+    assert sorted(a) == sorted(b)
+    for key in a:
+        assert a[key].dtype == b[key].dtype and a[key].shape == b[key].shape, key
+        assert np.array_equal(a[key], b[key]), key
+
+
+@pytest.fixture(scope="module")
+def one_worker(local_ray: Any, tmp_path_factory: pytest.TempPathFactory) -> dict[str, np.ndarray]:
+    out = tmp_path_factory.mktemp("datagen-1") / "data.npz"
+    summary = generate(SCENES, CALLS, SEED, 1, out, progress=False)
+    assert summary["workers"] == 1 and json.loads(out.with_suffix(".json").read_text())["examples"] > 0
+    return _arrays(out)
+
+
+def test_scene_seeds_are_a_function_of_the_base_seed_and_the_scene_id() -> None:
+    assert [scene_seed(0, i) for i in range(4)] == [0, 1, 2, 3]          # seed 0: the scene id, as before
+    seeds = {scene_seed(b, i) for b in range(3) for i in range(50)}
+    assert len(seeds) == 150 and all(0 <= s < 2**31 for s in seeds)
+
+
+def test_two_workers_give_the_one_worker_arrays(one_worker: dict[str, np.ndarray], tmp_path: Path) -> None:
+    out = tmp_path / "data.npz"
+    summary = generate(SCENES, CALLS, SEED, 2, out, progress=False)
+    assert summary["workers"] == 2
+    two = _arrays(out)
+    _assert_same(one_worker, two)
+    assert list(two["scene_id"]) == sorted(two["scene_id"])       # listed by scene id, not by arrival
+
+
+def _descendants(root: int) -> list[int]:
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                ppid = int(Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(ppid, []).append(int(entry))
+    found, stack = [], [root]
+    while stack:
+        for child in children.get(stack.pop(), []):
+            found.append(child)
+            stack.append(child)
+    return found
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def test_a_worker_killed_mid_scene_is_rerun_and_nothing_changes(one_worker: dict[str, np.ndarray],
+                                                                 tmp_path: Path) -> None:
+    killed: list[int] = []
+
+    def killer() -> None:
+        # a worker of this process's Ray while it runs a scene (Ray titles it after the task)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            busy = [p for p in _descendants(os.getpid()) if _cmdline(p).startswith("ray::_scene_job")]
+            if busy:
+                time.sleep(0.5)
+                os.kill(busy[0], signal.SIGKILL)
+                killed.append(busy[0])
+                return
+            time.sleep(0.05)
+
+    thread = threading.Thread(target=killer, daemon=True)
+    thread.start()
+    out = tmp_path / "data.npz"
+    generate(SCENES, CALLS, SEED, 2, out, progress=False)
+    thread.join(timeout=5)
+    assert killed, "no worker was found to kill"
+    _assert_same(one_worker, _arrays(out))
