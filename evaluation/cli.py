@@ -1,8 +1,12 @@
 """``ctm-mcp-eval``: run the SayCan tasks through the MCP server and report honest metrics.
 
-    ctm-mcp-eval --planner oracle --gate off --epochs 1 --workers 2            # all 101 tasks, the gold plans
+    ctm-mcp-eval --planner oracle --gate off --epochs 1                        # all 101 tasks, the gold plans
     ctm-mcp-eval --planner saycan --gate shadow --epochs 9 --seed 0 --family "NL Nouns"
-    ctm-mcp-eval --planner random --gate on --tasks 2,9,97 --out results/random-on
+    ctm-mcp-eval --planner random --gate on --tasks 2,9,97 --workers 1 --out results/random-on
+    ctm-mcp-eval --planner oracle --gate on --epochs 9 --ray-address HEAD:6379  # across a Ray cluster
+
+The episodes run on Ray: locally one worker (one server process) per core, ``--workers N`` at most, or across the
+cluster ``--ray-address`` joins (see the README). The records do not depend on the number of workers.
 
 Writes into ``--out`` (default ``eval-runs/<planner>-gate-<gate>-<time>``): ``episodes.json`` (every episode's
 record and trace), ``report.md`` (a table per family with 95% intervals, the failed calls, the unsolved tasks),
@@ -46,7 +50,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tasks", default=None, metavar="FILE_OR_IDS",
                    help="only these task ids: '2,9,97', '1-15', or a file with ids (commas, spaces or lines)")
     p.add_argument("--out", type=Path, default=None, help="output directory (default eval-runs/<name>-<time>)")
-    p.add_argument("--workers", type=int, default=1, help="server processes in parallel (one per core)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="Ray workers (each one server process) at once; default one per CPU of the Ray cluster "
+                   "(locally: one per core)")
+    p.add_argument("--ray-address", default=None, metavar="ADDRESS",
+                   help="join this Ray cluster (e.g. HEAD:6379, after `ray start --head`) instead of starting Ray "
+                   "on this machine")
     p.add_argument("--affordance", choices=("auto", "gate", "symbolic"), default="auto",
                    help="saycan only: the 'can' (auto: the gate's assess when the server has a gate, else symbolic)")
     p.add_argument("--server-log-dir", type=Path, default=None, metavar="DIR",
@@ -89,7 +98,7 @@ def _duration(seconds: float) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.epochs < 1 or args.workers < 1:
+    if args.epochs < 1 or (args.workers is not None and args.workers < 1):
         parser.error("--epochs and --workers must be at least 1")
     try:
         ids = parse_task_ids(args.tasks) if args.tasks else None
@@ -102,11 +111,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     out: Path = args.out or Path("eval-runs") / f"{args.planner}-gate-{args.gate}-{stamp}"
     out.mkdir(parents=True, exist_ok=True)
     config = RunConfig(planner=args.planner, gate=args.gate, tasks=tasks, epochs=args.epochs, seed=args.seed,
-                       workers=args.workers, server_log_dir=args.server_log_dir or out / "server-logs", affordance=args.affordance,
-                       server_args=tuple(args.server_arg))
+                       workers=args.workers, server_log_dir=args.server_log_dir or out / "server-logs",
+                       affordance=args.affordance, server_args=tuple(args.server_arg), ray_address=args.ray_address)
     command = " ".join([PROG, *map(shlex.quote, sys.argv[1:] if argv is None else argv)])
     print(f"{PROG}: {len(tasks)} tasks × {args.epochs} epochs, planner {args.planner}, gate {args.gate}, "
-          f"{args.workers} worker(s) -> {out}", file=sys.stderr, flush=True)
+          f"{f'{args.workers} worker(s)' if args.workers else 'a worker per CPU'} on Ray"
+          f"{' at ' + args.ray_address if args.ray_address else ''} -> {out}", file=sys.stderr, flush=True)
     try:
         result = run(config, progress=not args.no_progress)
     except Exception as exc:   # the servers could not start, the embedder is missing, ...
@@ -129,7 +139,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     full = estimate_wall_time_s(result, 101 * 9)
     print(f"{PROG}: {len(result.episodes)} episodes, goal held in {solved}; wall time {_duration(result.wall_time_s)} "
           f"({result.server_restarts} server restarts); 101 × 9 episodes at this rate: about {_duration(full)} with "
-          f"{args.workers} worker(s)")
+          f"{result.workers} worker(s)")
     for path in (*(out / name for name in (EPISODES_FILE, REPORT_FILE, PLOT_FILE, SUMMARY_FILE)),
                  config.server_log_dir):
         print(f"  {path}")

@@ -2,7 +2,8 @@
 
 A few short tasks run through ``ctm-mcp-eval`` (the oracle, gate off), and the metrics in its outputs are checked
 against the episodes it recorded, and the episodes against the server's own MCAP log. The random and SayCan
-planners each run one short episode.
+planners each run one short episode. The runs share one local Ray (``local_ray``); worker counts are compared in
+``test_ray_runner.py``.
 """
 
 from __future__ import annotations
@@ -20,6 +21,21 @@ from ctm_mcp.evaluation.tasks import get_task, load_eval_tasks
 from ctm_mcp.server.replay import read_session
 
 ORACLE_TASKS = (97, 87, 2)   # move_to table; grasp coke; the four-step coke delivery
+
+
+@pytest.fixture(scope="module", autouse=True)
+def local_ray() -> object:
+    """One local Ray for the module's runs (each run would otherwise start and stop its own: seconds each)."""
+    import ray
+
+    from ctm_mcp.cluster import init_ray
+
+    if ray.is_initialized():
+        yield ray
+        return
+    init_ray(num_cpus=2)
+    yield ray
+    ray.shutdown()
 
 
 @pytest.fixture(scope="module")
