@@ -19,6 +19,11 @@ Synchrony restarts at zero each decision: it is the evidence for *this* call, an
 accumulator would let the previous call's evidence outvote the current one. What persists is the neuron state and
 its history. ``commit=False`` (the SayCan affordance query) touches nothing, so asking is free of side effects; it
 draws the same branch noise the next committed decision will, so a query and the decision that follows agree.
+
+The arithmetic of steps 1, 2 and 5 runs on the fast path of ``fast.py`` (weight-derived constants computed once,
+fused ops, one conversion to Python per slab); ``CTMGate(fast=False)`` runs it module by module, the reference the
+fast path is tested against (``tests/ctm/test_fast_path.py``). The loop here, the deadline and the halting rule are
+the same for both.
 """
 
 from __future__ import annotations
@@ -32,7 +37,7 @@ import torch
 from .affect import CertaintyModulator
 from .branches import ThoughtState
 from .config import OUTCOMES, CTMConfig
-from .consensus import consensus_merge
+from .fast import FastRun, InferencePlan, ReferenceRun, SlabRead
 from .model import ContinuousThoughtMachine
 from .sensors import GateInputs
 from .verdict import SlabTrace, Verdict
@@ -44,22 +49,29 @@ class _SlabRecord:
 
     slab: int
     ticks: int
-    sync: torch.Tensor      # (P,) S_merged
-    logits: torch.Tensor    # (C,)
+    read: SlabRead          # the slab's read-out (the merged neuron state is formed from it only when committed)
+    index: int              # the example's row in it
     certainty: float
     epsilon: float
-    affect: torch.Tensor    # (8,)
     best_branch: int
-    z: torch.Tensor | None = None        # (D,) merged neuron state, kept when the decision may commit
-    history: torch.Tensor | None = None  # (D, M)
+
+    @property
+    def logits(self) -> torch.Tensor:   # (C,)
+        return self.read.logits[self.index]
+
+    @property
+    def affect(self) -> torch.Tensor:   # (8,)
+        return self.read.affect[self.index]
 
 
 class CTMGate:
     """A session's thinking layer: one CTM, its persistent thought state and its timeout cache."""
 
-    def __init__(self, model: ContinuousThoughtMachine | None = None, config: CTMConfig | None = None) -> None:
+    def __init__(self, model: ContinuousThoughtMachine | None = None, config: CTMConfig | None = None, *,
+                 fast: bool = True) -> None:
         """``model`` defaults to an untrained one built from ``config``. ``config`` may change the runtime fields
-        (ε0, α, ε_cap, γ, timeout) of the model's config, nothing else."""
+        (ε0, α, ε_cap, γ, timeout) of the model's config, nothing else. ``fast=False`` computes every decision
+        module by module (``fast.ReferenceRun``), the reference the fast path is tested against."""
         if model is None:
             model = ContinuousThoughtMachine(config or CTMConfig())
         if config is not None:
@@ -70,19 +82,22 @@ class CTMGate:
         self.model = model.eval()
         self.config = config or model.config
         self.modulator = CertaintyModulator(self.config)
+        self._fast = fast
+        self._plan: InferencePlan | None = None
         self._warm_up()
         self.reset()
 
     @classmethod
-    def from_weights(cls, path: str | Path, config: CTMConfig | None = None) -> CTMGate:
+    def from_weights(cls, path: str | Path, config: CTMConfig | None = None, *, fast: bool = True) -> CTMGate:
         """Load a weights file (``weights.load_weights``: refuses a missing, corrupted or mismatched file)."""
         from .weights import load_weights
 
-        return cls(load_weights(path, config), config)
+        return cls(load_weights(path, config), config, fast=fast)
 
     def _warm_up(self) -> None:
         """One throw-away dry run: PyTorch's first call of each operator costs some 0.3 s of one-off setup, which
-        would otherwise make the session's first real decision miss its deadline."""
+        would otherwise make the session's first real decision miss its deadline. It also builds the inference
+        plan (the weight-derived constants) and the batch-1 buffers."""
         self.reset()
         self.affordance(GateInputs.random(self.config, 1, torch.Generator().manual_seed(0)), deadline_s=float("inf"))
 
@@ -118,23 +133,26 @@ class CTMGate:
         would this succeed"), without advancing anything. Each example halts on its own."""
         return self._think(inputs, deadline_s, commit=False)
 
+    def plan(self) -> InferencePlan:
+        """The weight-derived constants of a decision (``fast.InferencePlan``), rebuilt when the weights changed."""
+        plan = self._plan
+        if plan is None or not plan.is_current(self.model, self.modulator):
+            plan = self._plan = InferencePlan(self.model, self.modulator, fast=self._fast)
+        return plan
+
     def _think(self, inputs: GateInputs, deadline_s: float | None, commit: bool) -> list[Verdict]:
         t0 = time.perf_counter()
         t_end = t0 + (self.config.timeout_s if deadline_s is None else deadline_s)
-        cfg, model = self.config, self.model
+        cfg = self.config
         inputs.check(cfg)
         n, k, length = inputs.batch_size, cfg.n_branches, cfg.ticks_per_slab
-        keep_state = commit  # only a committing decision needs the merged neuron state
+        plan = self.plan()
 
-        f = model.encode(inputs)                                             # (B, 256)
-        ctx = model.context(f)
+        f = plan.encode(inputs)                                              # (B, 256)
         # Noise seeded by the count of committed decisions: reproducible, and shared by a dry run and the decision
         # that follows it.
         generator = torch.Generator().manual_seed(cfg.seed * 1_000_003 + self._committed)
-        z, history = model.starts(self._state, generator=generator)          # (1, K, D), (1, K, D, M)
-        if n > 1:
-            z, history = z.expand(n, -1, -1), history.expand(n, -1, -1, -1)  # (B, K, D), (B, K, D, M)
-        sync = model.synchrony.init_state(n, k)
+        run = plan.start(self._state, f, generator)                          # branch starts (B, K, …), ready
 
         traces: list[list[SlabTrace]] = [[] for _ in range(n)]
         last: list[_SlabRecord | None] = [None] * n
@@ -147,34 +165,25 @@ class CTMGate:
                 if time.perf_counter() >= t_end:
                     timed_out = True
                     break
-                z, history, sync = model.tick(z, history, sync, ctx)
+                run.tick()                                                   # z, H, for all B × K
                 ticks += 1
             if timed_out:
                 break
-            s_branch = model.synchrony.read(sync)                            # (B, K, P)
-            _, c_branch = model.readout(s_branch)                            # (B, K)
-            s_merged = consensus_merge(s_branch, c_branch)                   # (B, P)
-            logits, c_merged = model.readout(s_merged)                       # (B, C), (B,)
-            affect = model.affect(s_merged)                                  # (B, 8)
-            epsilon = self.modulator(affect)                                 # (B,)
-            z_m = consensus_merge(z, c_branch) if keep_state else None       # (B, D)
-            h_m = consensus_merge(history, c_branch) if keep_state else None  # (B, D, M)
-            c_list, eps_list, cm_list = c_branch.tolist(), epsilon.tolist(), c_merged.tolist()
-            affect_norms = affect.norm(dim=-1).tolist()
+            # S_k, c_k, S_merged's logits and certainty, e, ε: one read-out, its numbers converted to Python once
+            read = run.read()
 
             for b in range(n):
                 if final[b] is not None:
                     continue
-                cb, eps = c_list[b], eps_list[b]
+                values = read.values[b]                                      # c_1 … c_K, c_merged, ε, ‖e‖
+                cb, cm, eps, affect_norm = values[:k], values[k], values[k + 1], values[k + 2]
                 traces[b].append(SlabTrace(slab=slab + 1, ticks=ticks, branch_certainty=cb,
-                                           consensus_certainty=cm_list[b], epsilon=eps, affect_norm=affect_norms[b]))
+                                           consensus_certainty=cm, epsilon=eps, affect_norm=affect_norm))
                 crossed = [i for i in range(k) if cb[i] >= eps]
                 if win_slab[b] < 0 and crossed:
                     win_slab[b], winner[b] = slab, max(crossed, key=lambda i: cb[i])
-                record = _SlabRecord(slab=slab + 1, ticks=ticks, sync=s_merged[b], logits=logits[b],
-                                     certainty=cm_list[b], epsilon=eps, affect=affect[b],
-                                     best_branch=max(range(k), key=lambda i: cb[i]),
-                                     z=None if z_m is None else z_m[b], history=None if h_m is None else h_m[b])
+                record = _SlabRecord(slab=slab + 1, ticks=ticks, read=read, index=b, certainty=cm, epsilon=eps,
+                                     best_branch=max(range(k), key=lambda i: cb[i]))
                 last[b] = record
                 if (win_slab[b] >= 0 and slab >= win_slab[b] + 1) or slab == cfg.max_slabs - 1:
                     final[b] = record
@@ -185,7 +194,7 @@ class CTMGate:
         verdicts = [self._verdict(final[b], last[b], traces[b], win_slab[b], winner[b], ticks, latency_ms)
                     for b in range(n)]
         if commit:
-            self._commit(final[0] or last[0])
+            self._commit(run, final[0] or last[0])
             verdicts[0] = verdicts[0].model_copy(update={"committed": (final[0] or last[0]) is not None})
         return verdicts
 
@@ -217,14 +226,16 @@ class CTMGate:
             affect=affect.tolist(), trace=trace,
         )
 
-    def _commit(self, record: _SlabRecord | None) -> None:
-        """Gated carry z ← βz + (1 − β) z_merged (and the same for the history). A decision that completed no slab
-        has nothing to carry and leaves the state as it was."""
+    def _commit(self, run: FastRun | ReferenceRun, record: _SlabRecord | None) -> None:
+        """Gated carry z ← βz + (1 − β) z_merged (and the same for the history), merged with the consensus weights
+        of the verdict's slab. A decision that completed no slab has nothing to carry and leaves the state as it
+        was."""
         if record is None:
             return
+        z_m, h_m = run.merged_state(record.read, record.index)               # (D,), (D, M)
         beta = self.config.carry_beta
-        self._state = ThoughtState(
-            z=beta * self._state.z + (1.0 - beta) * record.z.unsqueeze(0),
-            history=beta * self._state.history + (1.0 - beta) * record.history.unsqueeze(0),
+        self._state = ThoughtState(                     # lerp(a, b, β) = a + β(b − a) = βb + (1 − β)a
+            z=torch.lerp(z_m.unsqueeze(0), self._state.z, beta),
+            history=torch.lerp(h_m.unsqueeze(0), self._state.history, beta),
         )
         self._committed += 1
