@@ -10,8 +10,11 @@ certainty stays below ε so every decision runs all slabs (the worst case of the
 
 Measures:
 
-* ``CTMGate.decide``: p50 / p99 wall time of one committed decision (encoder + halting + consensus + carry);
-* the perception encoder alone and the tick-slab core alone (max_slabs × L ticks, certainty read after each slab);
+* ``CTMGate.decide``: p50 / p99 wall time of one committed decision (encoder + halting + consensus + carry), on the
+  fast path (``ctm/fast.py``) the gate runs, and the same decisions module by module (``CTMGate(fast=False)``, the
+  reference the fast path is tested against) for comparison in the same run;
+* the perception encoder alone and the tick-slab core alone (max_slabs × L ticks; certainties, consensus and ε read
+  after each slab), both as ``decide`` runs them;
 * the core with K branches as one (1, K, D) tensor against K runs of (1, 1, D), in one process and one run.
 """
 
@@ -26,8 +29,8 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from ctm_mcp.ctm import ContinuousThoughtMachine, CTMConfig, CTMGate, GateInputs
-from ctm_mcp.ctm.consensus import consensus_merge
+from ctm_mcp.ctm import CTMConfig, CTMGate, GateInputs
+from ctm_mcp.ctm.fast import InferencePlan, SlabRead
 
 
 def percentiles(fn: Callable[[], object], iters: int, warmup: int = 20) -> tuple[float, float, float]:
@@ -42,21 +45,15 @@ def percentiles(fn: Callable[[], object], iters: int, warmup: int = 20) -> tuple
     return float(np.percentile(a, 50)), float(np.percentile(a, 99)), float(a.mean())
 
 
-def core(model: ContinuousThoughtMachine, f: torch.Tensor, branches: torch.Tensor | None) -> torch.Tensor:
-    """The runtime's tick-slab loop without the deadline: all slabs, certainty and consensus after each."""
-    cfg = model.config
-    ctx = model.context(f)
-    z, h = model.starts(model.start_state(1), branches=branches, noise=False)
-    sync = model.synchrony.init_state(1, z.shape[1])
-    merged = f
+def core(plan: InferencePlan, f: torch.Tensor, branches: torch.Tensor | None) -> SlabRead:
+    """The runtime's tick-slab loop without the deadline or halting: all slabs, the read-out after each."""
+    cfg = plan.config
+    run = plan.start(plan.model.start_state(1), f, None, branches=branches, noise=False)
     for _ in range(cfg.max_slabs):
         for _ in range(cfg.ticks_per_slab):
-            z, h, sync = model.tick(z, h, sync, ctx)
-        s = model.synchrony.read(sync)
-        _, c = model.readout(s)
-        merged = consensus_merge(s, c)
-        model.readout(merged)
-    return merged
+            run.tick()
+        read = run.read()
+    return read
 
 
 def real_inputs() -> tuple[list[GateInputs], tuple[float, float, float]]:
@@ -100,29 +97,32 @@ def main() -> None:
 
         cfg = robot_gate_config(args.preset)
         gate = CTMGate.from_weights(default_weights_path(), cfg)
+        reference = CTMGate(gate.model, cfg, fast=False)
         pool, sensing = real_inputs()
     else:
         cfg = CTMConfig.preset(args.preset)
         gate = CTMGate(config=cfg)
+        reference = CTMGate(gate.model, cfg, fast=False)
         pool = [GateInputs.random(cfg, 1, torch.Generator().manual_seed(i)) for i in range(32)]
     it = iter(range(10**9))
 
-    def decide() -> None:
-        gate.decide(pool[next(it) % len(pool)], deadline_s=math.inf)
+    def decide(g: CTMGate) -> None:
+        g.decide(pool[next(it) % len(pool)], deadline_s=math.inf)
 
     rows: list[tuple[str, tuple[float, float, float]]] = []
     label = "CTMGate.decide (commit, halting)" if args.inputs == "real" else "CTMGate.decide (commit, all slabs)"
-    rows.append((label, percentiles(decide, args.iters)))
+    rows.append((label, percentiles(lambda: decide(gate), args.iters)))
+    rows.append(("  the same, module by module (fast=False)", percentiles(lambda: decide(reference), args.iters)))
     slabs = statistics.mean(gate.decide(x, deadline_s=math.inf, commit=False).slabs for x in pool)
 
-    model = gate.model
+    plan = gate.plan()
     x0 = pool[0]
     with torch.inference_mode():
-        f = model.encode(x0)
-        rows.append(("perception encoder", percentiles(lambda: model.encode(x0), args.iters)))
-        batched = percentiles(lambda: core(model, f, None), args.iters)
+        f = plan.encode(x0)
+        rows.append(("perception encoder", percentiles(lambda: plan.encode(x0), args.iters)))
+        batched = percentiles(lambda: core(plan, f, None), args.iters)
         singles = [torch.tensor([k]) for k in range(cfg.n_branches)]
-        one_by_one = percentiles(lambda: [core(model, f, b) for b in singles], args.iters)
+        one_by_one = percentiles(lambda: [core(plan, f, b) for b in singles], args.iters)
     rows.append((f"core, K={cfg.n_branches} batched", batched))
     rows.append((f"core, K={cfg.n_branches} one by one", one_by_one))
 
@@ -137,8 +137,10 @@ def main() -> None:
         print(f"{'sensor read incl. 64x64 RGB-D render':<40}{sensing[0]:>10.3f}{sensing[1]:>10.3f}{sensing[2]:>10.3f}"
               "   (not part of the decision latency)")
     print(f"one-by-one / batched (p50): {one_by_one[0] / batched[0]:.2f}x")
-    target = rows[0][1][0]
-    print(f"decide p50 {target:.2f} ms: {'meets' if target <= 5.0 else 'misses'} the 5 ms target")
+    p50, p99 = rows[0][1][0], rows[0][1][1]
+    meets = p50 <= 2.0 and p99 <= 4.0
+    print(f"decide p50 {p50:.2f} ms, p99 {p99:.2f} ms: {'meets' if meets else 'misses'} the target (p50 ≤ 2 ms, "
+          "p99 ≤ 4 ms)")
 
 
 if __name__ == "__main__":
