@@ -16,7 +16,17 @@ topic                      schema name                   model
 ``/camera/head/rgb``       ``foxglove.CompressedImage``  :class:`CompressedImage`, PNG, each frame ``look`` returns
 ``/camera/head/info``      ``ctm_mcp.ImageInfo``         :class:`ImageInfo`, sim time, width, height of each frame
 ``/ctm/gate``              ``ctm_mcp.GateDecision``      :class:`GateMsg`, one per gate decision
+``/scene/entities``        ``foxglove.SceneUpdate``      :class:`SceneUpdate`, the kitchen and objects, per scene
+``/robot/meshes``          ``foxglove.SceneUpdate``      :class:`SceneUpdate`, the robot's link meshes, once
+``/robot/links``           ``foxglove.FrameTransforms``  :class:`FrameTransforms`, parent link -> link, scene rate
 =========================  ============================  ==========================================================
+
+The last three are the 3D scene (:data:`SCENE_TOPIC_MODELS`): a log opened with them (the server's are) writes the
+robot's link meshes once (embedded glTF models, each in its link's frame), the static scene once per scene (at
+start and after each ``reset_scene``: every entity deleted, then the kitchen's furniture as cubes and each object as
+its MuJoCo geom's primitive in the object's frame) and every robot link's pose in its parent link with each object
+snapshot (``pelvis`` itself is on ``/scene/objects``), so Foxglove's 3D panel draws the robot moving in the kitchen
+(see :mod:`ctm_mcp.server.foxglove_scene`).
 
 (:meth:`GateMsg.from_verdict` builds a gate message from ``ctm_mcp.ctm.verdict.Verdict``),
 plus one MCAP *Metadata* record named ``session`` (:class:`SessionMetadata`, a string -> string map) written when the
@@ -84,6 +94,9 @@ TOPIC_OBJECTS_INFO = "/scene/objects_info"
 TOPIC_CAMERA = "/camera/head/rgb"
 TOPIC_CAMERA_INFO = "/camera/head/info"
 TOPIC_GATE = "/ctm/gate"
+TOPIC_SCENE_ENTITIES = "/scene/entities"
+TOPIC_ROBOT_MESHES = "/robot/meshes"
+TOPIC_LINKS = "/robot/links"
 
 MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"
@@ -347,6 +360,198 @@ class CompressedImage(BaseModel):
     @field_serializer("data", when_used="json")
     def _data_b64(self, data: bytes) -> str:  # standard base64 (pydantic's own is URL-safe)
         return base64.b64encode(data).decode("ascii")
+
+
+# The 3D scene: foxglove.SceneUpdate and the primitives it holds (every array of a SceneEntity is required by
+# Foxglove's schema, so all eight are here, the ones this server never fills included).
+
+
+class Color(BaseModel):
+    model_config = ConfigDict(title="foxglove.Color")
+
+    r: float = Field(description="Red value between 0 and 1")
+    g: float = Field(description="Green value between 0 and 1")
+    b: float = Field(description="Blue value between 0 and 1")
+    a: float = Field(description="Alpha value between 0 and 1")
+
+
+class Point3(BaseModel):
+    model_config = ConfigDict(title="foxglove.Point3")
+
+    x: float = Field(description="x coordinate position")
+    y: float = Field(description="y coordinate position")
+    z: float = Field(description="z coordinate position")
+
+
+class Pose(BaseModel):
+    """A position and orientation in the entity's frame."""
+
+    model_config = ConfigDict(title="foxglove.Pose")
+
+    position: Vector3 = Field(description="Point denoting position in 3D space")
+    orientation: Quaternion = Field(description="Quaternion denoting orientation in 3D space")
+
+    @classmethod
+    def identity(cls) -> Pose:
+        return cls(position=Vector3(x=0.0, y=0.0, z=0.0), orientation=Quaternion.identity())
+
+
+class Duration(BaseModel):
+    """Foxglove ``duration``: a signed span (``lifetime`` 0 means the entity stays until replaced or deleted)."""
+
+    model_config = ConfigDict(title="duration")
+
+    sec: int
+    nsec: int = Field(ge=0, le=999_999_999)
+
+
+class KeyValuePair(BaseModel):
+    model_config = ConfigDict(title="foxglove.KeyValuePair")
+
+    key: str = Field(description="Key")
+    value: str = Field(description="Value")
+
+
+class ArrowPrimitive(BaseModel):
+    model_config = ConfigDict(title="foxglove.ArrowPrimitive")
+
+    pose: Pose = Field(description="Position of the arrow's tail and orientation of the arrow")
+    shaft_length: float
+    shaft_diameter: float
+    head_length: float
+    head_diameter: float
+    color: Color
+
+
+class CubePrimitive(BaseModel):
+    model_config = ConfigDict(title="foxglove.CubePrimitive")
+
+    pose: Pose = Field(description="Position of the center of the cube and orientation of the cube")
+    size: Vector3 = Field(description="Size of the cube along each axis")
+    color: Color
+
+
+class SpherePrimitive(BaseModel):
+    model_config = ConfigDict(title="foxglove.SpherePrimitive")
+
+    pose: Pose = Field(description="Position of the center of the sphere and orientation of the sphere")
+    size: Vector3 = Field(description="Size (diameter) of the sphere along each axis")
+    color: Color
+
+
+class CylinderPrimitive(BaseModel):
+    model_config = ConfigDict(title="foxglove.CylinderPrimitive")
+
+    pose: Pose = Field(description="Position of the center of the cylinder; the flat faces are perpendicular to z")
+    size: Vector3 = Field(description="Size of the cylinder's bounding box (x, y: diameters, z: height)")
+    bottom_scale: float = Field(default=1.0, description="0-1, ratio of the diameter of the cylinder's bottom face")
+    top_scale: float = Field(default=1.0, description="0-1, ratio of the diameter of the cylinder's top face")
+    color: Color
+
+
+LineType = Annotated[int, WithJsonSchema({
+    "title": "foxglove.LineType", "description": "Drawing primitive to use for lines",
+    "oneOf": [{"title": "LINE_STRIP", "const": 0}, {"title": "LINE_LOOP", "const": 1},
+              {"title": "LINE_LIST", "const": 2}]})]
+
+
+class LinePrimitive(BaseModel):
+    model_config = ConfigDict(title="foxglove.LinePrimitive")
+
+    type: LineType = 0
+    pose: Pose
+    thickness: float
+    scale_invariant: bool
+    points: list[Point3] = Field(default_factory=list)
+    color: Color
+    colors: list[Color] = Field(default_factory=list)
+    indices: list[Annotated[int, Field(ge=0)]] = Field(default_factory=list)
+
+
+class TriangleListPrimitive(BaseModel):
+    model_config = ConfigDict(title="foxglove.TriangleListPrimitive")
+
+    pose: Pose
+    points: list[Point3] = Field(default_factory=list, description="Vertices, read as triples (0-1-2, 3-4-5, ...)")
+    color: Color
+    colors: list[Color] = Field(default_factory=list)
+    indices: list[Annotated[int, Field(ge=0)]] = Field(default_factory=list)
+
+
+class TextPrimitive(BaseModel):
+    model_config = ConfigDict(title="foxglove.TextPrimitive")
+
+    pose: Pose
+    billboard: bool
+    font_size: float
+    scale_invariant: bool
+    color: Color
+    text: str
+
+
+class ModelPrimitive(BaseModel):
+    """A 3D model embedded in the message (``data``, base64 in JSON, of type ``media_type``) or at ``url``."""
+
+    model_config = ConfigDict(title="foxglove.ModelPrimitive", val_json_bytes="base64")
+
+    pose: Pose = Field(description="Origin of model relative to reference frame")
+    scale: Vector3 = Field(description="Scale factor to apply to the model along each axis")
+    color: Color = Field(description="Solid color to use for the whole model if `override_color` is true")
+    override_color: bool = False
+    url: str = Field(default="", description="URL pointing to model file. One of `url` or `data` should be non-empty")
+    media_type: str = Field(default="", description="Media type of embedded model (e.g. `model/gltf-binary`)")
+    data: Annotated[
+        bytes,
+        WithJsonSchema({"type": "string", "contentEncoding": "base64", "description": "Embedded model"}),
+    ] = b""
+
+    @field_serializer("data", when_used="json")
+    def _data_b64(self, data: bytes) -> str:  # standard base64 (pydantic's own is URL-safe)
+        return base64.b64encode(data).decode("ascii")
+
+
+class SceneEntity(BaseModel):
+    """One thing in the 3D scene, drawn in ``frame_id``; ``frame_locked`` entities follow that frame as it moves."""
+
+    model_config = ConfigDict(title="foxglove.SceneEntity")
+
+    timestamp: Time = Field(description="Timestamp of the entity")
+    frame_id: str = Field(description="Frame of reference")
+    id: str = Field(description="Identifier: an entity replaces any prior one on the same topic with the same id")
+    lifetime: Duration = Field(default_factory=lambda: Duration(sec=0, nsec=0),
+                               description="Zero: visible until it is replaced or deleted")
+    frame_locked: bool = Field(default=True, description="Follow frame_id as it moves (true), or stay put (false)")
+    metadata: list[KeyValuePair] = Field(default_factory=list)
+    arrows: list[ArrowPrimitive] = Field(default_factory=list)
+    cubes: list[CubePrimitive] = Field(default_factory=list)
+    spheres: list[SpherePrimitive] = Field(default_factory=list)
+    cylinders: list[CylinderPrimitive] = Field(default_factory=list)
+    lines: list[LinePrimitive] = Field(default_factory=list)
+    triangles: list[TriangleListPrimitive] = Field(default_factory=list)
+    texts: list[TextPrimitive] = Field(default_factory=list)
+    models: list[ModelPrimitive] = Field(default_factory=list)
+
+
+SceneEntityDeletionType = Annotated[int, WithJsonSchema({
+    "title": "foxglove.SceneEntityDeletionType", "description": "Type of deletion action to perform",
+    "oneOf": [{"title": "MATCHING_ID", "const": 0}, {"title": "ALL", "const": 1}]})]
+
+
+class SceneEntityDeletion(BaseModel):
+    model_config = ConfigDict(title="foxglove.SceneEntityDeletion")
+
+    timestamp: Time = Field(description="Only matching entities earlier than this timestamp are deleted")
+    type: SceneEntityDeletionType = Field(description="0: the entity with `id`; 1: every entity on the topic")
+    id: str = ""
+
+
+class SceneUpdate(BaseModel):
+    """Foxglove ``SceneUpdate`` (on ``/scene/entities``): the deletions are applied first, then the entities."""
+
+    model_config = ConfigDict(title="foxglove.SceneUpdate")
+
+    deletions: list[SceneEntityDeletion] = Field(default_factory=list, description="Scene entities to delete")
+    entities: list[SceneEntity] = Field(default_factory=list, description="Scene entities to add or replace")
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -676,6 +881,14 @@ TOPIC_MODELS: dict[str, type[BaseModel]] = {
     TOPIC_GATE: GateMsg,
 }
 
+#: The 3D scene's topics: written by a log opened with ``extra_topics=SCENE_TOPIC_MODELS`` (the server's), which
+#: registers their channels too; a log without a robot model to draw has neither.
+SCENE_TOPIC_MODELS: dict[str, type[BaseModel]] = {
+    TOPIC_SCENE_ENTITIES: SceneUpdate,
+    TOPIC_ROBOT_MESHES: SceneUpdate,
+    TOPIC_LINKS: FrameTransforms,
+}
+
 
 def schema_name(model: type[BaseModel]) -> str:
     """The MCAP schema name of a model: its title (``foxglove.*`` for the Foxglove schemas)."""
@@ -712,10 +925,13 @@ def json_schema_bytes(model: type[BaseModel]) -> bytes:
 
 __all__ = [
     "TOPIC_CALLS", "TOPIC_JOINT_STATES", "TOPIC_OBJECTS", "TOPIC_OBJECTS_INFO", "TOPIC_CAMERA", "TOPIC_CAMERA_INFO",
-    "TOPIC_GATE", "TOPIC_MODELS", "MESSAGE_ENCODING", "SCHEMA_ENCODING", "METADATA_SESSION", "METADATA_SESSION_END",
+    "TOPIC_GATE", "TOPIC_MODELS", "TOPIC_SCENE_ENTITIES", "TOPIC_ROBOT_MESHES", "TOPIC_LINKS", "SCENE_TOPIC_MODELS", "MESSAGE_ENCODING", "SCHEMA_ENCODING", "METADATA_SESSION", "METADATA_SESSION_END",
     "LOG_FORMAT_VERSION", "WORLD_FRAME", "ROBOT_BASE_FRAME", "HEAD_CAMERA_FRAME", "GATE_DECISIONS",
     "NULL_FLOAT_MEANING", "OptFloat",
     "Time", "Vector3", "Quaternion", "FrameTransform", "FrameTransforms", "CompressedImage",
+    "Color", "Point3", "Pose", "Duration", "KeyValuePair", "ArrowPrimitive", "CubePrimitive", "SpherePrimitive",
+    "CylinderPrimitive", "LinePrimitive", "TriangleListPrimitive", "TextPrimitive", "ModelPrimitive", "SceneEntity",
+    "SceneEntityDeletion", "SceneUpdate",
     "WallSpanNs", "SimSpanS", "CallRecord", "JointStateMsg", "ObjectInfo", "ObjectsInfo", "ImageInfo", "SlabTrace",
     "GateMsg", "SessionMetadata", "metadata_to_strings", "to_jsonable", "dumps", "encode_message", "schema_name",
     "json_schema", "json_schema_bytes",

@@ -210,7 +210,7 @@ def _mb(v: float | None) -> int:
 _TYPED_MODELS: frozenset[type] = frozenset({S.JointStateMsg, S.ObjectsInfo, S.ImageInfo, S.FrameTransforms,
                                             S.CompressedImage})
 _TELEMETRY_TOPICS = frozenset({S.TOPIC_JOINT_STATES, S.TOPIC_OBJECTS, S.TOPIC_OBJECTS_INFO, S.TOPIC_CAMERA,
-                               S.TOPIC_CAMERA_INFO})
+                               S.TOPIC_CAMERA_INFO, S.TOPIC_LINKS})
 
 
 class SessionLog:
@@ -232,6 +232,7 @@ class SessionLog:
         idle_velocity: float = IDLE_VELOCITY,
         queue_max_mb: float = 64.0,
         block_timeout_s: float = 1.0,
+        extra_topics: Mapping[str, Any] | None = None,
     ) -> None:
         self._path = path
         self._paths = [path]
@@ -291,6 +292,9 @@ class SessionLog:
         self.last_error: str | None = None
         self._thread: threading.Thread | None = None
         self._finished = threading.Event()  # the writer thread has finalised the file (or given up)
+        self._topic_models: dict[str, Any] = {**S.TOPIC_MODELS, **dict(extra_topics or {})}
+        self._sinks: list[Callable[[str, bytes, int], None]] = []  # see add_sink
+        self._sink_failed: set[int] = set()
 
     # ------------------------------------------------------------------------------------------------ creation
 
@@ -311,6 +315,7 @@ class SessionLog:
         idle_velocity: float = IDLE_VELOCITY,
         queue_max_mb: float = 64.0,
         block_timeout_s: float = 1.0,
+        extra_topics: Mapping[str, Any] | None = None,
     ) -> SessionLog:
         """Create ``log_dir/session-<UTC timestamp>-<pid>.mcap``, write the header, every topic's schema and
         channel and the ``session`` metadata record, and start the writer thread.
@@ -323,6 +328,8 @@ class SessionLog:
         together reach it; ``idle_hz``: the rate of joint states and object poses while the robot is still
         (None or 0: each is off, the library's default; the server's defaults are in
         :class:`ctm_mcp.server.config.ServerConfig`). ``queue_max_mb`` and ``block_timeout_s`` bound the queue.
+        ``extra_topics``: topic -> model of channels beyond :data:`~ctm_mcp.schemas.log.TOPIC_MODELS` to register
+        (e.g. the 3D scene's, :data:`~ctm_mcp.schemas.log.SCENE_TOPIC_MODELS`), written with :meth:`log_message`.
         """
         log_dir = Path(log_dir)
         log_dir.mkdir(parents=True, exist_ok=True)
@@ -332,7 +339,7 @@ class SessionLog:
             self = cls(path, stream, chunk_size=chunk_size, compression=compression_type(compression),
                        flush_interval_s=flush_interval_s, flush_every=flush_every, max_file_mb=max_file_mb,
                        max_total_mb=max_total_mb, idle_hz=idle_hz, idle_velocity=idle_velocity,
-                       queue_max_mb=queue_max_mb, block_timeout_s=block_timeout_s)
+                       queue_max_mb=queue_max_mb, block_timeout_s=block_timeout_s, extra_topics=extra_topics)
             self._begin(metadata, now)
         except BaseException:
             stream.close()
@@ -352,7 +359,7 @@ class SessionLog:
         meta.setdefault("pid", str(os.getpid()))
         meta.setdefault("log_format", S.LOG_FORMAT_VERSION)
         self._session_meta = dict(meta)
-        for topic in S.TOPIC_MODELS:
+        for topic in self._topic_models:
             self._counts[topic] = 0
             self._sequence[topic] = 0
         self._start_part({"part": "1"})
@@ -364,7 +371,7 @@ class SessionLog:
         w = self._writer
         w.start(profile="", library=f"ctm-mcp/{package_version()}; {LIBRARY_IDENTIFIER}")
         schema_bytes = 0
-        for topic, model in S.TOPIC_MODELS.items():
+        for topic, model in self._topic_models.items():
             data = S.json_schema_bytes(model)
             schema_bytes += len(data)
             schema_id = w.register_schema(name=S.schema_name(model), encoding=S.SCHEMA_ENCODING, data=data)
@@ -387,6 +394,11 @@ class SessionLog:
     def paths(self) -> list[Path]:
         """Every part written so far, in order (one path unless the log rotated)."""
         return list(self._paths)
+
+    @property
+    def topics(self) -> tuple[str, ...]:
+        """Every topic this log has a channel for (``TOPIC_MODELS`` and the ``extra_topics`` it was opened with)."""
+        return tuple(self._topic_models)
 
     @property
     def closed(self) -> bool:
@@ -534,6 +546,26 @@ class SessionLog:
             data, err = None, f"not an encoded image: {type(png_bytes).__name__} (log the PNG that look returned)"
         cost = NOMINAL_ITEM_BYTES + (len(data) if data else 0)
         self._put(_K_IMAGE, (data, err, width, height, sim_time_s, frame_id), None, 0, cost)
+
+    def log_message(self, topic: str, msg: Any, *, keep: bool = False, cost: int = NOMINAL_ITEM_BYTES) -> None:
+        """One message on a registered topic that has no method of its own (the 3D scene's topics), encoded on the
+        writer thread like the others (do not change it after the call). ``keep``: not telemetry (never dropped
+        for a full queue unless past the second allowance, nor stopped by the total cap); ``cost``: its
+        approximate size in the queue."""
+        if topic not in self._topic_models:
+            self._count_error(KeyError(f"{topic}: not a topic of this log"))
+            return
+        self._put(_K_MSG, topic, msg, _F_KEEP if keep else 0, max(int(cost), 1))
+
+    def add_sink(self, sink: Callable[[str, bytes, int], None]) -> None:
+        """Also hand every message written to ``sink(topic, data, log_time_ns)``: the exact bytes that go into the
+        file, once written (after decimation and the total cap), on the writer thread, in log-time order. The live
+        Foxglove bridge (:mod:`ctm_mcp.server.foxglove_live`) is one. A sink must not block; what it raises is
+        logged (once) and does not stop the log or the sink."""
+        self._sinks = [*self._sinks, sink]
+
+    def remove_sink(self, sink: Callable[[str, bytes, int], None]) -> None:
+        self._sinks = [s for s in self._sinks if s is not sink]
 
     def log_metadata(self, name: str, data: Mapping[str, Any]) -> None:
         """An extra MCAP Metadata record (values serialised to strings like the ``session`` record)."""
@@ -907,6 +939,12 @@ class SessionLog:
         self._write(S.TOPIC_CAMERA_INFO, self._encode(meta, log_ns), log_ns, mono, False)
 
     def _encode(self, msg: Any, now: int) -> bytes:
+        encode_json = getattr(msg, "encode_json", None)  # a message that encodes itself (the 3D scene's link frames)
+        if callable(encode_json):
+            try:
+                return encode_json()
+            except Exception as exc:
+                self._count_error(exc)
         if type(msg) in _TYPED_MODELS:  # no free-form fields: pydantic's own JSON (NaN/inf -> null) is enough
             try:
                 if getattr(msg, "timestamp", 0) is None:
@@ -939,6 +977,13 @@ class SessionLog:
                                  sequence=seq)
         self._counts[topic] = self._counts.get(topic, 0) + 1
         self._part_counts[topic] = self._part_counts.get(topic, 0) + 1
+        for sink in self._sinks:
+            try:
+                sink(topic, data, log_ns)
+            except Exception as exc:  # a broken sink must not break the log (said once per sink)
+                if id(sink) not in self._sink_failed:
+                    self._sink_failed.add(id(sink))
+                    _log.warning("session log: sink %r failed: %s: %s", sink, type(exc).__name__, exc)
         self._pending += 1
         self._pending_bytes += len(data) + 31  # + the record's framing
         if self._oldest_pending_mono is None:
