@@ -41,6 +41,7 @@ from pydantic import BaseModel
 from ctm_mcp.robot.scene_spec import RESET_BUDGET_S
 from ctm_mcp.schemas import log as L
 from ctm_mcp.schemas import tools as T
+from ctm_mcp.server.foxglove_scene import FoxgloveScene
 from ctm_mcp.server.gate import GateVerdict, MotionGate, NoGate
 from ctm_mcp.server.robot_thread import RobotThread
 
@@ -227,6 +228,7 @@ class Dispatcher:
         self._telemetry_errors: set[str] = set()
         self.joint_period_s = joint_period_s
         self._reset_budget = reset_budget_s   # wall-clock budget of a scene rebuild; None: none (the re-run)
+        self._scene3d = FoxgloveScene()       # the 3D panel's scene and link frames, logged with each snapshot
 
     # ------------------------------------------------------------------------------------------- lifecycle
 
@@ -325,6 +327,7 @@ class Dispatcher:
             base_pose = [_float(v) for v in robot.pelvis_pose()]
             self.log.log_objects(robot.object_poses(), self._sim_time_s, base_pose=base_pose,
                                  info=robot.object_info(), force=force)
+            self._scene3d.on_snapshot(robot, self.log, force)  # a new world (start, reset): its scene first
 
     def _end_of_job_sample(self) -> None:
         """One joint state and one object snapshot when a job ends (and at the start), at full fidelity: never

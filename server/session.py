@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ctm_mcp.schemas.log import SessionMetadata
+from ctm_mcp.schemas.log import SCENE_TOPIC_MODELS, SessionMetadata
 from ctm_mcp.server.dispatch import Dispatcher
 from ctm_mcp.server.gate import MotionGate, NoGate
 from ctm_mcp.server.mcap_log import SessionLog
@@ -38,10 +38,13 @@ class RobotSession:
     @classmethod
     def open(cls, *, scene: str | None = None, seed: int = 0, log_dir: Path | str | None = "runs",
              gate: MotionGate | None = None, extra_metadata: dict[str, Any] | None = None,
-             joint_state_hz: float = 100.0, log_options: dict[str, Any] | None = None) -> RobotSession:
+             joint_state_hz: float = 100.0, log_options: dict[str, Any] | None = None,
+             log_sinks: list[Any] | None = None) -> RobotSession:
         """Build the robot (raises ``SceneSpecError``, ``ModelNotFoundError`` before anything is written), open the
         session log in ``log_dir`` (None: no log; ``log_options``: keyword arguments of ``SessionLog.open``, e.g.
-        ``max_file_mb``, ``max_total_mb``, ``idle_hz``) and start the telemetry."""
+        ``max_file_mb``, ``max_total_mb``, ``idle_hz``; the 3D scene's topics are registered unless
+        ``extra_topics`` says otherwise), attach ``log_sinks`` (e.g. the live Foxglove bridge's ``on_message``)
+        before anything is logged, and start the telemetry."""
         from ctm_mcp.robot import KitchenRobot
 
         gate = gate or NoGate()
@@ -58,7 +61,10 @@ class RobotSession:
                 meta = SessionMetadata(seed=robot.seed, scene=robot.scene_text, package_version=_package_version(),
                                        model_hashes=hashes, gate_mode=gate.mode,
                                        scene_source=getattr(robot, "scene_source", scene), **(extra_metadata or {}))
-                log = SessionLog.open(Path(log_dir), meta.to_mcap(), **(log_options or {}))
+                log = SessionLog.open(Path(log_dir), meta.to_mcap(),
+                                      **{"extra_topics": SCENE_TOPIC_MODELS, **(log_options or {})})
+                for sink in log_sinks or ():
+                    log.add_sink(sink)
             dispatcher = Dispatcher(robot, thread, log=log, gate=gate, scene_text=robot.scene_text, seed=robot.seed,
                                     joint_period_s=1.0 / joint_state_hz)
             dispatcher.start()
