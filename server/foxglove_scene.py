@@ -487,5 +487,6 @@ class FoxgloveScene:
         self._last, self._last_t = (t, q), now
 
 
-__all__ = ["FoxgloveScene", "LinkFrames", "LinkMesh", "LinkTransforms", "build_robot_update", "build_scene_update", "cluster_mesh", "geom_primitives",
-           "link_transforms", "read_stl", "robot_meshes", "to_glb", "GLTF_Z_UP_ROTATION", "MEDIA_TYPE_GLB"]
+__all__ = ["FoxgloveScene", "LinkFrames", "LinkMesh", "LinkTransforms", "build_robot_update", "build_scene_update",
+           "cluster_mesh", "geom_primitives", "link_transforms", "read_stl", "robot_meshes", "to_glb",
+           "GLTF_Z_UP_ROTATION", "MEDIA_TYPE_GLB"]
