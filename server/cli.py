@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from ctm_mcp.server.config import (ALLOWED_HOSTS_ENV, AUTH_TOKEN_ENV, DEFAULT_HOST, DEFAULT_PORT, ENDPOINT, ConfigError,
-                                   load_config)
+                                   is_loopback, load_config)
 from ctm_mcp.server.gate import GATE_MODES, GateUnavailableError, make_gate
 
 PROG = "ctm-mcp-server"
@@ -87,6 +87,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-idle-hz", type=float, default=None, metavar="HZ",
                    help="rate of joint states and object poses in sim time while the robot is still (default 5; "
                         "0: the full rate)")
+    p.add_argument("--foxglove-port", type=int, default=None, metavar="PORT",
+                   help="also stream the session log's topics (3D scene, robot links, joint states, camera, calls, "
+                        "gate decisions) live to Foxglove over its WebSocket protocol on PORT (0 picks a free one); "
+                        "off by default")
+    p.add_argument("--foxglove-host", default=None, metavar="HOST",
+                   help=f"bind address of the Foxglove WebSocket server (default {DEFAULT_HOST}); it has no "
+                        "authentication, so anything but a loopback address lets anyone who can reach it watch")
     p.add_argument("--log-level", default=None, choices=["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"],
                    type=str.upper, help="stderr log level (default WARNING)")
     return p
@@ -142,8 +149,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             sock = bind(config.host, config.port)
         except StartupError as exc:
             return _fail(str(exc), 1)
+    live = None
+    if config.foxglove_port is not None:
+        from ctm_mcp.server.foxglove_live import FoxgloveLive, FoxgloveStartError
+
+        try:
+            live = FoxgloveLive.start(config.foxglove_host, config.foxglove_port)
+        except FoxgloveStartError as exc:
+            if sock is not None:
+                sock.close()
+            return _fail(str(exc), 1)
     try:
-        return _run(config, gate, sock)
+        return _run(config, gate, sock, live)
     except KeyboardInterrupt:  # interrupted while starting
         return 130
     except Exception as exc:  # a bug: still one line (the traceback is logged at DEBUG)
@@ -152,9 +169,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         if sock is not None:
             sock.close()
+        if live is not None:
+            live.close()
 
 
-def _run(config: Any, gate: Any, sock: Any) -> int:
+def _run(config: Any, gate: Any, sock: Any, live: Any = None) -> int:
     import anyio
 
     from ctm_mcp.robot import ModelNotFoundError, RobotError
@@ -171,7 +190,8 @@ def _run(config: Any, gate: Any, sock: Any) -> int:
                                         joint_state_hz=config.joint_state_hz,
                                         log_options={"max_file_mb": config.log_max_mb,
                                                      "max_total_mb": config.log_total_mb,
-                                                     "idle_hz": config.log_idle_hz})
+                                                     "idle_hz": config.log_idle_hz},
+                                        log_sinks=[live.on_message] if live is not None else None)
     except SceneSpecError as exc:
         return _fail(f"bad --scene: {exc}", 2)
     except ModelNotFoundError as exc:
@@ -184,6 +204,9 @@ def _run(config: Any, gate: Any, sock: Any) -> int:
 
     uninstall = install_signal_handlers(session.log) if session.log is not None else (lambda: None)
     log_path = session.log.path if session.log is not None else None
+    if live is not None:
+        note = "" if is_loopback(config.foxglove_host) else " (no authentication: anyone who reaches it can watch)"
+        print(f"{PROG}: Foxglove WebSocket {live.url}{note}", file=sys.stderr, flush=True)
     status = 0
     try:
         from ctm_mcp import __version__

@@ -78,8 +78,12 @@ class ServerConfig(BaseModel):
                                description="Rate of joint states and object poses in sim time while the robot is "
                                            "still; 0: the full rate.")
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = "WARNING"
+    foxglove_port: int | None = Field(default=None, ge=0, le=65535,
+                                      description="Stream the session log's topics live to Foxglove over WebSocket "
+                                                  "on this port (0: any free port); None: off.")
+    foxglove_host: str = Field(default=DEFAULT_HOST, description="Bind address of the Foxglove WebSocket server.")
 
-    @field_validator("host")
+    @field_validator("host", "foxglove_host")
     @classmethod
     def _host(cls, v: str) -> str:
         v = v.strip()
