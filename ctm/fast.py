@@ -275,7 +275,6 @@ class InferencePlan:
                           if sync.normalise else None)
         self.z_offset, self.history_offset = model.starts.z_offset, model.starts.history_offset  # δ_k, Δ_k
         self.noise_std = model.starts.noise_std
-        self.noise_scale = torch.tensor(self.noise_std, dtype=torch.float32)
         self.memory, self.ticks, self.length = m, ticks, length
 
     def is_current(self, model: nn.Module, modulator: CertaintyModulator) -> bool:
@@ -348,14 +347,24 @@ class FastRun:
         ws = self.ws = plan.workspace(batch, k)
         drive = torch.addmm(plan.b_synapse, f, plan.w_drive_t)                   # (B, D)  W_s[:, D:] f + b
         self.drive = drive if batch == 1 else drive.repeat_interleave(k, dim=0)  # (B K, D)
-        # BranchStarts.forward: z + δ_k + σξ, H + Δ_k + σΞ, the same draws in the same order
-        z = state.z.unsqueeze(1) + z_offset                                      # (1, K, D)
-        history = state.history.unsqueeze(1) + history_offset                    # (1, K, D, M)
+        # BranchStarts.forward: z + δ_k + σξ, H + Δ_k + σΞ, the same draws (shapes (1, K, D), (1, K, D, M)) in the
+        # same order, written into the buffers' first slots (broadcast over the B examples)
+        z = torch.add(z_offset, state.z)                                         # (K, D)
+        history = torch.add(history_offset, state.history)                       # (K, D, M)
+        z_start = ws.states[0].view(batch, k, d)
+        history_start = ws.history[:, :m].view(batch, k, m, d).transpose(-1, -2)  # (B, K, D, M)
         if noise and plan.noise_std > 0.0:
-            z = torch.randn(z.shape, generator=generator, dtype=z.dtype).mul_(plan.noise_scale).add_(z)
-            history = torch.randn(history.shape, generator=generator, dtype=z.dtype).mul_(plan.noise_scale).add_(history)
-        ws.states[0].view(batch, k, d).copy_(z)                                  # broadcast over the B examples
-        ws.history[:, :m].view(batch, k, m, d).copy_(history.transpose(-1, -2))
+            z_noise = torch.randn((1, k, d), generator=generator, dtype=z.dtype)
+            history_noise = torch.randn((1, k, d, m), generator=generator, dtype=z.dtype)
+            if batch == 1:
+                torch.add(z, z_noise, alpha=plan.noise_std, out=z_start)
+                torch.add(history, history_noise, alpha=plan.noise_std, out=history_start)
+            else:
+                z_start.copy_(torch.add(z, z_noise, alpha=plan.noise_std))
+                history_start.copy_(torch.add(history, history_noise, alpha=plan.noise_std))
+        else:
+            z_start.copy_(z)
+            history_start.copy_(history)
         self.t = 0
         self.alpha: torch.Tensor | None = None
 
