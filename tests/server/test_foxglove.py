@@ -411,3 +411,43 @@ def test_each_mesh_is_a_valid_glb_that_a_z_up_viewer_draws_where_the_stl_is():
         assert np.abs(shown.min(axis=0) - lo).max() < FS.MESH_CELL_MAX_M, m.link  # it still fills the box
         assert np.abs(shown.max(axis=0) - hi).max() < FS.MESH_CELL_MAX_M, m.link
         assert len(faces) == m.triangles > 0
+
+
+# ------------------------------------------------------------------------------------------------------------ layout
+
+
+def _panels(node: Any) -> list[dict[str, Any]]:
+    if node.get("type") == "panel":
+        return [node]
+    return [p for item in node.get("items", []) for p in _panels(item["content"])]
+
+
+def test_the_shipped_layout_shows_topics_and_fields_the_log_has(log):
+    """docs/foxglove_layout.json (built with foxglove-sdk's foxglove.layouts): a 3D panel with the scene and the
+    robot, the head camera, joint positions, the gate's certainty per call; every topic, field and joint index it
+    names is one the session log has."""
+    layout = json.loads((Path(__file__).resolve().parents[2] / "docs" / "foxglove_layout.json").read_text())
+    assert layout["version"] == 1
+    panels = {p["panelType"]: [] for p in _panels(layout["content"])}
+    for p in _panels(layout["content"]):
+        panels[p["panelType"]].append(p["config"])
+    assert set(panels) == {"ThreeDee", "Image", "Plot"}
+    schemas, msgs = log
+    (three_d,) = panels["ThreeDee"]
+    assert set(three_d["topics"]) == {S.TOPIC_SCENE_ENTITIES, S.TOPIC_ROBOT_MESHES}
+    assert three_d["fixedFrame"] == S.WORLD_FRAME and three_d["followTf"] == S.ROBOT_BASE_FRAME
+    (image,) = panels["Image"]
+    assert schemas[image["imageMode"]["imageTopic"]][0] == "foxglove.CompressedImage"
+    names = _of(msgs, S.TOPIC_JOINT_STATES)[0]["names"]
+    plotted = []
+    for plot in panels["Plot"]:
+        for series in plot["paths"]:
+            topic, path = series["value"].split(".", 1)
+            plotted.append(topic)
+            props = schemas[topic][1]["properties"]
+            m = re.fullmatch(r"position\[(\d+)\]", path)
+            if m:
+                assert names[int(m.group(1))].startswith(series["label"].split()[0]), series
+            else:
+                assert path.split(".")[0] in props, series
+    assert S.TOPIC_JOINT_STATES in plotted and S.TOPIC_GATE in plotted
