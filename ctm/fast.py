@@ -14,7 +14,7 @@ not arithmetic. This module computes the same quantities as the module-by-module
 * **append-only buffers** (``FastRun``): tick t writes z̃_t into column M − 1 + t of a history buffer, so H_t is a
   view (no FIFO copy), and z_t into row t of a state buffer; the synchrony recursion α ← rα + z_i z_j is only read
   after a slab, so it is summed once per slab from the buffered z, α_t = r^L α_{t−L} + Σ_l r^{L−1−l} z_{l,i} z_{l,j},
-  instead of four ops per tick. A tick is two ops and their ``tanh``;
+  instead of four ops per tick. A tick is the synapse's addmm and the neurons' weighted sum, each with its tanh;
 * **linearity of the read-out**: the certainty head (s W_c S) and the affect decoder's first layer (W1 S) are linear
   without bias, so at S_merged = Σ_k w_k S_k they are Σ_k w_k (their value at S_k): one matrix product per slab
   gives the branch logits, and the consensus weights then give the merged logits and the affect's hidden layer
