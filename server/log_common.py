@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import datetime as _dt
+
 from mcap.writer import CompressionType
 
 try:
@@ -46,4 +48,14 @@ def compression_type(name: str | CompressionType | None) -> CompressionType:
     raise ValueError(f"unknown compression {name!r}: use 'auto', 'zstd', 'lz4' or 'none'")
 
 
-__all__ = ["best_compression", "compression_type", "package_version"]
+def megabytes(v: float | None) -> int:
+    """Megabytes (MiB) -> bytes; None or <= 0: 0 (no cap)."""
+    return int(float(v) * 1024 * 1024) if v is not None and float(v) > 0 else 0
+
+
+def iso_utc(ns: int) -> str:
+    """An instant in ns since the epoch as ISO 8601 UTC (``2025-01-31T12:00:00.123456+00:00``)."""
+    return _dt.datetime.fromtimestamp(ns / 1e9, tz=_dt.timezone.utc).isoformat()
+
+
+__all__ = ["best_compression", "compression_type", "package_version", "megabytes", "iso_utc"]

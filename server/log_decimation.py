@@ -1,0 +1,168 @@
+"""Idle decimation of the session log: while the robot is still, joint states and object snapshots are kept at
+``idle_hz`` of sim time instead of the full rate (the user's guide is :mod:`ctm_mcp.server.mcap_log`).
+
+A joint state is skipped when the robot is still and nothing changed: every velocity under idle_velocity, in
+it and in the last logged one, every position (base included) within IDLE_POSITION_TOLERANCE of the last
+logged one, and less than 1 / idle_hz of sim time since. So any two consecutive logged samples with skipped
+ones between them are still by replay's own test (ctm_mcp.server.replay.motion_intervals): the rates measured
+during motion are the full rate. The latest skipped sample is *held*: it is written after all as soon as
+anything else is (a moving or drifting sample, a forced one, a call, a gate decision, a flush, metadata,
+close), so the state just before any event is in the log even when the caller did not force it. Object
+snapshots follow the same scheme, with IDLE_POSE_TOLERANCE on every frame.
+
+:class:`Decimation` is a base of :class:`ctm_mcp.server.log_writer.SessionLog` and runs on its writer thread; it
+writes what it keeps with the part writer's ``_write`` (:mod:`~ctm_mcp.server.log_parts`), which also says whether
+telemetry has stopped at the total cap.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from ctm_mcp.schemas import log as S
+from ctm_mcp.server.log_encoding import encode, rounded_joint_state
+from ctm_mcp.server.log_queue import _F_FORCE
+
+#: Joint velocities (rad/s, and m/s for the base) under this, all of them, mean the robot is still (the same
+#: threshold as ``ctm_mcp.server.replay.MOTION_VEL_EPS``).
+IDLE_VELOCITY = 1e-2
+#: A joint state is decimated only if no position (rad, m; base included) moved by more than this since the last
+#: logged one: half of replay's ``MOTION_POS_EPS``, so two logged samples on either side of a skipped run never
+#: read as motion to replay, the 1e-6 rounding of periodic samples included (a slow creep is logged before it
+#: adds up to what replay counts).
+IDLE_POSITION_TOLERANCE = 5e-5
+#: An object snapshot is decimated only if no frame in it moved by more than this (m, and quaternion components)
+#: since the last logged one: a skipped snapshot holds nothing the last logged one does not.
+IDLE_POSE_TOLERANCE = 1e-6
+
+
+class Decimation:
+    """Which joint states and object snapshots to skip while the robot is still, and the latest skipped ones."""
+
+    def _init_decimation(self, idle_hz: float | None, idle_velocity: float) -> None:
+        self._idle_period_s = 1.0 / float(idle_hz) if idle_hz is not None and float(idle_hz) > 0 else 0.0
+        self._idle_velocity = float(idle_velocity)
+        self._decimated = 0
+        self._robot_still = False
+        self._last_js: tuple | None = None  # (sim time, positions + base, still) of the last logged joint state
+        self._last_obj: tuple[float, dict[str, tuple[float, ...]], list[tuple]] | None = None
+        self._held_js: tuple | None = None  # the latest skipped joint state: (msg, log_ns, mono)
+        self._held_obj: tuple | None = None  # the latest skipped snapshot: (tfs, info, log_ns, mono)
+
+    def _still(self, msg: Any) -> bool:
+        v = getattr(msg, "velocity", None)
+        if not v:
+            return False
+        eps = self._idle_velocity
+        for x in v:
+            if x is None or not -eps < x < eps:  # NaN compares False: moving
+                return False
+        return True
+
+    @staticmethod
+    def _pose_of(msg: Any) -> tuple[float | None, ...]:
+        return (*(getattr(msg, "position", None) or ()), getattr(msg, "base_x", None), getattr(msg, "base_y", None),
+                getattr(msg, "base_yaw", None))
+
+    def _joint_state(self, msg: Any, log_ns: int, mono: int, flags: int) -> None:
+        force = bool(flags & _F_FORCE)
+        still = self._still(msg)
+        self._robot_still = still
+        last = self._last_js
+        unchanged = False
+        if still and not force and self._idle_period_s > 0 and last is not None and last[2]:
+            pose = self._pose_of(msg)
+            tol = IDLE_POSITION_TOLERANCE
+            unchanged = len(pose) == len(last[1]) and all(
+                (p is None and q is None) or (p is not None and q is not None and abs(p - q) <= tol)
+                for p, q in zip(pose, last[1]))
+        if unchanged:
+            t = getattr(msg, "sim_time_s", None)
+            if isinstance(t, float) and 0.0 <= t - last[0] < self._idle_period_s - 1e-6:
+                self._decimated += 1
+                self._held_js = (msg, log_ns, mono)  # the latest skipped one replaces the one before
+                return
+            self._held_js = None  # the idle rate's periodic sample: the held one stays skipped
+        else:
+            self._release_held(objects=False)  # something changed: first the last state before the change
+        self._emit_joint_state(msg, log_ns, mono, force, still)
+
+    def _emit_joint_state(self, msg: Any, log_ns: int, mono: int, force: bool, still: bool | None = None) -> None:
+        if self._telemetry_stopped and not force:
+            self._suppressed += 1
+            return
+        t = getattr(msg, "sim_time_s", None)
+        if isinstance(t, float) and math.isfinite(t):
+            self._last_js = (t, self._pose_of(msg), self._still(msg) if still is None else still)
+        else:
+            self._last_js = None
+        if not force:
+            msg = rounded_joint_state(msg)
+        self._write(S.TOPIC_JOINT_STATES, encode(msg, log_ns, self._count_error), log_ns, mono, False)
+
+    def _release_held(self, *, joints: bool = True, objects: bool = True) -> None:
+        """Write the held (skipped) samples after all: the stillness they belonged to has ended."""
+        if joints and self._held_js is not None:
+            msg, log_ns, mono = self._held_js
+            self._held_js = None
+            self._decimated -= 1
+            self._emit_joint_state(msg, log_ns, mono, False, True)
+        if objects and self._held_obj is not None:
+            tfs, info, log_ns, mono = self._held_obj
+            self._held_obj = None
+            self._decimated -= 2
+            self._emit_objects(tfs, info, log_ns, mono, False)
+
+    def _objects_verdict(self, tfs: S.FrameTransforms, info: Any, flags: int) -> str:
+        """"skip", "periodic" (kept: the idle rate's sample) or "keep" (moving, changed, forced, first)."""
+        if flags & _F_FORCE or not self._robot_still or self._idle_period_s <= 0:
+            return "keep"
+        last = self._last_obj
+        if last is None:
+            return "keep"
+        frames = _frames(tfs)
+        objects = _objects(info)
+        if (objects != last[2] or frames.keys() != last[1].keys()
+                or any(abs(p - q) > IDLE_POSE_TOLERANCE for k, v in frames.items() for p, q in zip(v, last[1][k]))):
+            return "keep"
+        t = getattr(info, "sim_time_s", None)
+        if isinstance(t, float) and 0.0 <= t - last[0] < self._idle_period_s - 1e-6:
+            return "skip"
+        return "periodic"
+
+    def _emit_objects(self, tfs: S.FrameTransforms, info: Any, log_ns: int, mono: int, force: bool) -> None:
+        if self._telemetry_stopped and not force:
+            self._suppressed += 2
+            return
+        t = getattr(info, "sim_time_s", None)
+        self._last_obj = (t, _frames(tfs), _objects(info)) if isinstance(t, float) and math.isfinite(t) else None
+        self._write(S.TOPIC_OBJECTS, encode(tfs, log_ns, self._count_error), log_ns, mono, False, pair=True)
+        self._write(S.TOPIC_OBJECTS_INFO, encode(info, log_ns, self._count_error), log_ns, mono, False)
+
+    def _object_snapshot(self, tfs: S.FrameTransforms, info_msg: S.ObjectsInfo, log_ns: int, mono: int,
+                         flags: int) -> None:
+        """Write one object snapshot (``/scene/objects`` and its ``/scene/objects_info``), hold it, or skip it."""
+        force = bool(flags & _F_FORCE)
+        verdict = self._objects_verdict(tfs, info_msg, flags)
+        if verdict == "skip":
+            self._decimated += 2  # both messages
+            self._held_obj = (tfs, info_msg, log_ns, mono)
+            return
+        if verdict == "periodic":
+            self._held_obj = None  # the idle rate's periodic snapshot: the held one stays skipped
+        else:
+            self._release_held(joints=False)  # something changed (or forced): first the last snapshot before it
+        self._emit_objects(tfs, info_msg, log_ns, mono, force)
+
+
+def _frames(tfs: S.FrameTransforms) -> dict[str, tuple[float, ...]]:
+    return {t.child_frame_id: (t.translation.x, t.translation.y, t.translation.z, t.rotation.x, t.rotation.y,
+                               t.rotation.z, t.rotation.w) for t in tfs.transforms}
+
+
+def _objects(info: Any) -> list[tuple]:
+    return [(o.name, o.kind, o.location, o.held_by) for o in getattr(info, "objects", None) or ()]
+
+
+__all__ = ["Decimation", "IDLE_VELOCITY", "IDLE_POSITION_TOLERANCE", "IDLE_POSE_TOLERANCE"]

@@ -1,0 +1,207 @@
+"""What the session log's writer thread turns a log call into: the messages (object poses as FrameTransforms, a
+camera frame and its info) and their encoded bytes.
+
+Every function here runs on the writer thread and never raises: what cannot be read or encoded becomes a valid
+message saying why (``log_error``), and ``on_error`` is told. :mod:`ctm_mcp.server.mcap_log` is the public face.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from typing import Any
+
+from ctm_mcp.schemas import log as S
+from ctm_mcp.schemas.jsonable import _safe_repr
+
+OnError = Callable[[BaseException], None]
+
+#: Periodic joint states are written rounded to this many decimals (1 µrad, 1 µrad/s, 1 µN m, 1e-6 duty): JSON
+#: then carries about 8 characters a number instead of 18, a quarter of the bytes, far below what any joint
+#: sensor resolves. Forced samples (the start state and the end of every job, which ``--rerun`` compares to
+#: 1e-6) keep full double precision.
+PERIODIC_DECIMALS = 6
+_ROUNDED_ARRAYS = ("position", "velocity", "torque_command", "torque_filtered", "pwm")
+
+
+def rounded_joint_state(msg: Any) -> Any:
+    def r(v: Any) -> Any:
+        return round(v, PERIODIC_DECIMALS) if isinstance(v, float) and math.isfinite(v) else v
+
+    try:
+        update = {k: [r(v) for v in getattr(msg, k)] for k in _ROUNDED_ARRAYS if getattr(msg, k, None)}
+        update.update({k: r(getattr(msg, k)) for k in ("base_x", "base_y", "base_yaw") if hasattr(msg, k)})
+        return msg.model_copy(update=update)
+    except Exception:  # a message of another shape: write it as it is
+        return msg
+
+
+def _floats(values: Any, n: int) -> list[float]:
+    """``n`` floats from ``values`` (padded with NaN); never raises."""
+    out: list[float] = []
+    try:
+        for v in values if values is not None else ():
+            try:
+                out.append(float(v))
+            except (TypeError, ValueError):
+                out.append(float("nan"))
+    except TypeError:
+        pass
+    return (out + [float("nan")] * n)[:n]
+
+
+def pose_transform(parent: str, child: str, pose: Any, stamp: S.Time) -> S.FrameTransform:
+    """A FrameTransform from a pose given the MuJoCo way.
+
+    ``pose``: 7 numbers ``[x, y, z, qw, qx, qy, qz]`` (a free joint's qpos, or ``xpos`` + ``xquat``), 3 numbers
+    ``[x, y, z]`` (identity rotation), a mapping with ``pos`` and ``quat`` (w, x, y, z), or a FrameTransform.
+    Missing or malformed numbers become NaN (and such a transform is left out of the log: see
+    :meth:`ctm_mcp.schemas.log.FrameTransforms.split_finite`).
+    """
+    if isinstance(pose, S.FrameTransform):
+        return pose.model_copy(update={"parent_frame_id": parent, "child_frame_id": child, "timestamp": stamp})
+    if isinstance(pose, Mapping):
+        pos = _floats(pose.get("pos", pose.get("position")), 3)
+        quat = _floats(pose.get("quat", pose.get("quat_wxyz", (1.0, 0.0, 0.0, 0.0))), 4)
+    else:
+        vals = _floats(pose, 7)
+        try:
+            n = len(pose)
+        except TypeError:
+            n = 0
+        pos = vals[:3]
+        quat = vals[3:7] if n >= 7 else [1.0, 0.0, 0.0, 0.0]
+    w, x, y, z = quat
+    return S.FrameTransform(
+        timestamp=stamp,
+        parent_frame_id=parent,
+        child_frame_id=child,
+        translation=S.Vector3(x=pos[0], y=pos[1], z=pos[2]),
+        rotation=S.Quaternion(x=x, y=y, z=z, w=w),
+    )
+
+
+def opt_int(v: Any) -> int | None:
+    try:
+        return None if v is None else int(v)
+    except (TypeError, ValueError, OverflowError):
+        return None
+
+
+def detect_format(data: bytes) -> str:
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return "png"
+    if data[:3] == b"\xff\xd8\xff":
+        return "jpeg"
+    if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
+        return "webp"
+    return "png"
+
+
+def finite_or_none(v: Any) -> float | None:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return None
+    return f if math.isfinite(f) else None
+
+
+# Models whose fields are all typed (no dict[str, Any]), so model_dump_json() already follows the encoding rules.
+_TYPED_MODELS: frozenset[type] = frozenset({S.JointStateMsg, S.ObjectsInfo, S.ImageInfo, S.FrameTransforms,
+                                            S.CompressedImage})
+
+
+def encode(msg: Any, now: int, on_error: OnError) -> bytes:
+    """The JSON bytes of one message logged at ``now`` (ns): a message that encodes itself (``encode_json``), a
+    typed model through pydantic, anything else through :func:`ctm_mcp.schemas.log.to_jsonable`; our messages'
+    ``timestamp`` left None is filled in."""
+    encode_json = getattr(msg, "encode_json", None)  # a message that encodes itself (the 3D scene's link frames)
+    if callable(encode_json):
+        try:
+            return encode_json()
+        except Exception as exc:
+            on_error(exc)
+    if type(msg) in _TYPED_MODELS:  # no free-form fields: pydantic's own JSON (NaN/inf -> null) is enough
+        try:
+            if getattr(msg, "timestamp", 0) is None:
+                msg = msg.model_copy(update={"timestamp": S.Time.from_ns(now)})
+            if type(msg) is S.FrameTransforms:
+                msg = msg.split_finite()[0]
+            return msg.model_dump_json(warnings=False).encode("utf-8")
+        except Exception:
+            pass  # e.g. a model_construct()ed message with odd values: the general path below
+    try:
+        payload = S.to_jsonable(msg)
+        if not isinstance(payload, dict):
+            payload = {"value": payload}
+        # our own messages have a timestamp field left None: fill it; Foxglove messages keep their exact layout
+        if payload.get("timestamp", 0) is None or (isinstance(msg, Mapping) and "timestamp" not in payload):
+            payload["timestamp"] = {"sec": now // 1_000_000_000, "nsec": now % 1_000_000_000}
+        return S.dumps(payload).encode("utf-8")
+    except Exception as exc:  # to_jsonable does not raise; this is a last resort
+        on_error(exc)
+        return S.dumps({"timestamp": {"sec": now // 1_000_000_000, "nsec": now % 1_000_000_000},
+                        "_log_error": f"{type(exc).__name__}: {exc}", "_repr": _safe_repr(msg)}).encode()
+
+
+def object_messages(args: tuple, log_ns: int, on_error: OnError) -> tuple[S.FrameTransforms, S.ObjectsInfo]:
+    """The ``/scene/objects`` and ``/scene/objects_info`` messages of one ``log_objects`` call (``args``: poses,
+    sim time, base pose, info, base frame), stamped ``log_ns``."""
+    poses, sim_time_s, base_pose, info, base_frame = args
+    stamp = S.Time.from_ns(log_ns)
+    try:
+        if isinstance(poses, S.FrameTransforms):
+            tfs = poses.model_copy(deep=True)
+            for t in tfs.transforms:
+                t.timestamp = stamp
+            names = [t.child_frame_id for t in tfs.transforms if t.child_frame_id != base_frame]
+        else:
+            names = [str(n) for n in poses]
+            tfs = S.FrameTransforms(transforms=[pose_transform(S.WORLD_FRAME, str(n), p, stamp)
+                                                for n, p in poses.items()])
+        if base_pose is not None:
+            tfs.transforms.append(pose_transform(S.WORLD_FRAME, base_frame, base_pose, stamp))
+        tfs, bad = tfs.split_finite()
+        objects = []
+        for n in names:
+            extra = (info or {}).get(n) or {}
+            if isinstance(extra, S.ObjectInfo):
+                objects.append(extra.model_copy(update={"name": n}))
+                continue
+            if not isinstance(extra, Mapping):
+                extra = {k: getattr(extra, k, None) for k in ("kind", "location", "held_by")}
+            objects.append(S.ObjectInfo(
+                name=n,
+                **{k: (None if extra.get(k) is None else str(extra.get(k))) for k in ("kind", "location", "held_by")}
+            ))
+        info_msg = S.ObjectsInfo(timestamp=stamp, sim_time_s=sim_time_s, objects=objects, non_finite_frames=bad)
+    except Exception as exc:  # not poses at all: an empty snapshot saying why, both still valid messages
+        on_error(exc)
+        tfs = S.FrameTransforms(transforms=[])
+        info_msg = S.ObjectsInfo(timestamp=stamp, sim_time_s=finite_or_none(sim_time_s),
+                                 log_error=f"{type(exc).__name__}: {exc}"[:2000])
+    return tfs, info_msg
+
+
+def image_messages(args: tuple, log_ns: int, on_error: OnError) -> tuple[S.CompressedImage, S.ImageInfo]:
+    """The ``/camera/head/rgb`` and ``/camera/head/info`` messages of one ``log_image`` call (``args``: data or
+    None, why not, width, height, sim time, frame id), stamped ``log_ns``."""
+    data, err, width, height, sim_time_s, frame_id = args
+    stamp = S.Time.from_ns(log_ns)
+    try:
+        if data is None:
+            on_error(ValueError(err))
+        raw = data or b""
+        fmt = detect_format(raw)
+        img = S.CompressedImage(timestamp=stamp, frame_id=str(frame_id), data=raw, format=fmt)
+        meta = S.ImageInfo(timestamp=stamp, sim_time_s=finite_or_none(sim_time_s), width=opt_int(width),
+                           height=opt_int(height), format=fmt, frame_id=str(frame_id), size_bytes=len(raw),
+                           log_error=err)
+    except Exception as exc:
+        on_error(exc)
+        img = S.CompressedImage(timestamp=stamp, frame_id=S.HEAD_CAMERA_FRAME, data=b"", format="png")
+        meta = S.ImageInfo(timestamp=stamp, size_bytes=0, log_error=f"{type(exc).__name__}: {exc}"[:2000])
+    return img, meta
+
+
+__all__ = ["PERIODIC_DECIMALS", "pose_transform", "encode", "object_messages", "image_messages"]

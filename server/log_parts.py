@@ -1,0 +1,259 @@
+"""The session log's file, in parts: writing each message (and handing it to the sinks), flushing chunks to the OS,
+rotating into a new part past ``max_file_mb``, and stopping telemetry once all parts reach ``max_total_mb``.
+
+Runs on the writer thread only (:mod:`~ctm_mcp.server.log_queue`), so nothing here takes a lock.
+:class:`PartWriter` is a base of :class:`ctm_mcp.server.log_writer.SessionLog`; the user's guide to the sizes and
+the durability is :mod:`ctm_mcp.server.mcap_log`.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import logging
+import os
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any, BinaryIO
+
+from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
+
+from ctm_mcp.schemas import log as S
+from ctm_mcp.server.log_common import iso_utc, megabytes, package_version
+
+_log = logging.getLogger("ctm_mcp.server.mcap_log")
+
+# The MCAP writer never closes a chunk by itself: _write does, at chunk_size, so the size accounting is exact.
+_NO_AUTO_CHUNK = 1 << 62
+
+
+def _utc_stamp(ns: int) -> str:
+    t = _dt.datetime.fromtimestamp(ns / 1e9, tz=_dt.timezone.utc)
+    return t.strftime("%Y%m%dT%H%M%S") + f".{t.microsecond:06d}Z"
+
+
+def _open_unique(log_dir: Path, now_ns: int) -> tuple[Path, BinaryIO]:
+    base = f"session-{_utc_stamp(now_ns)}-{os.getpid()}"
+    for i in range(1000):
+        path = log_dir / (f"{base}.mcap" if i == 0 else f"{base}-{i}.mcap")
+        try:
+            return path, open(path, "xb")  # 'x': never overwrite, even if two logs open in the same microsecond
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"could not find a free session file name in {log_dir}")
+
+
+def _open_part(first: Path, n: int) -> tuple[Path, BinaryIO]:
+    for i in range(1000):
+        path = first.with_name(f"{first.stem}-part{n}{'' if i == 0 else f'-{i}'}{first.suffix}")
+        try:
+            return path, open(path, "xb")
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"could not find a free name for part {n} of {first}")
+
+
+class _TrackedStream:
+    """A binary stream that knows its own position (bytes written), so the size of a part costs no syscall and a
+    pipe works too. What the MCAP writer writes to."""
+
+    def __init__(self, raw: BinaryIO, start: int = 0) -> None:
+        self.raw = raw
+        self.pos = start
+
+    def write(self, data: bytes) -> int:
+        self.raw.write(data)
+        self.pos += len(data)
+        return len(data)
+
+    def tell(self) -> int:
+        return self.pos
+
+    def flush(self) -> None:
+        self.raw.flush()
+
+    def close(self) -> None:
+        self.raw.close()
+
+
+
+class PartWriter:
+    """The MCAP writer of the current part, the counts of the session and of the part, and the two size caps."""
+
+    def _init_parts(self, path: Path, stream: BinaryIO, *, chunk_size: int, compression: CompressionType,
+                    flush_interval_s: float, flush_every: int, max_file_mb: float | None,
+                    max_total_mb: float | None, extra_topics: Mapping[str, Any] | None) -> None:
+        self._path = path
+        self._paths = [path]
+        self._stream = _TrackedStream(stream)
+        self._chunk_size = int(chunk_size)
+        self._compression = compression
+        self._writer = Writer(self._stream, chunk_size=_NO_AUTO_CHUNK, compression=compression)
+        self._flush_interval_ns = int(max(flush_interval_s, 0.0) * 1e9)
+        self._flush_every = max(int(flush_every), 1)
+        self._max_file = megabytes(max_file_mb)
+        self._max_total = megabytes(max_total_mb)
+        self._channels: dict[str, int] = {}
+        self._sequence: dict[str, int] = {}
+        self._counts: dict[str, int] = {}
+        self._part_counts: dict[str, int] = {}
+        self._session_meta: dict[str, str] = {}
+        self._part = 1
+        self._bytes_done = 0  # sizes of the finalised parts
+        self._pending = 0  # messages since the last flush
+        self._pending_bytes = 0  # their encoded size
+        self._oldest_pending_mono: int | None = None
+        self._last_flush_mono = self._mono0
+        self._ratio = 1.0  # compressed / raw bytes of the last chunk flushed (to estimate the part's size)
+        self._summary_reserve = 16 * 1024
+        self._suppressed = 0
+        self._telemetry_stopped = False
+        self._rotation_failed = False
+        self._topic_models: dict[str, Any] = {**S.TOPIC_MODELS, **dict(extra_topics or {})}
+        self._sinks: list[Callable[[str, bytes, int], None]] = []  # see add_sink
+        self._sink_failed: set[int] = set()
+
+    def _start_part(self, extra: Mapping[str, str]) -> None:
+        """Header, schemas, channels and the ``session`` record of the part ``self._writer`` writes."""
+        w = self._writer
+        w.start(profile="", library=f"ctm-mcp/{package_version()}; {LIBRARY_IDENTIFIER}")
+        schema_bytes = 0
+        for topic, model in self._topic_models.items():
+            data = S.json_schema_bytes(model)
+            schema_bytes += len(data)
+            schema_id = w.register_schema(name=S.schema_name(model), encoding=S.SCHEMA_ENCODING, data=data)
+            self._channels[topic] = w.register_channel(
+                topic=topic, message_encoding=S.MESSAGE_ENCODING, schema_id=schema_id
+            )
+            self._part_counts[topic] = 0
+        self._summary_reserve = schema_bytes + 16 * 1024  # the summary repeats the schemas
+        w.add_metadata(S.METADATA_SESSION, {**self._session_meta, **extra})
+        w.flush()
+
+    # --- writing, flushing, rotating
+
+    def _write(self, topic: str, data: bytes, log_ns: int, mono: int, flush: Any, *, pair: bool = False) -> None:
+        """Write one message. ``pair``: the first of two that go together (objects + info, image + info): the
+        size is checked after the second, so both land in the same part."""
+        seq = self._sequence[topic] = self._sequence.get(topic, 0) + 1  # continues across parts
+        self._writer.add_message(channel_id=self._channels[topic], log_time=log_ns, publish_time=log_ns, data=data,
+                                 sequence=seq)
+        self._counts[topic] = self._counts.get(topic, 0) + 1
+        self._part_counts[topic] = self._part_counts.get(topic, 0) + 1
+        for sink in self._sinks:
+            try:
+                sink(topic, data, log_ns)
+            except Exception as exc:  # a broken sink must not break the log (said once per sink)
+                if id(sink) not in self._sink_failed:
+                    self._sink_failed.add(id(sink))
+                    _log.warning("session log: sink %r failed: %s: %s", sink, type(exc).__name__, exc)
+        self._pending += 1
+        self._pending_bytes += len(data) + 31  # + the record's framing
+        if self._oldest_pending_mono is None:
+            self._oldest_pending_mono = mono
+        if (flush or self._pending >= self._flush_every or self._pending_bytes >= self._chunk_size
+                or self._flush_due(time.monotonic_ns())):
+            self._flush_part()
+        if (self._max_file or self._max_total) and not pair:
+            self._check_size()
+
+    def _flush_due(self, now: int) -> bool:
+        """The oldest unflushed message was logged most of ``flush_interval_s`` ago (so it reaches the OS within
+        the interval: the writer checks 5 times per interval), and the last flush was not just now (a backlog
+        still makes chunks of a useful size)."""
+        iv = self._flush_interval_ns
+        return (iv > 0 and self._oldest_pending_mono is not None and now - self._oldest_pending_mono >= 0.75 * iv
+                and now - self._last_flush_mono >= 0.25 * iv)
+
+    def _flush_part(self) -> None:
+        before, raw = self._stream.pos, self._pending_bytes
+        self._writer.flush()  # closes the chunk in progress (if it has messages) and flushes the stream
+        if raw > 4096:
+            self._ratio = min(max((self._stream.pos - before) / raw, 0.02), 1.0)
+        self._pending = 0
+        self._pending_bytes = 0
+        self._oldest_pending_mono = None
+        self._last_flush_mono = time.monotonic_ns()
+
+    def _part_size(self) -> int:
+        """What the current part will weigh once finalised (its chunk in progress estimated)."""
+        return self._stream.pos + int(self._pending_bytes * self._ratio) + self._summary_reserve
+
+    def _check_size(self) -> None:
+        size = self._part_size()
+        if self._max_total and not self._telemetry_stopped and self._bytes_done + size >= self._max_total:
+            self._telemetry_stopped = True
+            _log.warning("session log: the total cap (%d bytes) is reached: telemetry stops, calls are still logged",
+                         self._max_total)
+            self._writer.add_metadata("telemetry_stopped", S.metadata_to_strings({
+                "reason": "max_total_mb", "max_total_bytes": self._max_total, "bytes": self._bytes_done + size,
+                "wall_time": iso_utc(self.log_time_ns()), "counts": self._counts}))
+            self._flush_part()
+        if (self._max_file and not self._rotation_failed and size >= self._max_file
+                and sum(self._part_counts.values()) > 0):
+            self._rotate()
+
+    def _rotate(self) -> None:
+        first = self._paths[0]
+        try:
+            path, raw = _open_part(first, self._part + 1)
+        except OSError as exc:  # keep writing the current part, past its cap
+            self._rotation_failed = True
+            self._count_error(exc)
+            _log.error("session log: cannot open part %d (%s); the current part grows past the cap",
+                       self._part + 1, exc)
+            return
+        old_path = self._path
+        self._finalise_part(last=False, next_part=path.name)
+        self._part += 1
+        self._path = path
+        self._paths.append(path)
+        self._stream = _TrackedStream(raw)
+        self._writer = Writer(self._stream, chunk_size=_NO_AUTO_CHUNK, compression=self._compression)
+        self._ratio = 1.0
+        self._start_part({"part": str(self._part), "first_part": first.name, "previous_part": old_path.name})
+        self._last_flush_mono = time.monotonic_ns()
+
+    def _finalise_part(self, *, last: bool, next_part: str | None = None) -> None:
+        """``session_end`` metadata, summary and footer of the current part; close its file."""
+        stream = self._stream
+        try:
+            end = self.log_time_ns()
+            summary: dict[str, Any] = {
+                "end_wall_time": iso_utc(end),
+                "end_wall_time_ns": str(end),
+                "duration_s": f"{(end - self._start_ns) / 1e9:.3f}",
+                "counts": self._part_counts,
+                "errors": str(self._errors),
+                "dropped": str(self._dropped),
+                "decimated": str(self._decimated),
+                "suppressed": str(self._suppressed),
+                "part": str(self._part),
+            }
+            if self._part > 1 or next_part is not None:
+                summary["session_counts"] = self._counts
+            if next_part is not None:
+                summary["next_part"] = next_part
+            if self._telemetry_stopped:
+                summary["telemetry_stopped"] = "true"
+            if self.last_error:
+                summary["last_error"] = self.last_error
+            self._writer.add_metadata(S.METADATA_SESSION_END, S.metadata_to_strings(summary))
+            self._writer.finish()
+            stream.flush()
+        except Exception as exc:
+            self._count_error(exc)
+            _log.exception("session log %s: finalising failed", self._path)
+        finally:
+            self._bytes_done += stream.pos
+            stream.pos = 0  # counted in _bytes_done now
+            self._pending = 0
+            self._pending_bytes = 0
+            self._oldest_pending_mono = None
+            try:
+                stream.close()
+            except Exception:
+                pass
+
+
+__all__ = ["PartWriter"]
