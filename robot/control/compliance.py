@@ -20,6 +20,7 @@ class ComplianceFilter:
         self.lead_gain = lead_gain
         self.history = np.zeros((window, n_joints))
         self._sum = np.zeros(n_joints)
+        self._scratch = np.zeros(n_joints)
         self._index = 0
         self._primed = False
 
@@ -28,16 +29,24 @@ class ComplianceFilter:
         self._sum[:] = self.history.sum(axis=0)
         self._primed = tau is not None
 
-    def __call__(self, tau: np.ndarray) -> np.ndarray:
+    def __call__(self, tau: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """The filtered command for ``tau`` (written into ``out`` when given: the control loop allocates nothing)."""
         if not self._primed:
             self.reset(tau)
+        if out is None:
+            out = np.empty_like(self._sum)
         previous = self.history[(self._index - 1) % self.window]
-        out = self.lead_gain * (tau - previous)
+        np.subtract(tau, previous, out=out)
+        out *= self.lead_gain
         # A running sum: add the newest command, drop the oldest.
-        self._sum += tau - self.history[self._index]
-        self.history[self._index] = tau
+        newest = self.history[self._index]
+        scratch = self._scratch
+        np.subtract(tau, newest, out=scratch)
+        self._sum += scratch
+        newest[:] = tau
         self._index = (self._index + 1) % self.window
-        out += self._sum / self.window
+        np.divide(self._sum, self.window, out=scratch)
+        out += scratch
         return out
 
     def state(self) -> tuple[np.ndarray, np.ndarray, int, bool]:

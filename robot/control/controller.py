@@ -43,6 +43,7 @@ class ControlTimings:
     mujoco_s: float = 0.0        # mj_step, accumulated by the simulation loop
     steps: int = 0
     qp_solves: int = 0
+    contacts: int = 0            # MuJoCo's ncon after each mj_step, summed by the simulation loop
 
 
 @dataclass
@@ -82,21 +83,33 @@ class WholeBodyController:
         self.dyn = Dynamics(pmodel, jmap, {h: PALM_BODY[h] for h in HANDS})
         nv = pmodel.nv
         self.effort = model.actuator_gear[jmap.mj_actuator, 0].copy()
-        self.damping = model.dof_damping[jmap.mj_v].copy()
         self.base_idx = jmap.index(BASE_JOINTS)
         self.arm_idx = {h: jmap.index(ARM_JOINTS[h]) for h in HANDS}
         self.finger_idx = {h: jmap.index(FINGER_JOINTS[h]) for h in HANDS}
         self.all_finger_idx = np.concatenate([self.finger_idx[h] for h in HANDS])
         self.body_idx = np.setdiff1d(np.arange(nv), self.all_finger_idx)   # every dof but the fingers
-        # The arm's positions inside body_idx, and the rest of the body's.
-        self.arm_rows = {h: np.searchsorted(self.body_idx, self.arm_idx[h]) for h in HANDS}
-        self.perm = np.concatenate([self.body_idx, self.all_finger_idx])
-        self._rhs = np.zeros((len(self.all_finger_idx), len(self.body_idx) + 1))
+        # Each arm's dofs are one contiguous run of the velocity vector (Pinocchio numbers a chain's joints in
+        # order): a slice, so that its rows and blocks of M are views rather than copies.
+        self._arm_slice = {}
+        for h in HANDS:
+            idx = self.arm_idx[h]
+            if not np.array_equal(idx, np.arange(idx[0], idx[0] + len(idx))):
+                raise NotImplementedError("the controller expects each arm's joints to be consecutive dofs")
+            self._arm_slice[h] = slice(int(idx[0]), int(idx[0]) + len(idx))
+        if not np.array_equal(self.base_idx, np.arange(len(BASE_JOINTS))):
+            raise NotImplementedError("the controller expects the base joints to be the first dofs")
+        self._base_slice = slice(0, len(BASE_JOINTS))
+        self._damping = model.dof_damping[jmap.mj_v].copy()
+        self._damped_h = np.zeros(nv)      # this step's h + d q̇
+        self._M_T = self.dyn.M.T           # C-ordered view of Pinocchio's (symmetric) M, refreshed in place
         self._M_ff_inv: np.ndarray | None = None
         self._M_ff_q = np.zeros(len(self.all_finger_idx))
         self.kp = np.full(nv, BODY_KP)
         self.kd = np.full(nv, BODY_KD)
         self.kp[self.base_idx], self.kd[self.base_idx] = BASE_KP, BASE_KD
+        # The gains of the one PD over every dof that a step runs: the body's, and the fingers' at their entries.
+        self._kp_all, self._kd_all = self.kp.copy(), self.kd.copy()
+        self._kp_all[self.all_finger_idx], self._kd_all[self.all_finger_idx] = FINGER_KP_NM_PER_RAD, FINGER_KD
         self.q_lower_arm = {h: pmodel.lowerPositionLimit[self.arm_idx[h]].copy() for h in HANDS}
         self.q_upper_arm = {h: pmodel.upperPositionLimit[self.arm_idx[h]].copy() for h in HANDS}
         self._limit_gain = 2.0 / LIMIT_HORIZON_S**2
@@ -107,8 +120,6 @@ class WholeBodyController:
         self.timings = ControlTimings()
 
         self.q_ref = np.zeros(nv)
-        self.v_ref = np.zeros(nv)
-        self.a_ref = np.zeros(nv)
         self.base_path: PlanarPath | None = None
         self.arm_joint: dict[str, JointTrajectory | None] = {h: None for h in HANDS}
         self.arm_task: dict[str, PoseTrajectory | None] = {h: None for h in HANDS}
@@ -119,6 +130,7 @@ class WholeBodyController:
         nf = len(self.all_finger_idx)
         self.finger_ref_all = np.zeros(nf)
         self.grip_limit_all = self.effort[self.all_finger_idx].copy()
+        self._neg_grip_limit = np.zeros(nf)
         self._finger_slice = {h: slice(i * nf // 2, (i + 1) * nf // 2) for i, h in enumerate(HANDS)}
         self.task_status = {h: ArmTaskStatus() for h in HANDS}
 
@@ -128,7 +140,8 @@ class WholeBodyController:
         self.qp_failed = {h: False for h in HANDS}
         self.arm_saturated = False
         self._arm_limit = {h: self.effort[self.arm_idx[h]] * 1.0001 for h in HANDS}
-        self._qdd = np.zeros(nv)
+        self._qdd = np.zeros(nv)           # this step's accelerations, every dof
+        self._qdd_other = np.zeros(nv)     # scratch: the same with one arm's entries zeroed
 
     # --- targets -------------------------------------------------------------------------------------------------
 
@@ -184,96 +197,123 @@ class WholeBodyController:
     def step(self, t_s: float, data: mujoco.MjData) -> None:
         t0 = time.perf_counter()
         dyn = self.dyn
-        tasks = self.arm_task["left"] is not None or self.arm_task["right"] is not None
+        arm_task, arm_joint, base_path = self.arm_task, self.arm_joint, self.base_path
+        tasks = arm_task["left"] is not None or arm_task["right"] is not None
         dyn.update(data.qpos, data.qvel, frames=tasks)
         t1 = time.perf_counter()
-        q, v = dyn.q, dyn.v
-        n, f = self.body_idx, self.all_finger_idx
-        tau = self.tau_cmd
+        q, v, M, hv = dyn.q, dyn.v, dyn.M, dyn.h
+        f = self.all_finger_idx
+        q_ref = self.q_ref
 
-        # Fingers first: their torque is set by force control, not by inverse dynamics.
-        tau_f = FINGER_KP_NM_PER_RAD * (self.finger_ref_all - q[f]) - FINGER_KD * v[f] + dyn.h[f]
-        # np.minimum/np.maximum rather than np.clip: the same result without np.clip's Python-level dispatch.
-        np.minimum(np.maximum(tau_f, -self.grip_limit_all, out=tau_f), self.grip_limit_all, out=tau_f)
-        tau[f] = tau_f
-        # With the finger torques known, the rest of the body obeys the reduced dynamics
-        #   M̃ q̈_n + h̃ = τ_n,  M̃ = M_nn − M_nf M_ff⁻¹ M_fn,  h̃ = h_n + M_nf M_ff⁻¹ (τ_f − d_f q̇_f − h_f),
-        # which is exact: ignoring it (treating the light fingers as following a stiff PD) made the arm loop
-        # mis-predict its own acceleration by tens of rad/s² and oscillate.
-        nb = len(n)
-        Mp = dyn.M.take(self.perm, 0).take(self.perm, 1)      # rows/cols reordered [body; fingers]
-        rhs = self._rhs
-        rhs[:, :nb] = Mp[nb:, :nb]
-        rhs[:, nb] = tau_f - self.damping[f] * v[f] - dyn.h[f]
-        X = self._finger_inertia_inverse(Mp[nb:, nb:], q[f]) @ rhs
-        M_nf = Mp[:nb, nb:]
-        M_red = Mp[:nb, :nb] - M_nf @ X[:, :nb]
-        h_red = dyn.h[n] + M_nf @ X[:, nb] + self.damping[n] * v[n]
-
-        v_ref, a_ref = self.v_ref, self.a_ref
-        v_ref[:] = 0.0
-        a_ref[:] = 0.0
-        if self.base_path is not None:
-            qb, vb, ab = self.base_path.sample(t_s)
-            self.q_ref[self.base_idx], v_ref[self.base_idx], a_ref[self.base_idx] = qb, vb, ab
+        # One PD over every dof: the body's reference accelerations, and at the finger entries (finger gains, the
+        # finger targets copied into q_ref) the fingers' PD torques. A moving reference (the base path, an arm's
+        # joint trajectory) is sampled into q_ref first and adds kd v_ref + a_ref at its own joints afterwards.
+        q_ref[f] = self.finger_ref_all
+        moving = []
+        if base_path is not None:
+            qb, vb, ab = base_path.sample(t_s)
+            q_ref[self._base_slice] = qb
+            moving.append((self._base_slice, vb, ab))
         for h in HANDS:
-            traj = self.arm_joint[h]
+            traj = arm_joint[h]
             if traj is not None:
                 qa, va, aa = traj.sample(t_s)
-                idx = self.arm_idx[h]
-                self.q_ref[idx], v_ref[idx], a_ref[idx] = qa, va, aa
-        qdd = self._qdd
-        np.multiply(self.kp, self.q_ref - q, out=qdd)
-        qdd += self.kd * (v_ref - v) + a_ref
-        qdd_n = qdd[n]
+                q_ref[self._arm_slice[h]] = qa
+                moving.append((self._arm_slice[h], va, aa))
+        acc = self._qdd
+        np.subtract(q_ref, q, out=acc)
+        acc *= self._kp_all
+        acc -= self._kd_all * v
+        for sl, v_sl, a_sl in moving:
+            acc[sl] += self._kd_all[sl] * v_sl + a_sl
+
+        # Fingers: their torque is set by force control (the PD plus gravity and Coriolis), clipped at the grip
+        # limit. np.minimum/np.maximum rather than np.clip: the same result without np.clip's Python-level dispatch.
+        tau_f = acc[f]
+        tau_f += hv[f]
+        grip = self.grip_limit_all
+        np.minimum(np.maximum(tau_f, np.negative(grip, out=self._neg_grip_limit), out=tau_f), grip, out=tau_f)
+        # With the finger torques known, the rest of the body obeys the reduced dynamics
+        #   M̃ q̈_n + h̃ = τ_n,  M̃ = M_nn − M_nf M_ff⁻¹ M_fn,  h̃ = h_n + M_nf M_ff⁻¹ (τ_f − d_f q̇_f − h_f) + d_n q̇_n,
+        # which is exact: ignoring it (treating the light fingers as following a stiff PD) made the arm loop
+        # mis-predict its own acceleration by tens of rad/s² and oscillate. M̃ is never formed: M̃ q̈_n + h̃ is the
+        # full inverse dynamics M q̈ + h + d q̇ with the fingers' own accelerations q̈_f = M_ff⁻¹ (τ_f − d_f q̇_f − h_f
+        # − M_fn q̈_n), so a step costs a few matrix-vector products, not the 32×14×32 products and the permuted
+        # copies of M that forming M̃ took. Only an arm that tracks a hand pose needs its 7×7 block of M̃.
+        damped_h = self._damped_h
+        np.multiply(self._damping, v, out=damped_h)
+        damped_h += hv                                           # h + d q̇, every row
+        rhs_f = tau_f - damped_h[f]
+        M_f = self._M_T.take(f, 0)          # the finger rows of M (M is symmetric; M.T is its C-ordered view)
+        q_f = q[f]
+        Minv_ff = self._finger_inertia_inverse(M_f, q_f)
+        acc[f] = 0.0
 
         qp_time = 0.0
-        task_rows = []
-        for h in HANDS:
-            if self.arm_task[h] is None:
-                self.qp_failed[h] = False
-                continue
-            tq = time.perf_counter()
-            rows = self.arm_rows[h]
-            qdd_n[rows], tau_a = self._arm_task(h, t_s, qdd_n, M_red, h_red)
-            qp_time += time.perf_counter() - tq
-            self.timings.qp_solves += 1
-            task_rows.append((rows, tau_a))
-        tau[n] = M_red @ qdd_n + h_red
-        for rows, tau_a in task_rows:
-            tau[n[rows]] = tau_a
+        task_torques = []
+        if tasks:
+            for h in HANDS:
+                if arm_task[h] is None:
+                    self.qp_failed[h] = False
+                    continue
+                tq = time.perf_counter()
+                a = self._arm_slice[h]
+                qdd_a, tau_a = self._arm_task(h, t_s, acc, M, M_f, Minv_ff, rhs_f, damped_h)
+                acc[a] = qdd_a
+                qp_time += time.perf_counter() - tq
+                self.timings.qp_solves += 1
+                task_torques.append((a, tau_a))
+        else:
+            self.qp_failed["left"] = self.qp_failed["right"] = False
+        # The fingers' accelerations under their torques and the body's accelerations, then τ = M q̈ + h + d q̇.
+        acc[f] = Minv_ff @ (rhs_f - M_f @ acc)
+        tau = self.tau_cmd
+        np.matmul(self._M_T, acc, out=tau)
+        tau += damped_h
+        tau[f] = tau_f
+        for a, tau_a in task_torques:
+            tau[a] = tau_a
         # Torque saturation of a moving arm, for the simulation's torque-limit monitor.
-        self.arm_saturated = any(
-            self.qp_failed[h] or (np.abs(tau[self.arm_idx[h]]) > self._arm_limit[h]).any()
-            for h in HANDS if self.arm_task[h] is not None or self.arm_joint[h] is not None
-        )
+        saturated = False
+        for h in HANDS:
+            if arm_task[h] is not None or arm_joint[h] is not None:
+                if self.qp_failed[h] or (np.abs(tau[self._arm_slice[h]]) > self._arm_limit[h]).any():
+                    saturated = True
+                    break
+        self.arm_saturated = saturated
 
-        self.tau_filtered[:] = self.filter(tau)
-        self.pwm[:] = self.mapper(self.tau_filtered)
+        self.filter(tau, out=self.tau_filtered)
+        self.mapper(self.tau_filtered, out=self.pwm)
         data.ctrl[self.jmap.mj_actuator] = self.pwm
         t2 = time.perf_counter()
-        self.timings.pinocchio_s += t1 - t0
-        self.timings.qp_s += qp_time
-        self.timings.other_s += (t2 - t1) - qp_time
-        self.timings.steps += 1
+        timings = self.timings
+        timings.pinocchio_s += t1 - t0
+        timings.qp_s += qp_time
+        timings.other_s += (t2 - t1) - qp_time
+        timings.steps += 1
 
-    def _finger_inertia_inverse(self, M_ff: np.ndarray, q_f: np.ndarray) -> np.ndarray:
-        """M_ff⁻¹, recomputed only when a finger has moved 1 mrad since the last inversion.
+    def _finger_inertia_inverse(self, M_f: np.ndarray, q_f: np.ndarray) -> np.ndarray:
+        """M_ff⁻¹ (``M_f``: the finger rows of M), recomputed only when a finger has moved 1 mrad since the last
+        inversion.
 
         The finger block of M depends on the finger joints alone (each entry is a finger subtree's inertia at two of
         its own axes), so the cached inverse is exact until the fingers move; the inversion is a fifth of a step.
         """
-        if self._M_ff_inv is None or np.max(np.abs(q_f - self._M_ff_q)) > 1e-3:
-            self._M_ff_inv = np.linalg.inv(M_ff)
+        # max(map(abs, ...)) over the 14 Python floats: the same test as np.max(np.abs(...)) at a third of its cost.
+        if self._M_ff_inv is None or max(map(abs, (q_f - self._M_ff_q).tolist())) > 1e-3:
+            self._M_ff_inv = np.linalg.inv(M_f.take(self.all_finger_idx, 1))
             self._M_ff_q = q_f.copy()
         return self._M_ff_inv
 
-    def _arm_task(self, hand: str, t_s: float, qdd_n: np.ndarray, M_red: np.ndarray, h_red: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray]:
-        """The arm's accelerations and torques from the task-space QP, in the reduced dynamics of the body."""
+    def _arm_task(self, hand: str, t_s: float, acc: np.ndarray, M: np.ndarray, M_f: np.ndarray,
+                  Minv_ff: np.ndarray, rhs_f: np.ndarray, damped_h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The arm's accelerations and torques from the task-space QP, in the reduced dynamics of the body.
+
+        ``acc`` holds the accelerations the rest of the body is commanded (an arm solved before this one included),
+        zero at the fingers; the arm's own entries are ignored.
+        """
         dyn = self.dyn
-        a = self.arm_idx[hand]
-        rows = self.arm_rows[hand]
+        a = self._arm_slice[hand]
         traj = self.arm_task[hand]
         assert traj is not None
         R_ref, p_ref, vel_ref, acc_ref = traj.sample(t_s)
@@ -283,8 +323,9 @@ class WholeBodyController:
         err[:3] = p_ref - cur.translation
         err[3:] = R @ pin.log3(R.T @ R_ref)
         status = self.task_status[hand]
-        status.position_error_m = math.sqrt(err[0] ** 2 + err[1] ** 2 + err[2] ** 2)
-        status.rotation_error_rad = math.sqrt(err[3] ** 2 + err[4] ** 2 + err[5] ** 2)
+        e0, e1, e2, e3, e4, e5 = err.tolist()
+        status.position_error_m = math.sqrt(e0 ** 2 + e1 ** 2 + e2 ** 2)
+        status.rotation_error_rad = math.sqrt(e3 ** 2 + e4 ** 2 + e5 ** 2)
         xdd = acc_ref + TASK_KP * err + TASK_KD * (vel_ref - dyn.velocity(hand))
         q_a, v_a = dyn.q[a], dyn.v[a]
         path = self.arm_posture_path[hand]
@@ -293,10 +334,17 @@ class WholeBodyController:
         else:
             qp, vp, ap = path.sample(t_s)
             qdd_post = ap + POSTURE_KP * (qp - q_a) + POSTURE_KD * (vp - v_a)
-        M_rows = M_red.take(rows, 0)
-        M_aa = M_rows.take(rows, 1)
-        # The rest of the body's pull on the arm rows: the whole row product minus the arm's own block.
-        h_eff = h_red[rows] + M_rows @ qdd_n - M_aa @ qdd_n[rows]
+        # The arm block of the reduced inertia, M̃_aa = M_aa − M_af M_ff⁻¹ M_fa, and the rest of the body's pull on
+        # the arm rows, h_eff = h̃_a + M̃_ao q̈_o: the arm rows of the full inverse dynamics with the arm's own
+        # accelerations zero (and the fingers' accelerations that follow from that).
+        M_fa = M_f[:, a]
+        M_aa = M[a, a] - M_fa.T @ (Minv_ff @ M_fa)
+        z = self._qdd_other
+        z[:] = acc                          # its finger entries are zero (step() cleared them)
+        z[a] = 0.0
+        z[self.all_finger_idx] = Minv_ff @ (rhs_f - M_f @ z)
+        h_eff = self._M_T[a] @ z
+        h_eff += damped_h[a]
         # Decelerate in time to stop at a joint limit within LIMIT_HORIZON_S.
         reach = q_a + v_a * LIMIT_HORIZON_S
         lb = (self.q_lower_arm[hand] - reach) * self._limit_gain

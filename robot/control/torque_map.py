@@ -25,10 +25,11 @@ class TorqueMapper:
         self._identity = bool(np.array_equal(self._x, self._y))
         self._inv_tau_max = 1.0 / self.tau_max
 
-    def __call__(self, tau: np.ndarray) -> np.ndarray:
-        x = tau * self._inv_tau_max
+    def __call__(self, tau: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """The duty for ``tau`` (written into ``out`` when given)."""
+        x = np.multiply(tau, self._inv_tau_max, out=out)
         if not self._identity:
-            x = np.interp(x, self._x, self._y)
+            x[:] = np.interp(x, self._x, self._y)
         return np.minimum(np.maximum(x, -1.0, out=x), 1.0, out=x)
 
     def torque_of(self, duty: np.ndarray) -> np.ndarray:

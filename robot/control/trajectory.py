@@ -6,6 +6,7 @@ at any time; before the start it holds the start, after the end it holds the goa
 
 from __future__ import annotations
 
+import bisect
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,13 +38,17 @@ class JointTrajectory:
     t0_s: float
     duration_s: float
 
+    def __post_init__(self) -> None:
+        # The move, computed once rather than at every control step's sample.
+        object.__setattr__(self, "_delta", self.q1 - self.q0)
+
     @property
     def t_end_s(self) -> float:
         return self.t0_s + self.duration_s
 
     def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         s, ds, dds = min_jerk_scaling(t_s - self.t0_s, self.duration_s)
-        delta = self.q1 - self.q0
+        delta = self._delta
         return self.q0 + s * delta, ds * delta, dds * delta
 
 
@@ -66,6 +71,7 @@ class PoseTrajectory:
         # Rotation axis-angle from start to goal, in the start frame and in the world frame.
         self._omega_local = pin.log3(self._R0.T @ self.goal.rotation)
         self._omega_world = self._R0 @ self._omega_local
+        self._twist = np.concatenate([self._dp, self._omega_world])    # (linear; angular) per unit of s
 
     @property
     def t_end_s(self) -> float:
@@ -75,9 +81,7 @@ class PoseTrajectory:
         """(R, p, velocity, acceleration) at ``t_s``."""
         s, ds, dds = min_jerk_scaling(t_s - self.t0_s, self.duration_s)
         rotation = self._R0 @ pin.exp3(s * self._omega_local)
-        velocity = np.concatenate([ds * self._dp, ds * self._omega_world])
-        acceleration = np.concatenate([dds * self._dp, dds * self._omega_world])
-        return rotation, self._p0 + s * self._dp, velocity, acceleration
+        return rotation, self._p0 + s * self._dp, ds * self._twist, dds * self._twist
 
 
 @dataclass(frozen=True)
@@ -109,14 +113,22 @@ class PlanarPath:
                                          min_jerk_duration(b[2] - a[2], max_yaw_rate_rps)))
         return cls(wps, np.array(times))
 
+    def __post_init__(self) -> None:
+        # Per segment, computed once rather than at every control step's sample: the times as Python floats (for
+        # bisect), each segment's start, move and duration.
+        times = [float(t) for t in self.times_s]
+        object.__setattr__(self, "_times", times)
+        wps, ts = self.waypoints, self.times_s
+        object.__setattr__(self, "_segments", [
+            (wps[i], wps[i + 1] - wps[i], times[i], float(ts[i + 1] - ts[i])) for i in range(len(times) - 1)
+        ])
+
     def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        times = self.times_s
+        times = self._times
         if t_s <= times[0]:
             return self.waypoints[0].copy(), np.zeros(3), np.zeros(3)
         if t_s >= times[-1]:
             return self.waypoints[-1].copy(), np.zeros(3), np.zeros(3)
-        i = int(np.searchsorted(times, t_s, side="right")) - 1
-        a = self.waypoints[i]
-        delta = self.waypoints[i + 1] - a
-        s, ds, dds = min_jerk_scaling(t_s - float(times[i]), float(times[i + 1] - times[i]))
+        a, delta, t_i, dt_i = self._segments[bisect.bisect_right(times, t_s) - 1]
+        s, ds, dds = min_jerk_scaling(t_s - t_i, dt_i)
         return a + s * delta, ds * delta, dds * delta
