@@ -5,6 +5,7 @@ The public names are re-exported by :mod:`ctm_mcp.server.mcap_log`; import them 
 
 from __future__ import annotations
 
+import glob
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -75,17 +76,13 @@ def session_parts(path: Path | str) -> list[Path]:
     first = path.with_name(f"{base}{path.suffix}")
     if first.exists():
         parts.append((1, first))
-    for p in path.parent.glob(f"{glob_escape(base)}-part*{path.suffix}"):
+    for p in path.parent.glob(f"{glob.escape(base)}-part*{path.suffix}"):
         pm = _PART.match(p.stem)
         if pm and pm.group("base") == base:
             parts.append((int(pm.group("n")), p))
     if not parts:
         return [path]
     return [p for _, p in sorted(parts)]
-
-
-def glob_escape(text: str) -> str:
-    return re.sub(r"([*?\[])", r"[\1]", text)
 
 
 def read_raw_parts(path: Path | str) -> RawSession:
