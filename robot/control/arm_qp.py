@@ -9,12 +9,12 @@ import daqp
 import numpy as np
 from qpsolvers import Problem, available_solvers, solve_problem
 
-# Solvers are named as qpsolvers names them ("daqp", "proxqp", ...) and solved through qpsolvers. "daqp-direct"
-# calls DAQP's own binding with the constraint arrays prepared once, skipping qpsolvers' per-call checks and
-# packing; bench/bench_robot.py prints what each costs (on this 14-variable problem the wrapper adds about 10 µs to
-# an 18 µs solve, which is why qpsolvers is the default).
+# Solvers are named as qpsolvers names them ("daqp", "proxqp", ...) and solved through qpsolvers, or "daqp-direct":
+# DAQP's own binding, called with the problem written in place into arrays prepared once. That is the default: the
+# solve itself is ~6 µs on this 14-variable problem, and qpsolvers' per-call checks and packing cost more than the
+# solve (bench/bench_robot.py prints what each path costs). Both paths hand DAQP the same problem.
 DIRECT_DAQP = "daqp-direct"
-DEFAULT_SOLVER = "daqp"
+DEFAULT_SOLVER = DIRECT_DAQP
 
 
 @dataclass
@@ -58,15 +58,52 @@ class ArmInverseDynamicsQP:
         self._lb[n:], self._ub[n:] = -self.tau_max, self.tau_max
         self._P[n:, n:] = self.w_tau * np.eye(n)
         self._post_diag = self.w_post * np.eye(n)
-        # DAQP's layout: 2n simple bounds on x, then the n equality rows (sense 5 = equality).
+        # DAQP's layout: 2n simple bounds on x, then the n equality rows (sense 5 = equality). The torque bounds
+        # never change; the acceleration bounds and the equality's right-hand side are written into views.
         self._upper = np.zeros(3 * n)
         self._lower = np.zeros(3 * n)
+        self._upper[n:2 * n], self._lower[n:2 * n] = self.tau_max, -self.tau_max
+        self._upper_qdd, self._lower_qdd = self._upper[:n], self._lower[:n]
+        self._upper_eq, self._lower_eq = self._upper[2 * n:], self._lower[2 * n:]
         self._sense = np.zeros(3 * n, dtype=c_int)
         self._sense[2 * n:] = 5
+        self._P_qq = self._P[:n, :n]
+        self._P_qq_diag = self._P.reshape(-1)[: n * (2 * n + 1): 2 * n + 1]     # the diagonal of the q̈ block
+        self._q_qq = self._q[:n]
+        self._A_qq = self._A[:, :n]
 
     def solve(self, J: np.ndarray, drift: np.ndarray, xdd_ref: np.ndarray, qdd_posture: np.ndarray,
               M_aa: np.ndarray, h_eff: np.ndarray, qdd_lb: np.ndarray, qdd_ub: np.ndarray) -> ArmQPResult:
         """Solve for one control step. ``h_eff`` = h_a + M_ao q̈_o (+ any passive torque to cancel)."""
+        n = self.n
+        if self.solver != DIRECT_DAQP:
+            return self._solve_qpsolvers(J, drift, xdd_ref, qdd_posture, M_aa, h_eff, qdd_lb, qdd_ub)
+        # The same problem as below, written in place into DAQP's arrays (no per-call allocation but the products).
+        JW = J.T @ self.W
+        np.matmul(JW, J, out=self._P_qq)
+        self._P_qq_diag += self.w_post                 # + w_p I
+        q_qq = self._q_qq
+        np.matmul(JW, xdd_ref - drift, out=q_qq)
+        np.negative(q_qq, out=q_qq)
+        q_qq -= self.w_post * qdd_posture
+        self._A_qq[:] = M_aa
+        lower, upper = self._lower_qdd, self._upper_qdd
+        np.maximum(qdd_lb, -self.qdd_limit, out=lower)
+        np.minimum(qdd_ub, self.qdd_limit, out=upper)
+        # Bounds that cross (a joint already past its limit) would make the QP infeasible: let the joint recover.
+        crossed = lower > upper
+        if crossed.any():
+            lower[crossed] = -self.qdd_limit
+            upper[crossed] = self.qdd_limit
+        np.negative(h_eff, out=self._upper_eq)
+        self._lower_eq[:] = self._upper_eq
+        x, _, exitflag, _ = daqp.solve(self._P, self._q, self._A, self._upper, self._lower, self._sense)
+        if exitflag <= 0:
+            return self._infeasible(h_eff)
+        return ArmQPResult(x[:n], x[n:], True)
+
+    def _solve_qpsolvers(self, J: np.ndarray, drift: np.ndarray, xdd_ref: np.ndarray, qdd_posture: np.ndarray,
+                         M_aa: np.ndarray, h_eff: np.ndarray, qdd_lb: np.ndarray, qdd_ub: np.ndarray) -> ArmQPResult:
         n = self.n
         JW = J.T @ self.W
         self._P[:n, :n] = JW @ J + self._post_diag
@@ -74,21 +111,16 @@ class ArmInverseDynamicsQP:
         self._A[:, :n] = M_aa
         self._lb[:n] = np.maximum(qdd_lb, -self.qdd_limit)
         self._ub[:n] = np.minimum(qdd_ub, self.qdd_limit)
-        # Bounds that cross (a joint already past its limit) would make the QP infeasible: let the joint recover.
         crossed = self._lb[:n] > self._ub[:n]
         self._lb[:n][crossed] = -self.qdd_limit
         self._ub[:n][crossed] = self.qdd_limit
-        if self.solver == DIRECT_DAQP:
-            self._upper[:2 * n], self._lower[:2 * n] = self._ub, self._lb
-            self._upper[2 * n:] = self._lower[2 * n:] = -h_eff
-            x, _, exitflag, _ = daqp.solve(self._P, self._q, self._A, self._upper, self._lower, self._sense)
-            found = exitflag > 0
-        else:
-            problem = Problem(self._P, self._q, A=self._A, b=-h_eff, lb=self._lb, ub=self._ub)
-            solution = solve_problem(problem, solver=self.solver)
-            x, found = solution.x, solution.found and solution.x is not None
-        if not found:
-            # Infeasible: the torque the arm needs exceeds its limits. Fall back to gravity-only torque, saturated.
-            tau = np.clip(h_eff, -self.tau_max, self.tau_max)
-            return ArmQPResult(np.zeros(n), tau, False)
-        return ArmQPResult(x[:n], x[n:], True)
+        problem = Problem(self._P, self._q, A=self._A, b=-h_eff, lb=self._lb, ub=self._ub)
+        solution = solve_problem(problem, solver=self.solver)
+        if not (solution.found and solution.x is not None):
+            return self._infeasible(h_eff)
+        return ArmQPResult(solution.x[:n], solution.x[n:], True)
+
+    def _infeasible(self, h_eff: np.ndarray) -> ArmQPResult:
+        # Infeasible: the torque the arm needs exceeds its limits. Fall back to gravity-only torque, saturated.
+        tau = np.clip(h_eff, -self.tau_max, self.tau_max)
+        return ArmQPResult(np.zeros(self.n), tau, False)
