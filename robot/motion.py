@@ -168,10 +168,18 @@ def move_hand(sim: Simulation, hand: str, target: pin.SE3, duration_s: float | N
     c.track_hand(hand, PoseTrajectory(start, target, sim.time_s, duration_s),
                  JointTrajectory(sim.arm_q(hand), q_goal, sim.time_s, duration_s))
     steps = int(math.ceil((duration_s + 0.15) / sim.model.opt.timestep))
-    for i in range(steps):
-        sim.step()
-        if until is not None and i % 5 == 0 and until():
-            break
+    if until is None:
+        sim.step(steps)
+    else:
+        # ``until`` is asked after steps 1, 6, 11, ... (every fifth step, starting with the first), so the loop
+        # steps in runs of five between the questions rather than calling step() once per control step.
+        done = 0
+        while done < steps:
+            run = 1 if done == 0 else min(5, steps - done)
+            sim.step(run)
+            done += run
+            if (done - 1) % 5 == 0 and until():
+                break
     error = float(np.linalg.norm(sim.palm_pose(hand).translation - target.translation))
     # Hold the arm's joints where they are: the hand then moves with the base, as a held pose in the world would
     # stretch the arm when the base steps back.

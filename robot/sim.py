@@ -12,6 +12,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import logging  # noqa: E402
+import math  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
@@ -127,10 +128,18 @@ class Simulation:
         #: the torque limit, divergence); ``run_skill`` clears it before each skill and reports it.
         self.halted_at_s: float | None = None
         self._observers: list[list] = []     # [period_s, next_time_s, fn]
+        self._next_observer_s = float("inf")  # the earliest next_time_s of any observer: one comparison a step
         self._saturated_steps = 0
         self._step_count = 0
         self._last_good: Snapshot | None = None
         self._contact_baseline: dict[tuple[int, int], float] = {}
+        self._timestep = float(self.model.opt.timestep)
+        self._warning_count = self.data.warning.number        # a view into the data, for the divergence monitor
+        self._unstable_warnings = [int(w) for w in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL,
+                                                    mujoco.mjtWarning.mjWARN_BADQPOS)]
+        self._zeros_nq, self._zeros_nv = np.zeros(self.model.nq), np.zeros(self.model.nv)
+        self._verdict_key: tuple | None = None
+        self._verdict: np.ndarray | None = None
         self._index_model()
         self._place_robot_at_start()
 
@@ -169,6 +178,12 @@ class Simulation:
         self._geom_owner = geom_owner
         self.location_of_geom = {g: m.geom(g).name.split("/")[0].replace("_", " ")
                                  for g in range(m.ngeom) if geom_class[g] == _FURNITURE}
+        self._is_furniture = geom_class == _FURNITURE
+        # Each geom's location name, as an index into _location_names (-1: not furniture), for the contact verdicts.
+        self._location_names = sorted(set(self.location_of_geom.values()))
+        self._geom_location = np.full(m.ngeom, -1, dtype=int)
+        for g, loc in self.location_of_geom.items():
+            self._geom_location[g] = self._location_names.index(loc)
         self.touch_adr = {}
         for h in HANDS:
             for link in TOUCH_LINKS[h]:
@@ -225,34 +240,46 @@ class Simulation:
     def touch(self, link: str) -> float:
         return float(self.data.sensordata[self.touch_adr[link]])
 
+    def _contacts_of(self, geom: int) -> np.ndarray:
+        """The geoms in contact with ``geom`` now, in contact order."""
+        d = self.data
+        pairs = d.contact.geom[: d.ncon]
+        first = pairs[:, 0] == geom
+        return np.where(first, pairs[:, 1], pairs[:, 0])[first | (pairs[:, 1] == geom)]
+
     def hand_contacts(self, hand: str, obj: str) -> set[str]:
         """The hand links touching ``obj`` now."""
-        m, d = self.model, self.data
-        g_obj = self.object_geom[obj]
-        links = set()
-        hand_i = HANDS.index(hand)
-        for i in range(d.ncon):
-            g1, g2 = d.contact.geom[i]
-            other = g2 if g1 == g_obj else g1 if g2 == g_obj else -1
-            if other >= 0 and self._geom_class[other] == _ROBOT and self._geom_owner[other] == hand_i:
-                links.add(m.body(m.geom_bodyid[other]).name)
-        return links
+        m = self.model
+        if self.data.ncon == 0:
+            return set()
+        others = self._contacts_of(self.object_geom[obj])
+        mine = others[(self._geom_class[others] == _ROBOT) & (self._geom_owner[others] == HANDS.index(hand))]
+        return {m.body(int(m.geom_bodyid[g])).name for g in mine}
 
     def object_touches_location(self, obj: str) -> str | None:
         """The location whose furniture ``obj`` rests against, if any."""
-        d = self.data
-        g_obj = self.object_geom[obj]
-        for i in range(d.ncon):
-            g1, g2 = d.contact.geom[i]
-            other = g2 if g1 == g_obj else g1 if g2 == g_obj else -1
-            if other >= 0 and other in self.location_of_geom:
-                return self.location_of_geom[other]
-        return None
+        if self.data.ncon == 0:
+            return None
+        others = self._contacts_of(self.object_geom[obj])
+        furniture = others[self._is_furniture[others]]
+        return self.location_of_geom[int(furniture[0])] if len(furniture) else None
 
     # --- stepping ------------------------------------------------------------------------------------------------
 
     def add_observer(self, period_s: float, fn: Callable[["Simulation"], None]) -> None:
         self._observers.append([period_s, self.time_s, fn])
+        self._next_observer_s = min(self._next_observer_s, self.time_s)
+
+    def _run_observers(self) -> None:
+        """Call the observers that are due (each at most once a step), and note when the next one is."""
+        d = self.data
+        for obs in self._observers:
+            if d.time >= obs[1]:
+                obs[1] += obs[0]
+                if obs[1] < d.time:
+                    obs[1] = d.time + obs[0]
+                obs[2](self)
+        self._next_observer_s = min((obs[1] for obs in self._observers), default=float("inf"))
 
     def request_stop(self) -> None:
         """Thread-safe: the running motion raises :class:`MotionStopped` at its next control step."""
@@ -281,36 +308,45 @@ class Simulation:
     def step(self, n: int = 1, monitor: bool = True) -> None:
         """Advance ``n`` control steps; with ``monitor`` the safety monitors may raise."""
         m, d, c = self.model, self.data, self.controller
+        timings = c.timings
+        stop = self._stop
+        step_fn, clock = mujoco.mj_step, time.perf_counter
         for _ in range(n):
             if monitor:
-                if self._stop_at_s is not None and d.time >= self._stop_at_s - 0.5 * m.opt.timestep:
+                if self._stop_at_s is not None and d.time >= self._stop_at_s - 0.5 * self._timestep:
                     self._stop_at_s = None
-                    self._stop.set()
-                if self._stop.is_set():
+                    stop.set()
+                if stop.is_set():
                     self.halted_at_s = float(d.time)
                     raise MotionStopped()
             t = d.time
             c.step(t, d)
-            w0 = time.perf_counter()
-            mujoco.mj_step(m, d)
-            c.timings.mujoco_s += time.perf_counter() - w0
+            w0 = clock()
+            step_fn(m, d)
+            timings.mujoco_s += clock() - w0
+            timings.contacts += d.ncon
             self._step_count += 1
+            periodic = self._step_count % CONTACT_CHECK_EVERY == 0
             # MuJoCo answers a bad qpos/qvel/qacc by resetting the data, which sends time back to zero.
-            if d.time <= t or (self._step_count % CONTACT_CHECK_EVERY == 0 and self._unstable()):
+            if d.time <= t or (periodic and self._unstable()):
                 self.halted_at_s = float(max(d.time, t))
                 self._diverged()
-            for obs in self._observers:
-                if d.time >= obs[1]:
-                    obs[1] += obs[0]
-                    if obs[1] < d.time:
-                        obs[1] = d.time + obs[0]
-                    obs[2](self)
+            # One comparison a step while no observer is due (they fire at tens of Hz, the loop runs at 500).
+            if d.time >= self._next_observer_s:
+                self._run_observers()
             if not monitor:
                 continue
             try:
-                if self._step_count % CONTACT_CHECK_EVERY == 0 and d.ncon:
+                if periodic and d.ncon:
                     self._check_contacts()
-                self._check_torque()
+                # The torque monitor (_check_torque), inline: it runs every step.
+                if c.arm_saturated:
+                    self._saturated_steps += 1
+                    if self._saturated_steps * self._timestep > TORQUE_SATURATION_S:
+                        self._saturated_steps = 0
+                        raise TorqueLimitExceeded()
+                else:
+                    self._saturated_steps = 0
             except (UnsafeContact, ObjectDropped, TorqueLimitExceeded):
                 self.halted_at_s = float(d.time)
                 raise
@@ -321,9 +357,12 @@ class Simulation:
     def _unstable(self) -> bool:
         """NaN in the state, or MuJoCo's own instability warning (it resets the data when qacc goes bad)."""
         d = self.data
-        w = mujoco.mjtWarning
-        return (not np.isfinite(d.qacc).all() or not np.isfinite(d.qpos).all()
-                or any(d.warning[k].number > 0 for k in (w.mjWARN_BADQACC, w.mjWARN_BADQVEL, w.mjWARN_BADQPOS)))
+        count = self._warning_count
+        if any(count[k] > 0 for k in self._unstable_warnings):
+            return True
+        # A dot product with zeros is NaN exactly when an entry is NaN or infinite (0·inf = NaN, and no product
+        # can overflow): the test of np.isfinite(x).all() in one BLAS call instead of two NumPy reductions.
+        return not (math.isfinite(np.dot(d.qacc, self._zeros_nv)) and math.isfinite(np.dot(d.qpos, self._zeros_nq)))
 
     def _check_torque(self) -> None:
         self._saturated_steps = self._saturated_steps + 1 if self.controller.arm_saturated else 0
@@ -342,9 +381,59 @@ class Simulation:
 
     def _check_contacts(self) -> None:
         d = self.data
-        if d.ncon == 0:
+        ncon = d.ncon
+        if ncon == 0:
             return
-        pairs = d.contact.geom[: d.ncon]
+        pairs = d.contact.geom[:ncon]
+        # Which contacts the rules below would call an accident, looked up in a table of every geom pair for the
+        # current policy and holdings (rebuilt when they change): the common case, a hand on the object it grasps,
+        # costs one indexing instead of a Python loop over the contacts.
+        flagged = np.flatnonzero(self._contact_verdicts()[pairs[:, 0], pairs[:, 1]])
+        if len(flagged):
+            self._check_contacts_of(pairs[flagged], d.contact.dist[:ncon][flagged])
+
+    def _contact_verdicts(self) -> np.ndarray:
+        """A boolean (ngeom × ngeom) table: contact (g1, g2) breaks the contact policy, before the baseline is
+        considered. The vectorised form of the rules in ``_check_contacts_of`` (a test checks them against each
+        other), for the current policy and holdings."""
+        policy = self.contact_policy
+        key = (policy.grasp_target, policy.place_surface, tuple(self.held.items()))
+        if key == self._verdict_key:
+            return self._verdict
+        cls, owner = self._geom_class, self._geom_owner
+        n_obj = len(self.object_names)
+        # The hand holding each object (-2: none); the extra last entry answers owner -1 (not an object).
+        held_by = np.full(n_obj + 1, -2)
+        for h, o in self.held.items():
+            if o is not None:
+                held_by[self.object_names.index(o)] = HANDS.index(h)
+        target = self.object_names.index(policy.grasp_target) if policy.grasp_target in self.object_names else -3
+        # Owners split by class: the object a geom belongs to, the hand a robot geom belongs to (-1: none).
+        obj_of = np.where(cls == _OBJECT, owner, -1)
+        hand_of = np.where(cls == _ROBOT, owner, -1)
+        c1, c2 = cls[:, None], cls[None, :]
+        # The robot against furniture, or against an object its hand neither holds nor reaches for.
+        robot1 = c1 == _ROBOT
+        robot_any = robot1 | (c2 == _ROBOT)
+        other_cls = np.where(robot1, c2, c1)
+        other_obj = np.where(robot1, obj_of[None, :], obj_of[:, None])
+        robot_hand = np.where(robot1, hand_of[:, None], hand_of[None, :])
+        allowed = (robot_hand >= 0) & ((held_by[other_obj] == robot_hand) | (other_obj == target))
+        robot_bad = robot_any & ((other_cls == _FURNITURE) | ((other_cls == _OBJECT) & ~allowed))
+        # A held object against anything but the surface it is being set down on (and the objects on it).
+        held_geom = held_by[obj_of] >= 0
+        on_place = self._is_furniture & (self._geom_location == (self._location_names.index(policy.place_surface)
+                                                                   if policy.place_surface in self._location_names
+                                                                   else -2))
+        tolerated = on_place | ((cls == _OBJECT) & (policy.place_surface is not None))
+        held_bad = (held_geom[:, None] & ~tolerated[None, :]) | (held_geom[None, :] & ~tolerated[:, None])
+        object_any = (c1 == _OBJECT) | (c2 == _OBJECT)
+        self._verdict = robot_bad | (~robot_any & object_any & held_bad)
+        self._verdict_key = key
+        return self._verdict
+
+    def _check_contacts_of(self, pairs: np.ndarray, dists: np.ndarray) -> None:
+        """The contact rules, contact by contact in contact order: raise for the first accident."""
         cls = self._geom_class[pairs]
         held_idx = {self.object_names.index(o): HANDS.index(h) for h, o in self.held.items() if o is not None}
         # Only contacts that involve the robot or a held object can be accidents; objects resting on furniture and
@@ -358,7 +447,7 @@ class Simulation:
             return
         pairs = pairs[involved]
         cls = cls[involved]
-        dists = d.contact.dist[: d.ncon][involved]
+        dists = dists[involved]
         policy = self.contact_policy
         baseline = self._contact_baseline
         for (g1, g2), (c1, c2), dist in zip(pairs, cls, dists):
@@ -422,6 +511,7 @@ class Simulation:
         # Time went back: an observer due later than one period from now would stay silent until time caught up.
         for obs in self._observers:
             obs[1] = min(obs[1], self.time_s + obs[0])
+        self._next_observer_s = min((obs[1] for obs in self._observers), default=float("inf"))
 
     def mark_good(self) -> None:
         """Remember the current state as the one to go back to if the physics diverges."""
