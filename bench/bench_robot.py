@@ -1,11 +1,11 @@
 """Real-time factor of a full navigate–grasp–place sequence, and where each control step's time goes.
 
-    python bench/bench_robot.py [--repeats 3] [--solver daqp|proxqp|daqp-direct]
+    python bench/bench_robot.py [--repeats 3] [--solver daqp-direct|daqp|proxqp]
 
 Prints the simulated and wall time of each skill, the real-time factor of the whole sequence (best of the
 repeats), and the mean time per control step spent in MuJoCo's step, in Pinocchio, in the arm QP (per solve and
-per step) and in the rest of the controller and monitors. Runs on one core (the thread pools of NumPy's BLAS are
-limited to one thread before NumPy loads).
+per step) and in the rest of the controller and monitors, and the mean number of MuJoCo contacts. Runs on one core
+(the thread pools of NumPy's BLAS are limited to one thread before NumPy loads).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ctm_mcp.robot import KitchenRobot  # noqa: E402
-from ctm_mcp.robot.control.arm_qp import ArmInverseDynamicsQP  # noqa: E402
+from ctm_mcp.robot.control.arm_qp import DEFAULT_SOLVER, ArmInverseDynamicsQP  # noqa: E402
 
 SEQUENCE = (("navigate", {"target": "table"}), ("grasp", {"object": "coke"}),
             ("navigate", {"target": "user"}), ("place", {"location": "user"}))
@@ -45,7 +45,7 @@ def run_once(solver: str) -> dict:
         "mujoco_us": timings.mujoco_s / steps * 1e6, "pinocchio_us": timings.pinocchio_s / steps * 1e6,
         "qp_us_per_solve": timings.qp_s / max(1, timings.qp_solves) * 1e6, "qp_us_per_step": timings.qp_s / steps * 1e6,
         "qp_share": timings.qp_solves / steps, "controller_other_us": timings.other_s / steps * 1e6,
-        "total_us": wall / steps * 1e6,
+        "total_us": wall / steps * 1e6, "contacts": timings.contacts / steps,
     }
 
 
@@ -69,7 +69,7 @@ def qp_wrapper_cost(repeats: int = 3000) -> dict[str, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--solver", default="daqp")
+    parser.add_argument("--solver", default=DEFAULT_SOLVER)
     args = parser.parse_args()
     runs = [run_once(args.solver) for _ in range(args.repeats)]
     best = min(runs, key=lambda r: r["wall_s"])
@@ -90,6 +90,7 @@ def main() -> None:
         - best["controller_other_us"]
     print(f"  monitors and skill loop{rest:7.1f}")
     print(f"  total                  {best['total_us']:7.1f}")
+    print(f"MuJoCo contacts per step (mean ncon) {best['contacts']:.2f}")
     print("\none arm QP (14 variables), µs per solve:")
     for solver, us in qp_wrapper_cost().items():
         print(f"  {solver:<16} {us:6.1f}")
