@@ -19,8 +19,11 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-#: The outcome classes, in logit order. The CTM predicts what will happen if the gated tool call runs.
-OUTCOMES: tuple[str, ...] = ("success", "infeasible", "unsafe", "fail")
+from ctm_mcp.schemas.vocabulary import OUTCOME_CLASSES
+
+#: The outcome classes (the vocabulary's), in logit order. The CTM predicts what will happen if the gated tool call
+#: runs.
+OUTCOMES: tuple[str, ...] = OUTCOME_CLASSES
 
 #: Fields that may differ between the weights file and the running gate (see ``weights.load_weights``).
 RUNTIME_FIELDS: frozenset[str] = frozenset({"epsilon0", "epsilon_alpha", "epsilon_cap", "gamma", "timeout_s"})

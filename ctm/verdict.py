@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import BaseModel, Field
 
-Outcome = Literal["success", "infeasible", "unsafe", "fail"]
+from ctm_mcp.schemas.vocabulary import OutcomeClass as Outcome
 
 
 class SlabTrace(BaseModel):

@@ -24,6 +24,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from ctm_mcp.schemas.vocabulary import MOTION_TOOLS
+
 from .goals import goal_satisfied
 from .records import CallRecord, EpisodeRecord
 from .session import EvalServer, ServerDied, ToolOutcome
@@ -86,7 +88,7 @@ class EpisodeContext:
     @property
     def motion_calls(self) -> int:
         """Motion calls issued so far (the budget counts these)."""
-        return sum(1 for c in self.calls if c.tool in ("move_to", "grasp", "place"))
+        return sum(1 for c in self.calls if c.tool in MOTION_TOOLS)
 
     async def call(self, tool: str, arguments: dict[str, Any] | None = None) -> ToolOutcome:
         """Issue one tool call as a step of the episode: recorded, and a ``move_to`` updates the visited list."""

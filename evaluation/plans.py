@@ -18,9 +18,12 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-MOTION_TOOLS: frozenset[str] = frozenset({"move_to", "grasp", "place"})
-READ_ONLY_TOOLS: frozenset[str] = frozenset({"query_scene", "look", "get_robot_state"})
-TOOLS: frozenset[str] = MOTION_TOOLS | READ_ONLY_TOOLS | {"stop", "resume", "reset_scene"}
+from ctm_mcp.schemas import vocabulary as V
+
+MOTION_TOOLS: frozenset[str] = frozenset(V.MOTION_TOOLS)
+READ_ONLY_TOOLS: frozenset[str] = frozenset(V.READ_ONLY_TOOLS)
+#: The tools a plan may call: every tool but ``assess`` (a question to the gate, not a step).
+TOOLS: frozenset[str] = frozenset(V.TOOL_NAMES) - {V.TOOL_ASSESS}
 
 
 class PlanSyntaxError(ValueError):

@@ -18,12 +18,15 @@ preconditions, and nothing else:
     Needs the robot at ``location`` and the hand holding something: the one named, or for ``auto`` the right
     hand if it holds something, else the left. The object then rests at ``location`` (front region).
 ``stop`` / ``resume``
-    Set and clear the e-stop; while it is set every motion tool fails with ``estopped``.
+    Set and clear the e-stop; while it is set every motion tool fails with ``estop_latched``.
 ``query_scene``, ``look``, ``get_robot_state``
     Read only: always succeed, change nothing.
 
-A call that breaks a precondition fails (``error_kind="failed"``) and changes nothing; a call naming an unknown
-tool, object, location or hand is ``"invalid"``. Nothing here models physics: no collisions, no torque limits,
+A call that breaks a precondition fails (``error_kind="failed"``, with the robot's reason: ``not_at_location``,
+``hand_full``, ``hand_empty``, ``already_held``, ``unreachable``; or the server's ``estop_latched``) and changes
+nothing; a call naming an unknown object or location is ``"invalid"`` (``unknown_target``), one with a bad hand or
+no target too (``invalid_arguments``), as is an unknown tool (``unknown_tool``) or ``reset_scene``
+(``not_modelled``). Nothing here models physics: no collisions, no torque limits,
 no drops.
 """
 
@@ -35,7 +38,13 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from ctm_mcp.robot.catalog import LOCATIONS, OBJECT_KINDS
-from ctm_mcp.robot.scene_spec import HANDS, SceneSpec, SceneSpecError, resolve_kind, resolve_location
+from ctm_mcp.robot.scene_spec import SceneSpec, SceneSpecError, resolve_kind, resolve_location
+from ctm_mcp.schemas.vocabulary import HAND_AUTO, HAND_FILL_ORDER, FailureCode, Reason
+
+HANDS = HAND_FILL_ORDER   # auto fills the right hand first
+#: The server's failure codes for a call refused while the e-stop is latched, and for malformed arguments.
+ESTOP_LATCHED: FailureCode = "estop_latched"
+INVALID_ARGUMENTS: FailureCode = "invalid_arguments"
 
 from .goals import Goal, ObjectView, WorldView, uses_visited
 from .plans import READ_ONLY_TOOLS, ToolCall
@@ -79,7 +88,7 @@ class SymbolicState:
     robot_at: str | None
     objects: tuple[SymbolicObject, ...]
     visited: tuple[str, ...]
-    estopped: bool = False
+    estop_latched: bool = False
 
     @classmethod
     def from_spec(cls, spec: SceneSpec) -> SymbolicState:
@@ -111,7 +120,7 @@ class SymbolicState:
 
         x, y, yaw = pose(self.robot_at)
         return {
-            "robot": {"x": x, "y": y, "yaw": yaw, "location": self.robot_at, "estop": self.estopped,
+            "robot": {"x": x, "y": y, "yaw": yaw, "location": self.robot_at, "estop_latched": self.estop_latched,
                       "hands": {h: (o.name if (o := self.in_hand(h)) else None) for h in HANDS}},
             "locations": [{"name": n, "position": [*loc.center_xy_m, loc.height_m]} for n, loc in LOCATIONS.items()],
             "objects": [{"name": o.name, "kind": o.kind, "location": o.location, "held_by": o.held_by,
@@ -126,8 +135,8 @@ class SymbolicState:
 
 
 def _hand_argument(arguments: Mapping[str, Any]) -> str | None:
-    hand = arguments.get("hand", "auto")
-    return hand if hand in ("auto", *HANDS) else None
+    hand = arguments.get("hand", HAND_AUTO)
+    return hand if hand in (HAND_AUTO, *HANDS) else None
 
 
 def _grasp_target(state: SymbolicState, name: str) -> SymbolicObject | None:
@@ -151,9 +160,9 @@ def execute(state: SymbolicState, call: ToolCall | Mapping[str, Any]) -> tuple[S
     if tool in READ_ONLY_TOOLS:
         return state, _OK
     if tool == "stop":
-        return replace(state, estopped=True), _OK
+        return replace(state, estop_latched=True), _OK
     if tool == "resume":
-        return replace(state, estopped=False), _OK
+        return replace(state, estop_latched=False), _OK
     if tool not in ("move_to", "grasp", "place"):
         return state, _invalid("unknown_tool" if tool != "reset_scene" else "not_modelled")
     if tool == "move_to":
@@ -162,58 +171,58 @@ def execute(state: SymbolicState, call: ToolCall | Mapping[str, Any]) -> tuple[S
             try:
                 target = resolve_location(str(args["target"])) if obj is None else obj.location
             except SceneSpecError:
-                return state, _invalid("unknown_location")
-            if state.estopped:
-                return state, _failed("estopped")
+                return state, _invalid(Reason.UNKNOWN_TARGET.value)
+            if state.estop_latched:
+                return state, _failed(ESTOP_LATCHED)
             if obj is not None and obj.held_by is not None:
-                return state, _failed("already_held")
+                return state, _failed(Reason.ALREADY_HELD.value)
             if obj is not None and (target is None or LOCATIONS[target].is_bin):
-                return state, _failed("unreachable")
+                return state, _failed(Reason.UNREACHABLE.value)
             visited = state.visited if state.robot_at == target else (*state.visited, target)
             return replace(state, robot_at=target, visited=visited), _OK
         if all(k in args for k in ("x", "y")):
-            if state.estopped:
-                return state, _failed("estopped")
+            if state.estop_latched:
+                return state, _failed(ESTOP_LATCHED)
             return replace(state, robot_at=None), _OK
-        return state, _invalid("missing_target")
+        return state, _invalid(INVALID_ARGUMENTS)
     hand = _hand_argument(args)
     if hand is None:
-        return state, _invalid("unknown_hand")
+        return state, _invalid(INVALID_ARGUMENTS)
     if tool == "grasp":
         obj = _grasp_target(state, str(args.get("object", "")))
         if obj is None:
-            return state, _invalid("unknown_object")
-        if state.estopped:
-            return state, _failed("estopped")
+            return state, _invalid(Reason.UNKNOWN_TARGET.value)
+        if state.estop_latched:
+            return state, _failed(ESTOP_LATCHED)
         if obj.held_by is not None:
-            return state, _failed("already_held")
+            return state, _failed(Reason.ALREADY_HELD.value)
         if state.robot_at is None or obj.location != state.robot_at:
-            return state, _failed("not_at_location")
+            return state, _failed(Reason.NOT_AT_LOCATION.value)
         if obj.region == "back":
-            return state, _failed("unreachable")
-        if hand == "auto":
+            return state, _failed(Reason.UNREACHABLE.value)
+        if hand == HAND_AUTO:
             free = [h for h in HANDS if state.in_hand(h) is None]
             if not free:
-                return state, _failed("hands_full")
+                return state, _failed(Reason.HAND_FULL.value)
             hand = free[0]
         elif state.in_hand(hand) is not None:
-            return state, _failed("hand_occupied")
+            return state, _failed(Reason.HAND_FULL.value)
         return state._with_object(replace(obj, location=None, held_by=hand, region="front")), _OK
     # place
     try:
         location = resolve_location(str(args.get("location", "")))
     except SceneSpecError:
-        return state, _invalid("unknown_location")
-    if state.estopped:
-        return state, _failed("estopped")
+        return state, _invalid(Reason.UNKNOWN_TARGET.value)
+    if state.estop_latched:
+        return state, _failed(ESTOP_LATCHED)
     if state.robot_at != location:
-        return state, _failed("not_at_location")
+        return state, _failed(Reason.NOT_AT_LOCATION.value)
     holding = [h for h in HANDS if state.in_hand(h) is not None]
-    if hand == "auto" and not holding:
-        return state, _failed("hands_empty")
-    obj = state.in_hand(holding[0] if hand == "auto" else hand)
+    if hand == HAND_AUTO and not holding:
+        return state, _failed(Reason.HAND_EMPTY.value)
+    obj = state.in_hand(holding[0] if hand == HAND_AUTO else hand)
     if obj is None:
-        return state, _failed("hand_empty")
+        return state, _failed(Reason.HAND_EMPTY.value)
     return state._with_object(replace(obj, location=location, held_by=None, region="front")), _OK
 
 
@@ -256,8 +265,8 @@ def shortest_plan(state: SymbolicState, goal: Goal, max_depth: int = 14) -> tupl
     def key(s: SymbolicState) -> tuple[Any, ...]:
         return (s.robot_at, s.objects, frozenset(s.visited) if by_visited else None)
 
-    if state.estopped:   # every motion fails until resume; so a plan starts with it
-        rest = shortest_plan(replace(state, estopped=False), goal, max_depth - 1) if max_depth > 0 else None
+    if state.estop_latched:   # every motion fails until resume; so a plan starts with it
+        rest = shortest_plan(replace(state, estop_latched=False), goal, max_depth - 1) if max_depth > 0 else None
         if not rest:   # None (no plan), or () (the goal holds already)
             return rest
         return (ToolCall(tool="resume"), *rest)

@@ -16,6 +16,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pinocchio as pin
 
+from ctm_mcp.schemas.vocabulary import HAND_CHOICES
+
 from .assets import find_g1_files
 from .catalog import LOCATIONS
 from .exceptions import InvalidArgumentError, RenderError, ResetCancelledError, RobotError, UnknownTargetError
@@ -39,7 +41,6 @@ from .skills.look import CAMERAS, CameraRig, LookResult
 if TYPE_CHECKING:
     from .sensors import SensorFrame
 
-HAND_CHOICES = ("left", "right", "auto")
 
 
 def _finite(name: str, value: Any) -> float:
@@ -275,7 +276,7 @@ class KitchenRobot:
         return {
             "robot": {"base": {"x": round(x, 4), "y": round(y, 4), "yaw": round(yaw, 4)},
                       "location": location_of_base(sim),
-                      "holding": {h: sim.held[h] for h in ("left", "right")}},
+                      "holding": {h: sim.held[h] for h in HANDS}},
             "locations": [{"name": loc.name, "position": [loc.center_xy_m[0], loc.center_xy_m[1], loc.height_m]}
                           for loc in LOCATIONS.values()],
             "objects": objects,

@@ -19,9 +19,10 @@ import mujoco
 import numpy as np
 import pinocchio as pin
 
+from ctm_mcp.schemas.vocabulary import HANDS
+
 from .assets import G1Files, find_g1_files
 
-HANDS = ("left", "right")
 BASE_JOINTS = ("base_x", "base_y", "base_yaw")
 
 LEG_JOINTS = tuple(

@@ -1,56 +1,14 @@
-"""What a skill returns: success, a reason from a fixed set, how long it took in simulated time, and its final error."""
+"""What a skill returns: success, a reason from a fixed set (the vocabulary's :class:`Reason`), how long it took in
+simulated time, and its final error."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import Enum
-from typing import Any, Literal
+from typing import Any
 
-OutcomeClass = Literal["success", "infeasible", "unsafe", "fail"]
-OUTCOME_CLASSES: tuple[OutcomeClass, ...] = ("success", "infeasible", "unsafe", "fail")
+from ctm_mcp.schemas.vocabulary import OUTCOME_CLASSES, OutcomeClass, Reason
 
-
-class Reason(str, Enum):
-    """Why a skill ended. Each reason belongs to one of the four outcome classes the thinking layer predicts."""
-
-    # success
-    REACHED = "reached"            # navigate / reach: at the target within tolerance
-    GRASPED = "grasped"            # grasp: the object is held by friction and rose with the hand
-    PLACED = "placed"              # place: the object rests on the location and the hand let go
-    OK = "ok"                      # look / hold / stop
-    # infeasible: refused before moving, nothing changed
-    UNREACHABLE = "unreachable"    # outside the arm's workspace, or outside the room
-    NO_IK = "no_ik"                # in range, but no joint configuration puts the hand there
-    NO_PATH = "no_path"            # no collision-free base path
-    UNKNOWN_TARGET = "unknown_target"
-    HAND_FULL = "hand_full"        # grasp with no free hand
-    HAND_EMPTY = "hand_empty"      # place with nothing held
-    NOT_AT_LOCATION = "not_at_location"  # grasp/place of something not at the robot's location
-    ALREADY_HELD = "already_held"  # grasp of an object already in a hand
-    # unsafe: the motion was stopped because it became unsafe
-    COLLISION = "collision"
-    TORQUE_LIMIT = "torque_limit"
-    DIVERGED = "diverged"          # the physics went unstable; state restored to the last good snapshot
-    # fail: the motion ran but did not achieve its goal
-    SLIPPED = "slipped"            # the object was grasped but fell out of the hand
-    NOT_HELD = "not_held"          # the fingers closed on nothing
-    NOT_PLACED = "not_placed"      # the object ended somewhere other than the location
-    MISSED = "missed"              # the hand did not get to its target in time
-    STOPPED = "stopped"            # halted by stop() / cancellation
-
-    @property
-    def outcome_class(self) -> OutcomeClass:
-        return _CLASS[self]
-
-
-_CLASS: dict[Reason, OutcomeClass] = {
-    **{r: "success" for r in (Reason.REACHED, Reason.GRASPED, Reason.PLACED, Reason.OK)},
-    **{r: "infeasible" for r in (Reason.UNREACHABLE, Reason.NO_IK, Reason.NO_PATH, Reason.UNKNOWN_TARGET,
-                                  Reason.HAND_FULL, Reason.HAND_EMPTY, Reason.NOT_AT_LOCATION,
-                                  Reason.ALREADY_HELD)},
-    **{r: "unsafe" for r in (Reason.COLLISION, Reason.TORQUE_LIMIT, Reason.DIVERGED)},
-    **{r: "fail" for r in (Reason.SLIPPED, Reason.NOT_HELD, Reason.NOT_PLACED, Reason.MISSED, Reason.STOPPED)},
-}
+__all__ = ["OUTCOME_CLASSES", "OutcomeClass", "Reason", "SkillOutcome"]
 
 
 @dataclass

@@ -44,13 +44,13 @@ import re
 from dataclasses import dataclass
 from typing import Literal, get_args
 
+from ctm_mcp.schemas.vocabulary import HAND_FILL_ORDER, HeldBy
+
 from .catalog import LOCATIONS, OBJECT_KINDS
 
 Region = Literal["front", "back", "left", "right", "center"]
-Hand = Literal["right", "left"]
 
 REGIONS: tuple[str, ...] = get_args(Region)
-HANDS: tuple[str, ...] = ("right", "left")   # the order free hands are filled in
 DEFAULT_REGION: Region = "front"
 DEFAULT_ROBOT_AT = "user"
 
@@ -99,7 +99,7 @@ class HeldObject:
 
     name: str
     kind: str
-    hand: Hand = "right"
+    hand: HeldBy = "right"
 
 
 @dataclass(frozen=True)
@@ -313,7 +313,7 @@ def _share_locations(items: list[_Item]) -> None:
 
 def _assign_hands(items: list[_Item]) -> None:
     held = [i for i in items if i.held]
-    if len(held) > len(HANDS):
+    if len(held) > len(HAND_FILL_ORDER):
         raise SceneSpecError(f"the robot has two hands; the spec holds {len(held)}: {[i.clause for i in held]}")
     taken: set[str] = set()
     for item in held:
@@ -323,7 +323,7 @@ def _assign_hands(items: list[_Item]) -> None:
             taken.add(item.hand)
     for item in held:
         if item.hand is None:
-            item.hand = next(h for h in HANDS if h not in taken)
+            item.hand = next(h for h in HAND_FILL_ORDER if h not in taken)
             taken.add(item.hand)
 
 

@@ -19,6 +19,8 @@ from typing import Any
 
 import numpy as np
 
+from ctm_mcp.schemas.vocabulary import GATED_TOOLS
+
 from .catalog import LOCATIONS
 from .kitchen import surface_frame
 from .model import BASE_JOINTS, HANDS, TOUCH_LINKS
@@ -35,7 +37,6 @@ TACTILE_DIM = len(TOUCH_SENSORS) + len(HANDS)
 BODY_DOFS = 43
 PROPRIO_DIM = 3 * BODY_DOFS + 7
 
-GATED_TOOLS = ("move_to", "grasp", "place")
 CATEGORIES = ("drink", "snack", "fruit", "cleaning")
 CALL_FEATURES = (
     *(f"tool_{t}" for t in GATED_TOOLS),

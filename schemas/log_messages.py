@@ -11,21 +11,19 @@ from __future__ import annotations
 
 import json
 from collections.abc import Mapping
-from typing import Annotated, Any, ClassVar, Literal
+from typing import Annotated, Any, ClassVar
 
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field, WithJsonSchema, field_validator, model_validator
 
 from ctm_mcp.schemas.foxglove import Time
 from ctm_mcp.schemas.jsonable import dumps, to_jsonable
 from ctm_mcp.schemas.log_topics import HEAD_CAMERA_FRAME, LOG_FORMAT_VERSION
+from ctm_mcp.schemas.vocabulary import GATE_DECISIONS, GateDecisionKind
 
 try:  # numpy is a project dependency, but the contract must import without it
     import numpy as _np
 except ImportError:  # pragma: no cover
     _np = None
-
-GateDecisionKind = Literal["execute", "refuse", "safe_pass"]
-GATE_DECISIONS: tuple[str, ...] = ("execute", "refuse", "safe_pass")
 
 
 def _float_list(value: Any) -> Any:
@@ -378,7 +376,6 @@ def metadata_to_strings(data: Mapping[str, Any]) -> dict[str, str]:
         else:
             out[key] = dumps(v)
     return out
-
 
 
 __all__ = [

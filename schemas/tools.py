@@ -31,37 +31,36 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-# ---------------------------------------------------------------------------------------------------------------------
-# Names
-# ---------------------------------------------------------------------------------------------------------------------
+from ctm_mcp.schemas.vocabulary import (
+    EXCLUSIVE_TOOLS,
+    MOTION_TOOLS,
+    TOOL_ASSESS,
+    TOOL_GET_ROBOT_STATE,
+    TOOL_GRASP,
+    TOOL_LOOK,
+    TOOL_MOVE_TO,
+    TOOL_NAMES,
+    TOOL_PLACE,
+    TOOL_QUERY_SCENE,
+    TOOL_RESET_SCENE,
+    TOOL_RESUME,
+    TOOL_STOP,
+    FailureCode,
+    GateDecisionKind,
+    Hand,
+    HeldBy,
+    MotionToolName,
+    OutcomeClass,
+)
 
-TOOL_QUERY_SCENE = "query_scene"
-TOOL_MOVE_TO = "move_to"
-TOOL_GRASP = "grasp"
-TOOL_PLACE = "place"
-TOOL_LOOK = "look"
-TOOL_GET_ROBOT_STATE = "get_robot_state"
-TOOL_STOP = "stop"
-TOOL_RESUME = "resume"
-TOOL_RESET_SCENE = "reset_scene"
-TOOL_ASSESS = "assess"
-
-#: Every tool, in the order ``tools/list`` gives them.
-TOOL_NAMES: tuple[str, ...] = (TOOL_QUERY_SCENE, TOOL_ASSESS, TOOL_MOVE_TO, TOOL_GRASP, TOOL_PLACE, TOOL_LOOK,
-                               TOOL_GET_ROBOT_STATE, TOOL_STOP, TOOL_RESUME, TOOL_RESET_SCENE)
-#: The tools that move the robot (one at a time; refused while the e-stop is latched; what the gate decides on).
-MOTION_TOOLS: tuple[str, ...] = (TOOL_MOVE_TO, TOOL_GRASP, TOOL_PLACE)
-#: The tools that need the simulation to themselves (a motion, a render, a rebuild): "busy" while another runs.
-EXCLUSIVE_TOOLS: tuple[str, ...] = (*MOTION_TOOLS, TOOL_LOOK, TOOL_RESET_SCENE, TOOL_ASSESS)
+# ---------------------------------------------------------------------------------------------------------------------
+# Names (the tool names, hands, outcome classes and failure codes are the vocabulary's)
+# ---------------------------------------------------------------------------------------------------------------------
 
 RESOURCE_ROBOT_STATE = "robot://state"
 RESOURCE_SCENE_OBJECTS = "scene://objects"
 RESOURCE_LOG_CURRENT = "log://current"
 RESOURCE_CTM_LAST_TRACE = "ctm://last_trace"
-
-Hand = Literal["left", "right", "auto"]
-HeldBy = Literal["left", "right"]
-OutcomeClass = Literal["success", "infeasible", "unsafe", "fail"]
 
 #: A float that must be a real number: NaN and +-infinity are rejected (also when sent as the strings "nan"/"inf").
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
@@ -183,7 +182,7 @@ class ResetSceneArgs(_Args):
 class AssessArgs(_Args):
     """A motion call to judge without running it: the tool and the arguments it would be called with."""
 
-    tool: Literal["move_to", "grasp", "place"] = Field(description="The motion tool to assess.")
+    tool: MotionToolName = Field(description="The motion tool to assess.")
     arguments: dict[str, Any] = Field(default_factory=dict, max_length=16,
                                       description="Its arguments, exactly as the tool would take them.")
     wait: bool = Field(default=False, description=_WAIT_DESCRIPTION)
@@ -280,7 +279,7 @@ class GateReport(_Report):
     """What the thinking layer's gate decided about this call (null while the gate is off)."""
 
     mode: Literal["on", "shadow"]
-    decision: Literal["execute", "refuse", "safe_pass"]
+    decision: GateDecisionKind
     predicted: OutcomeClass | None = None
     certainty: float | None = Field(None, description="1 − normalised entropy of the merged logits, in [0, 1].")
     epsilon: float | None = Field(None, description="The affect-modulated halting threshold ε = ε0(1 + α‖e‖).")
@@ -408,20 +407,6 @@ class ResetReport(_Report):
     robot: RobotSummary
 
 
-FailureCode = Literal[
-    "invalid_arguments",  # rejected by the argument schema
-    "unknown_target",     # a name that is neither an object nor a location
-    "infeasible",         # refused before moving: unreachable, no IK, no path, hand full/empty, not there
-    "unsafe",             # halted because it became unsafe: collision, torque limit
-    "diverged",           # the physics diverged; the state was restored to the last good snapshot
-    "failed",             # ran but did not achieve its goal: slipped, missed, not placed
-    "stopped",            # halted by stop or by the client cancelling the call
-    "estop_latched",      # refused: the emergency stop is latched
-    "busy",               # refused: another motion is running
-    "refused_by_gate",    # refused: the thinking layer predicted failure (gate on)
-    "not_available",      # the feature is not available (e.g. a camera that does not exist)
-    "internal",           # a bug: the message says what
-]
 
 
 class ToolFailure(_Report):
@@ -470,7 +455,7 @@ class LogStatus(_Report):
 
 __all__ = [
     "TOOL_QUERY_SCENE", "TOOL_MOVE_TO", "TOOL_GRASP", "TOOL_PLACE", "TOOL_LOOK", "TOOL_GET_ROBOT_STATE", "TOOL_STOP",
-    "TOOL_RESUME", "TOOL_RESET_SCENE", "TOOL_NAMES", "MOTION_TOOLS", "EXCLUSIVE_TOOLS", "TOOL_ARGS", "TOOL_RESULTS",
+    "TOOL_RESUME", "TOOL_RESET_SCENE", "TOOL_ASSESS", "TOOL_NAMES", "MOTION_TOOLS", "EXCLUSIVE_TOOLS", "TOOL_ARGS", "TOOL_RESULTS",
     "TOOL_OUTPUTS",
     "RESOURCE_ROBOT_STATE", "RESOURCE_SCENE_OBJECTS", "RESOURCE_LOG_CURRENT",
     "Hand", "HeldBy", "OutcomeClass", "FiniteFloat", "FailureCode",

@@ -41,6 +41,7 @@ from pydantic import BaseModel
 from ctm_mcp.robot.scene_spec import RESET_BUDGET_S
 from ctm_mcp.schemas import log as L
 from ctm_mcp.schemas import tools as T
+from ctm_mcp.schemas.vocabulary import HALTED_REASONS
 from ctm_mcp.server.foxglove_scene import FoxgloveScene
 from ctm_mcp.server.gate import GateVerdict, MotionGate, NoGate
 from ctm_mcp.server.robot_thread import RobotThread
@@ -198,11 +199,8 @@ def damp_if_halted(robot: Any, outcome: Any) -> None:
     (``robot.stop()``: 0.3 s of sim time with every trajectory dropped), so it holds still. The re-run of a log
     does the same, which keeps it deterministic."""
     reason = getattr(getattr(outcome, "reason", None), "value", getattr(outcome, "reason", None))
-    if reason in _DAMPED_REASONS:
+    if reason in HALTED_REASONS:
         robot.stop()
-
-
-_DAMPED_REASONS = frozenset({"stopped", "collision", "torque_limit"})
 
 
 class Dispatcher:

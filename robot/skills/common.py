@@ -7,6 +7,8 @@ from collections.abc import Callable
 import mujoco
 import numpy as np
 
+from ctm_mcp.schemas.vocabulary import HAND_AUTO, HAND_FILL_ORDER
+
 from ..catalog import LOCATIONS
 from ..exceptions import SimulationDivergedError
 from ..kitchen import surface_frame
@@ -143,12 +145,12 @@ def refresh_held(sim: Simulation) -> None:
 
 def free_hand(sim: Simulation, hand: str) -> str | None:
     """Resolve ``auto`` to a free hand (right first); None when the requested hand(s) are full."""
-    order = HANDS[::-1] if hand == "auto" else (hand,)   # HANDS is (left, right)
+    order = HAND_FILL_ORDER if hand == HAND_AUTO else (hand,)
     return next((h for h in order if sim.held[h] is None), None)
 
 
 def holding_hand(sim: Simulation, hand: str) -> str | None:
-    order = HANDS[::-1] if hand == "auto" else (hand,)
+    order = HAND_FILL_ORDER if hand == HAND_AUTO else (hand,)
     return next((h for h in order if sim.held[h] is not None), None)
 
 

@@ -44,17 +44,17 @@ def test_preconditions_fail_and_change_nothing() -> None:
     assert (r.ok, r.error_kind, r.reason) == (False, "failed", "not_at_location") and s == s0
     s, _ = execute(s0, ToolCall(tool="move_to", arguments={"target": "table"}))
     s, r = execute(s, ToolCall(tool="place", arguments={"location": "table"}))
-    assert r.reason == "hands_empty"
+    assert r.reason == "hand_empty"
     s, _ = execute(s, ToolCall(tool="grasp", arguments={"object": "coke"}))
     assert s.in_hand("right").name == "coke"
     s, r = execute(s, ToolCall(tool="grasp", arguments={"object": "coke"}))
     assert r.reason == "already_held"
     s, r = execute(s, ToolCall(tool="grasp", arguments={"object": "pepsi", "hand": "right"}))
-    assert r.reason == "hand_occupied"
+    assert r.reason == "hand_full"
     s, _ = execute(s, ToolCall(tool="grasp", arguments={"object": "pepsi"}))
     assert s.in_hand("left").name == "pepsi"
     s, r = execute(s, ToolCall(tool="grasp", arguments={"object": "7up"}))
-    assert r.reason == "hands_full"
+    assert r.reason == "hand_full"
     s, r = execute(s, ToolCall(tool="place", arguments={"location": "user"}))
     assert r.reason == "not_at_location"
     s, r = execute(s, ToolCall(tool="place", arguments={"location": "table"}))   # auto: the right hand first
@@ -71,11 +71,11 @@ def test_invalid_calls() -> None:
     for call, reason in [
         (ToolCall(tool="fly"), "unknown_tool"),
         (ToolCall(tool="reset_scene"), "not_modelled"),
-        (ToolCall(tool="move_to", arguments={"target": "moon"}), "unknown_location"),
-        (ToolCall(tool="move_to"), "missing_target"),
-        (ToolCall(tool="grasp", arguments={"object": "banana"}), "unknown_object"),
-        (ToolCall(tool="grasp", arguments={"object": "coke", "hand": "third"}), "unknown_hand"),
-        (ToolCall(tool="place", arguments={"location": "roof"}), "unknown_location"),
+        (ToolCall(tool="move_to", arguments={"target": "moon"}), "unknown_target"),
+        (ToolCall(tool="move_to"), "invalid_arguments"),
+        (ToolCall(tool="grasp", arguments={"object": "banana"}), "unknown_target"),
+        (ToolCall(tool="grasp", arguments={"object": "coke", "hand": "third"}), "invalid_arguments"),
+        (ToolCall(tool="place", arguments={"location": "roof"}), "unknown_target"),
     ]:
         s, r = execute(s0, call)
         assert (r.error_kind, r.reason) == ("invalid", reason) and s == s0
@@ -97,7 +97,7 @@ def test_read_only_tools_and_estop() -> None:
         assert execute(s0, ToolCall(tool=tool)) == (s0, execute(s0, ToolCall(tool=tool))[1])
     s, _ = execute(s0, ToolCall(tool="stop"))
     s, r = execute(s, ToolCall(tool="grasp", arguments={"object": "coke"}))
-    assert r.reason == "estopped"
+    assert r.reason == "estop_latched"
     s, _ = execute(s, ToolCall(tool="resume"))
     assert execute(s, ToolCall(tool="grasp", arguments={"object": "coke"}))[1].ok
 
