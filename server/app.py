@@ -22,6 +22,12 @@ from typing import Any
 
 from mcp.server.mcpserver import Context, MCPServer
 from mcp.server.mcpserver.exceptions import ToolError, UnexpectedToolError
+
+# Not the SDK's public API: each tool is a Tool built from our own argument model (FuncMetadata with an ArgModelBase
+# subclass), because MCPServer.add_tool / @tool derive the input schema from the handler's signature. A signature
+# cannot publish the argument model itself as the inputSchema (additionalProperties false, the model's title,
+# descriptions and validators): a model-typed parameter is published nested under its name. So pyproject.toml pins
+# the SDK to the minor release these internals are tested against.
 from mcp.server.mcpserver.tools import Tool
 from mcp.server.mcpserver.utilities.func_metadata import ArgModelBase, FuncMetadata
 from mcp_types import CallToolResult, ImageContent, TextContent, ToolAnnotations
@@ -227,15 +233,17 @@ class RobotTool(Tool):
         return result
 
 
-def _arg_model(name: str, args_model: type[BaseModel]) -> type[ArgModelBase]:
-    """The SDK's argument model for one tool: our model's fields and validators, handed to the handler whole."""
+class _WholeArgs(ArgModelBase):
+    """An SDK argument model that hands the validated arguments to the handler whole, as ``args`` (the SDK's own
+    spreads the fields into keyword arguments)."""
 
-    def model_dump_one_level(self: Any) -> dict[str, Any]:
+    def model_dump_one_level(self) -> dict[str, Any]:
         return {"args": self}
 
-    model = create_model(f"{name}_arguments", __base__=(args_model, ArgModelBase))
-    model.model_dump_one_level = model_dump_one_level  # type: ignore[method-assign]
-    return model
+
+def _arg_model(name: str, args_model: type[BaseModel]) -> type[ArgModelBase]:
+    """The SDK's argument model for one tool: our model's fields and validators, handed to the handler whole."""
+    return create_model(f"{name}_arguments", __base__=(args_model, _WholeArgs))
 
 
 def _make_tool(dispatcher: Dispatcher, name: str, handler: Any) -> RobotTool:
