@@ -16,7 +16,6 @@ from typing import Annotated
 from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema, field_serializer
 
 
-
 class Time(BaseModel):
     """Foxglove ``time``: seconds and nanoseconds since the Unix epoch (here: the wall clock of the log)."""
 
@@ -312,7 +311,6 @@ class SceneUpdate(BaseModel):
 
     deletions: list[SceneEntityDeletion] = Field(default_factory=list, description="Scene entities to delete")
     entities: list[SceneEntity] = Field(default_factory=list, description="Scene entities to add or replace")
-
 
 
 __all__ = [

@@ -76,7 +76,6 @@ class _TrackedStream:
         self.raw.close()
 
 
-
 class PartWriter:
     """The MCAP writer of the current part, the counts of the session and of the part, and the two size caps."""
 

@@ -76,5 +76,4 @@ def install_signal_handlers(
     return uninstall
 
 
-
 __all__ = ["install_signal_handlers"]

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from ctm_mcp.schemas import log as S
+from ctm_mcp.schemas.vocabulary import MOTION_TOOLS, TOOL_RESET_SCENE, Reason
 from ctm_mcp.server.replay_read import SessionRecording, _num, read_session
 from ctm_mcp.server.replay_state import LoggedStates, StateDiff, _motion_report, _overlaps, _wall_span, compare_state
 
@@ -30,7 +31,6 @@ EXACT_TOLERANCE = 1e-6
 #: state after them with the log where the log has one: a skipped call must not have moved anything).
 _NOT_RUN_ERRORS = frozenset({"busy", "estop_latched", "invalid_arguments", "refused_by_gate", "unknown_target",
                              "not_available", "internal"})
-_MOTION_TOOLS = ("move_to", "grasp", "place")
 
 
 @dataclass
@@ -102,11 +102,11 @@ class RerunReport:
 def _reissued(call: dict[str, Any]) -> bool:
     """Whether the recorded call reached the robot (and may have changed the world), so the re-run issues it too."""
     tool = call.get("tool")
-    if tool not in (*_MOTION_TOOLS, "reset_scene"):
+    if tool not in (*MOTION_TOOLS, TOOL_RESET_SCENE):
         return False
     result = call.get("result") if isinstance(call.get("result"), dict) else {}
     if call.get("is_error"):
-        if tool == "reset_scene":  # a reset that failed or was halted left the world as it was; one whose call
+        if tool == TOOL_RESET_SCENE:  # a reset that failed or was halted left the world as it was; one whose call
             # was cancelled after the rebuild had completed holds the rebuilt world's report
             return "scene" in result and "seed" in result and "error" not in result
         if _motion_report(call) is not None:
@@ -191,7 +191,7 @@ async def _rerun(rec: SessionRecording, say: Any, tolerance: float) -> RerunRepo
                        if _reissued(c) and isinstance(logged.record_time.get(c.get("call_id")), int)]
         for call in rec.calls:
             tool = str(call.get("tool"))
-            if tool not in (*_MOTION_TOOLS, "reset_scene"):
+            if tool not in (*MOTION_TOOLS, TOOL_RESET_SCENE):
                 continue
             check = await _rerun_call(call, dispatcher, robot, thread)
             if not check.rerun and _overlaps(_wall_span(call), jobs):
@@ -225,7 +225,7 @@ async def _rerun_call(call: dict[str, Any], dispatcher: Any, robot: Any, thread:
     if not check.rerun:
         return check
     try:
-        if tool == "reset_scene":  # the result holds the scene and seed as resolved (arguments may leave them out)
+        if tool == TOOL_RESET_SCENE:  # the result holds the scene and seed as resolved (arguments may leave them out)
             result = call.get("result") or {}
             args: Any = T.ResetSceneArgs(scene=result.get("scene"), seed=result.get("seed"))
         else:
@@ -236,14 +236,14 @@ async def _rerun_call(call: dict[str, Any], dispatcher: Any, robot: Any, thread:
     trace = dispatcher.begin_call(tool, arguments)
     halt = None
     report = _motion_report(call) or {}
-    if tool != "reset_scene" and report.get("reason") == "stopped":
+    if tool != TOOL_RESET_SCENE and report.get("reason") == Reason.STOPPED:
         halt = _halt_time(call)
         if halt is None:  # a log from before halted_at_s: the skill's duration also counts the settling
             halt = thread.call(lambda: robot.sim_time_s) + max(float(report.get("duration_s") or 0.0)
                                                                - REST_SETTLE_S, 0.0)
         thread.call(robot.request_stop_at, halt)
     try:
-        if tool == "reset_scene":
+        if tool == TOOL_RESET_SCENE:
             done: Any = await dispatcher.reset_scene(args, trace)
         else:
             done = await dispatcher.motion(trace, tool, args)

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ctm_mcp.schemas import log as S
+from ctm_mcp.schemas.vocabulary import TOOL_RESET_SCENE
 from ctm_mcp.server.replay_read import SessionRecording, _num
 
 _SIM_TIME_MATCH_S = 1e-9  # two logged sim times are the same instant
@@ -84,7 +85,7 @@ class LoggedStates:
         self.object_log_times = [m.log_time_ns for m, _ in self.objects]
         records = rec.messages.get(S.TOPIC_CALLS, [])
         self.record_time = {m.data.get("call_id"): m.log_time_ns for m in records}
-        self.resets = sorted(m.log_time_ns for m in records if m.data.get("tool") == "reset_scene")
+        self.resets = sorted(m.log_time_ns for m in records if m.data.get("tool") == TOOL_RESET_SCENE)
 
     def _last(self, lo: int, hi: int, sim_t: float) -> tuple[dict[str, Any] | None, dict[str, Any] | None]:
         """The last joint state and the last object snapshot logged in [lo, hi] (log time) at sim time ``sim_t``."""
