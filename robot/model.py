@@ -231,13 +231,11 @@ def _add_motor(spec: mujoco.MjSpec, joint: str, effort_limit: float) -> None:
 
 @cache
 def _urdf_effort_limits(files: G1Files) -> dict[str, float]:
-    text = files.urdf.read_text()
-    limits = {}
-    for match in re.finditer(r'<joint name="([^"]+)" type="revolute">(.*?)</joint>', text, re.S):
-        effort = re.search(r'effort="([0-9.eE+-]+)"', match.group(2))
-        if effort:
-            limits[match.group(1)] = float(effort.group(1))
-    return limits
+    """Each revolute joint's URDF ``<limit effort>``, in URDF order, as MuJoCo's URDF parser reads it (the joint's
+    ``actfrcrange``); joints without one are left out."""
+    spec = mujoco.MjSpec.from_string(_urdf_text(files))  # parsed, not compiled: no meshes needed
+    return {j.name: float(j.actfrcrange[1]) for j in spec.joints
+            if j.type == mujoco.mjtJoint.mjJNT_HINGE and j.actfrcrange[1] > 0}
 
 
 def set_physics_options(spec: mujoco.MjSpec) -> None:
