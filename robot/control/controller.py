@@ -58,7 +58,7 @@ class ControllerState:
     arm_posture_path: dict[str, JointTrajectory | None]
     finger_ref: np.ndarray
     grip_limit_nm: np.ndarray
-    filter_state: tuple[np.ndarray, np.ndarray, int, bool]
+    filter_state: tuple[np.ndarray, int, bool]
     tau_cmd: np.ndarray
     tau_filtered: np.ndarray
     pwm: np.ndarray
