@@ -168,7 +168,9 @@ class Simulation:
             if body in robot_bodies:
                 geom_class[g] = _ROBOT
                 geom_owner[g] = hand_of_body.get(body, -1)
-            elif body == 0:
+            elif m.body_weldid[body] == 0:
+                # Static: a world geom, or one in a body welded to the world (a static geom in a body of its own
+                # is pruned by MuJoCo's broadphase instead of walked in the world body's tree for every link).
                 name = m.geom(g).name
                 geom_class[g] = _OTHER if name == "floor" else _FURNITURE
             else:
