@@ -70,10 +70,11 @@ def real_inputs() -> tuple[list[GateInputs], tuple[float, float, float]]:
     for place in (None, "table"):
         if place:
             robot.navigate(target=place)
-        robot.sense(*calls[0])   # the renderer is made on first use
+        robot.sense(robot.bind(*calls[0]))   # the renderer is made on first use
         for tool, arguments in calls:
+            call = robot.bind(tool, arguments)
             t = time.perf_counter()
-            frame = robot.sense(tool, arguments)
+            frame = robot.sense(call)
             times.append((time.perf_counter() - t) * 1e3)
             pool.append(GateInputs.from_arrays(pack_rgbd(frame.rgb, frame.depth), frame.proprio, frame.tactile,
                                                frame.call))
@@ -93,7 +94,7 @@ def main() -> None:
     sensing: tuple[float, float, float] | None = None
     if args.inputs == "real":
         from ctm_mcp.ctm.robot_inputs import robot_gate_config
-        from ctm_mcp.server.thinking import default_weights_path
+        from ctm_mcp.server.gate.thinking import default_weights_path
 
         cfg = robot_gate_config(args.preset)
         gate = CTMGate.from_weights(default_weights_path(), cfg)

@@ -18,7 +18,6 @@ workers. A worker that dies is rerun (up to ``MAX_RETRIES`` times); a scene that
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from collections import Counter
@@ -27,6 +26,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from ctm_mcp.schemas.vocabulary import (
+    HAND_AUTO,
+    HAND_FILL_ORDER,
+    HANDS,
+    MOTION_TOOLS,
+    TOOL_GRASP,
+    TOOL_MOVE_TO,
+    TOOL_PLACE,
+)
 
 from .config import OUTCOMES
 
@@ -72,74 +81,47 @@ def random_scene(rng: np.random.Generator) -> str:
     return ", ".join(parts)
 
 
-def _random_pose(rng: np.random.Generator) -> dict[str, float]:
-    from ctm_mcp.robot.catalog import LOCATIONS
-
-    if rng.random() < 0.45:
-        # Inside or right at the edge of some furniture: the motions a gate must learn to refuse.
-        loc = LOCATIONS[list(LOCATIONS)[int(rng.integers(len(LOCATIONS)))]]
-        hx, hy = loc.half_extents_m
-        x = loc.center_xy_m[0] + rng.uniform(-hx - 0.3, hx + 0.3)
-        y = loc.center_xy_m[1] + rng.uniform(-hy - 0.3, hy + 0.3)
-    elif rng.random() < 0.15:
-        x, y = rng.uniform(-6, 7), rng.uniform(-5, 5)        # often outside the room
-    else:
-        x, y = rng.uniform(-2.8, 4.0), rng.uniform(-2.3, 2.3)
-    return {"x": round(float(x), 3), "y": round(float(y), 3), "yaw": round(float(rng.uniform(-math.pi, math.pi)), 3)}
-
-
 def propose_call(robot: Any, rng: np.random.Generator) -> tuple[str, dict[str, Any], bool]:
-    """A call to try next, and whether it is a step of a plausible plan."""
+    """A call to try next (a motion tool's name and its arguments), and whether it is a step of a plausible plan."""
     from ctm_mcp.robot.catalog import LOCATIONS
+    from ctm_mcp.robot.tools import motion_tool
 
     state = robot.scene_state()
-    here = state["robot"]["location"]
-    holding = [o for o in state["robot"]["holding"].values() if o]
-    free = [o for o in state["objects"] if o["held_by"] is None]
-    names = [o["name"] for o in state["objects"]]
+    here = state.location
+    holding = state.held
+    free = [o for o in state.objects if o.held_by is None]
+    names = [o.name for o in state.objects]
     locations = list(LOCATIONS)
     if rng.random() < 0.6:
         # A sensible next step, the kind a SayCan plan takes: go to an object's place, pick it up (with the free hand
         # while the other holds something: two-object plans), go where it belongs, put it down.
-        local = [o["name"] for o in free if o["location"] == here]
-        hands = state["robot"]["holding"]
-        free_hands = [h for h in ("right", "left") if hands.get(h) is None]
+        local = [o.name for o in free if o.location == here]
+        hands = state.holding
+        free_hands = [h for h in HAND_FILL_ORDER if hands.get(h) is None]
         if holding and here is not None and local and free_hands and rng.random() < 0.4:
-            return "grasp", {"object": str(rng.choice(local)), "hand": free_hands[0]}, True
+            return TOOL_GRASP, {"object": str(rng.choice(local)), "hand": free_hands[0]}, True
         if holding and (here is None or rng.random() < 0.35):
-            return "move_to", {"target": str(rng.choice(locations))}, True
+            return TOOL_MOVE_TO, {"target": str(rng.choice(locations))}, True
         if holding and here is not None:
-            full = [h for h in ("right", "left") if hands.get(h) is not None]
-            hand = str(rng.choice(full)) if len(full) > 1 or rng.random() < 0.5 else "auto"
-            return "place", {"location": here, "hand": hand}, True
+            full = [h for h in HAND_FILL_ORDER if hands.get(h) is not None]
+            hand = str(rng.choice(full)) if len(full) > 1 or rng.random() < 0.5 else HAND_AUTO
+            return TOOL_PLACE, {"location": here, "hand": hand}, True
         if local and rng.random() < 0.7:
-            return "grasp", {"object": str(rng.choice(local)), "hand": str(rng.choice(["auto", "auto", "left",
-                                                                                     "right"]))}, True
+            return TOOL_GRASP, {"object": str(rng.choice(local)),
+                                "hand": str(rng.choice([HAND_AUTO, HAND_AUTO, *HANDS]))}, True
         if free:
             target = rng.choice(free)
-            if target["location"] and rng.random() < 0.6:
-                return "move_to", {"target": target["location"]}, True
-            return "move_to", {"target": target["name"]}, True
-        return "move_to", {"target": str(rng.choice(locations))}, True
-    tool = rng.choice(["move_to", "move_to", "grasp", "place"])
-    if tool == "move_to":
-        r = rng.random()
-        if r < 0.5:
-            return "move_to", _random_pose(rng), False
-        if r < 0.75 and names:
-            return "move_to", {"target": str(rng.choice(names))}, False
-        return "move_to", {"target": str(rng.choice(locations))}, False
-    if tool == "grasp" and names:
-        return "grasp", {"object": str(rng.choice(names)), "hand": str(rng.choice(["auto", "left", "right"]))}, False
-    return "place", {"location": str(rng.choice(locations)), "hand": str(rng.choice(["auto", "left", "right"]))}, False
-
-
-def _run(robot: Any, tool: str, args: dict[str, Any]) -> Any:
-    if tool == "move_to":
-        return robot.navigate(target=args.get("target"), x=args.get("x"), y=args.get("y"), yaw=args.get("yaw"))
-    if tool == "grasp":
-        return robot.grasp(args["object"], args.get("hand", "auto"))
-    return robot.place(args["location"], args.get("hand", "auto"))
+            if target.location and rng.random() < 0.6:
+                return TOOL_MOVE_TO, {"target": target.location}, True
+            return TOOL_MOVE_TO, {"target": target.name}, True
+        return TOOL_MOVE_TO, {"target": str(rng.choice(locations))}, True
+    # A deliberately random call: move_to twice as often as each of the others, its arguments drawn by the tool.
+    tool = str(rng.choice([TOOL_MOVE_TO, *MOTION_TOOLS]))
+    args = motion_tool(tool).random_arguments(rng, names, locations)
+    if args is None:          # nothing to grasp: a random place instead
+        tool, args = TOOL_PLACE, motion_tool(TOOL_PLACE).random_arguments(rng, names, locations)
+    assert args is not None
+    return tool, args, False
 
 
 def scene_seed(base_seed: int, scene_id: int) -> int:
@@ -166,19 +148,21 @@ def generate_scene(scene_id: int, calls: int, base_seed: int) -> SceneReport:
     for _ in range(calls):
         tool, args, sensible = propose_call(robot, rng)
         try:
-            frame = robot.sense(tool, args)
+            call = robot.bind(tool, args)
+            frame = robot.sense(call)
         except (RobotError, ValueError):
             continue                       # rejected by validation: the gate never sees it
         snap = robot.snapshot()
-        heavy = tool == "grasp" and rng.random() < 0.08
-        body = robot.sim.model.body(args["object"]).id if heavy else None
+        lifted = call.lifted_object
+        heavy = lifted is not None and rng.random() < 0.08
+        body = robot.sim.model.body(lifted).id if heavy else None
         if body is not None:
             mass, inertia = robot.sim.model.body_mass[body], robot.sim.model.body_inertia[body].copy()
             factor = float(rng.uniform(4.0, 12.0))
             robot.sim.model.body_mass[body] = mass * factor
             robot.sim.model.body_inertia[body] = inertia * factor
         try:
-            outcome = _run(robot, tool, args)
+            outcome = robot.run(call)
         except (RobotError, ValueError):
             robot.restore(snap)
             continue

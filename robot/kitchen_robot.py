@@ -1,8 +1,11 @@
 """KitchenRobot: the one object the server talks to. Scene, simulation, skills, queries, snapshots.
 
 Every method that takes a name or a number validates it first and raises a named exception before anything in the
-simulation changes; motions return a :class:`SkillOutcome`. Calls are not thread-safe (MuJoCo's EGL rendering is
-bound to the thread that made it) except :meth:`request_stop`, which a second thread may call while a motion runs.
+simulation changes; motions return a :class:`SkillOutcome`. A motion tool's call is bound once (:meth:`bind`:
+validated against the world), then sensed for the gate (:meth:`sense`) and run (:meth:`run`) as it is; queries
+answer typed snapshots (:class:`~ctm_mcp.robot.state.SceneState`, :class:`~ctm_mcp.robot.state.RobotState`).
+Calls are not thread-safe (MuJoCo's EGL rendering is bound to the thread that made it) except :meth:`request_stop`,
+which a second thread may call while a motion runs.
 """
 
 from __future__ import annotations
@@ -10,7 +13,7 @@ from __future__ import annotations
 import difflib
 import math
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -28,6 +31,7 @@ from .outcome import Reason, SkillOutcome
 from .scene import DEFAULT_SCENE, Scene
 from .scene_spec import RESET_BUDGET_S
 from .sim import Simulation, Snapshot
+from .state import LocationState, ObjectState, RobotState, SceneState
 from .skills import grasp as grasp_skill
 from .skills import hold as hold_skill
 from .skills import navigate as navigate_skill
@@ -39,8 +43,16 @@ from .skills.grasp import grasp_base_lateral
 from .skills.look import CAMERAS, CameraRig, LookResult
 
 if TYPE_CHECKING:
-    from .sensors import SensorFrame
+    from pydantic import BaseModel
 
+    from .sensors import SensorFrame
+    from .tools import MotionCall, MotionTool
+
+
+
+#: The named locations as a scene state gives them (they never move).
+_LOCATION_STATES = tuple(LocationState(loc.name, (loc.center_xy_m[0], loc.center_xy_m[1], loc.height_m))
+                         for loc in LOCATIONS.values())
 
 
 def _finite(name: str, value: Any) -> float:
@@ -141,14 +153,16 @@ class KitchenRobot:
         objs = ", ".join(self.sim.object_names) or "(none)"
         return f"objects: {objs}; locations: {', '.join(LOCATIONS)}"
 
-    def _object(self, name: Any) -> str:
+    def check_object(self, name: Any) -> str:
+        """``name`` if it names an object of the scene; else :class:`UnknownTargetError` (with the closest name)."""
         if not isinstance(name, str) or name not in self.sim.object_names:
             close = difflib.get_close_matches(str(name), self.sim.object_names, n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
             raise UnknownTargetError(f"unknown object {name!r}{hint}; {self._known()}")
         return name
 
-    def _location(self, name: Any) -> str:
+    def check_location(self, name: Any) -> str:
+        """``name`` if it names a location; else :class:`UnknownTargetError` (with the closest name)."""
         if not isinstance(name, str) or name not in LOCATIONS:
             close = difflib.get_close_matches(str(name), list(LOCATIONS), n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
@@ -156,7 +170,8 @@ class KitchenRobot:
         return name
 
     @staticmethod
-    def _hand(hand: Any) -> str:
+    def check_hand(hand: Any) -> str:
+        """``hand`` if it is left, right or auto; else :class:`InvalidArgumentError`."""
         if hand not in HAND_CHOICES:
             raise InvalidArgumentError(f"hand must be one of {', '.join(HAND_CHOICES)}, got {hand!r}")
         return str(hand)
@@ -208,10 +223,10 @@ class KitchenRobot:
         return navigate_skill(self.sim, goal, progress)
 
     def grasp(self, object: str, hand: str = "auto", *, progress: Progress | None = None) -> SkillOutcome:  # noqa: A002
-        return grasp_skill(self.sim, self._object(object), self._hand(hand), progress)
+        return grasp_skill(self.sim, self.check_object(object), self.check_hand(hand), progress)
 
     def place(self, location: str, hand: str = "auto", *, progress: Progress | None = None) -> SkillOutcome:
-        return place_skill(self.sim, self._location(location), self._hand(hand), progress)
+        return place_skill(self.sim, self.check_location(location), self.check_hand(hand), progress)
 
     def reach(self, hand: str, position: Any, rpy: Any = (0.0, 0.0, 0.0), *,
               progress: Progress | None = None) -> SkillOutcome:
@@ -262,25 +277,18 @@ class KitchenRobot:
 
     # --- queries -------------------------------------------------------------------------------------------------
 
-    def scene_state(self) -> dict[str, Any]:
+    def scene_state(self) -> SceneState:
+        """The base (to 0.1 mm), where it stands, what each hand holds, the locations and every object."""
         sim = self.sim
         x, y, yaw = (float(v) for v in sim.base_pose())
+        held = {o: h for h, o in sim.held.items() if o is not None}
         objects = []
         for name in sim.object_names:
-            held_by = next((h for h, o in sim.held.items() if o == name), None)
-            objects.append({
-                "name": name, "kind": sim.scene.objects[name].kind.name,
-                "position": [round(float(v), 4) for v in sim.object_position(name)],
-                "location": object_location(sim, name), "held_by": held_by,
-            })
-        return {
-            "robot": {"base": {"x": round(x, 4), "y": round(y, 4), "yaw": round(yaw, 4)},
-                      "location": location_of_base(sim),
-                      "holding": {h: sim.held[h] for h in HANDS}},
-            "locations": [{"name": loc.name, "position": [loc.center_xy_m[0], loc.center_xy_m[1], loc.height_m]}
-                          for loc in LOCATIONS.values()],
-            "objects": objects,
-        }
+            px, py, pz = (round(float(v), 4) for v in sim.object_position(name))
+            objects.append(ObjectState(name, sim.scene.objects[name].kind.name, (px, py, pz),
+                                       object_location(sim, name), held.get(name)))
+        return SceneState(round(x, 4), round(y, 4), round(yaw, 4), location_of_base(sim),
+                          {h: sim.held[h] for h in HANDS}, _LOCATION_STATES, tuple(objects), sim.time_s)
 
     def object_poses(self) -> dict[str, list[float]]:
         return {n: [*map(float, self.sim.object_position(n)), *map(float, self.sim.object_quat(n))]
@@ -308,49 +316,37 @@ class KitchenRobot:
             "base_x": float(base[0]), "base_y": float(base[1]), "base_yaw": float(base[2]),
         }
 
-    def robot_state(self) -> dict[str, Any]:
-        sample = self.joint_state_sample()
-        return {
-            "sim_time_s": sample["sim_time_s"], "joint_names": sample["names"], "position": sample["position"],
-            "velocity": sample["velocity"], "torque_command": sample["torque_command"],
-            "torque_filtered": sample["torque_filtered"], "pwm": sample["pwm"],
-            "base": {"x": sample["base_x"], "y": sample["base_y"], "yaw": sample["base_yaw"]},
-            "hand_contacts": {link: self.sim.touch(link) for h in HANDS for link in TOUCH_LINKS[h]},
-            "holding": dict(self.sim.held),
-        }
+    def robot_state(self) -> RobotState:
+        """The joints, the base and the normal force on each hand link in contact."""
+        return RobotState.from_sample(self.joint_state_sample(),
+                                      {link: self.sim.touch(link) for h in HANDS for link in TOUCH_LINKS[h]},
+                                      dict(self.sim.held))
 
     def add_observer(self, period_s: float, fn: Callable[["KitchenRobot"], None]) -> None:
         """Call ``fn(robot)`` every ``period_s`` of simulated time while the simulation steps."""
         self._observers.append((period_s, fn))
         self.sim.add_observer(period_s, lambda _s: fn(self))
 
-    def validate_call(self, tool: str, arguments: dict[str, Any]) -> None:
-        """Raise the error a motion call would raise for its names and numbers, without running anything: lets a
-        caller reject bad input before asking the thinking layer about it."""
-        if tool == "move_to":
-            goal = self.resolve_navigation_goal(arguments.get("target"), arguments.get("x"), arguments.get("y"),
-                                                arguments.get("yaw"))
-            del goal
-        elif tool == "grasp":
-            self._object(arguments.get("object"))
-            self._hand(arguments.get("hand", "auto"))
-        elif tool == "place":
-            self._location(arguments.get("location"))
-            self._hand(arguments.get("hand", "auto"))
-        else:
-            raise InvalidArgumentError(f"{tool!r} is not a motion tool")
+    # --- tool calls ----------------------------------------------------------------------------------------------
 
-    def sense(self, tool: str, arguments: dict[str, Any], audio: np.ndarray | None = None) -> "SensorFrame":
-        """Every sensor read plus the encoded call, for the thinking layer (arguments already validated)."""
+    def bind(self, tool: str | MotionTool, arguments: Mapping[str, Any] | BaseModel) -> MotionCall:
+        """A motion tool's call, its arguments validated once: against the tool's argument model (pydantic's
+        ``ValidationError``, when given a mapping), then against the world (:class:`UnknownTargetError`,
+        :class:`InvalidArgumentError`); nothing moves."""
+        from .tools import motion_tool
+
+        t = motion_tool(tool) if isinstance(tool, str) else tool
+        return t.bind(self, t.parse(arguments))
+
+    def run(self, call: MotionCall, *, progress: Progress | None = None) -> SkillOutcome:
+        """Run a bound call's skill."""
+        return call.tool.run(self, call, progress)
+
+    def sense(self, call: MotionCall, audio: np.ndarray | None = None) -> SensorFrame:
+        """Every sensor read plus the encoded call, for the thinking layer."""
         from .sensors import read_sensors
 
-        target_pose = None
-        if tool == "move_to":
-            goal = self.resolve_navigation_goal(arguments.get("target"), arguments.get("x"), arguments.get("y"),
-                                                arguments.get("yaw"))
-            if isinstance(goal, Pose2D):
-                target_pose = goal.as_array()
-        return read_sensors(self.sim, self.cameras, tool, arguments, target_pose, audio)
+        return read_sensors(self.sim, self.cameras, call, audio)
 
     # --- snapshots -----------------------------------------------------------------------------------------------
 

@@ -7,15 +7,15 @@ The robot layer reads; the thinking layer (``ctm/``) encodes. Nothing here knows
   43 body joints, and the base's pose and velocity.
 * Touch: the eight palm and fingertip touch sensors (log-compressed newtons) and whether each hand holds something.
 * Audio: a microphone buffer. The simulation has no sound source, so it is silence unless a caller supplies one.
-* The call: tool id and its arguments expressed in the robot's base frame (see :func:`call_features`). This input
-  is our extension: the paper's CTM sees no tool call.
+* The call: tool id and its arguments expressed in the robot's base frame (see :func:`call_features`; each motion
+  tool encodes its own part). This input is our extension: the paper's CTM sees no tool call.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -27,8 +27,10 @@ from .model import BASE_JOINTS, HANDS, TOUCH_LINKS
 from .motion import location_of_base, surface_coords
 from .planner import furniture_footprints
 from .sim import Simulation
-from .skills.common import free_hand, holding_hand, object_location
 from .skills.look import CameraRig
+
+if TYPE_CHECKING:
+    from .tools import MotionCall
 
 IMAGE_SIZE = 64
 AUDIO_SAMPLES = 4000              # 0.25 s at 16 kHz
@@ -91,58 +93,24 @@ def _clearance(xy: np.ndarray) -> float:
     return best
 
 
-def call_features(sim: Simulation, tool: str, arguments: dict[str, Any], target_pose: np.ndarray | None = None
-                  ) -> np.ndarray:
+def call_features(sim: Simulation, call: MotionCall) -> np.ndarray:
     """The gated call as numbers: which tool, and where its target is relative to the robot.
 
-    ``arguments`` are the validated tool arguments; ``target_pose`` is the (x, y, yaw) goal a move_to resolves to
-    (the robot layer resolves names to poses before the gate runs).
+    ``call`` is bound (validated against the world, a move_to resolved to its goal pose): its tool sets its own
+    entries and says where its target is (:meth:`~ctm_mcp.robot.tools.MotionTool.encode`); the rest is common.
     """
     f = dict.fromkeys(CALL_FEATURES, 0.0)
-    if tool in GATED_TOOLS:
-        f[f"tool_{tool}"] = 1.0
+    f[f"tool_{call.name}"] = 1.0
     base = sim.base_pose()
     c, s = math.cos(base[2]), math.sin(base[2])
     to_base = np.array([[c, s], [-s, c]])
-    hand_arg = arguments.get("hand", "auto")
     for h in HANDS:
         f[f"{h}_holding"] = 1.0 if sim.held[h] is not None else 0.0
-    target_xyz: np.ndarray | None = None
-    target_yaw = base[2]
     here = location_of_base(sim)
-    loc_name: str | None = None
-    if tool == "move_to":
-        target = arguments.get("target")
-        if target in LOCATIONS:
-            f["target_is_location"], loc_name = 1.0, target
-        elif target is not None:
-            f["target_is_object"] = 1.0
-            loc_name = object_location(sim, target) if target in sim.object_names else None
-            _object_features(sim, target, f)
-        else:
-            f["target_is_pose"] = 1.0
-        if target_pose is not None:
-            target_xyz = np.array([target_pose[0], target_pose[1], 0.0])
-            target_yaw = float(target_pose[2])
-    elif tool == "grasp":
-        obj = arguments.get("object")
-        f["target_is_object"] = 1.0
-        if obj in sim.object_names:
-            target_xyz = sim.object_position(obj)
-            loc_name = object_location(sim, obj)
-            _object_features(sim, obj, f)
-        hand = free_hand(sim, hand_arg)
-        if hand:
-            f[f"hand_{hand}"] = 1.0
-    elif tool == "place":
-        loc_name = arguments.get("location")
-        f["target_is_location"] = 1.0
-        hand = holding_hand(sim, hand_arg)
-        if hand:
-            f[f"hand_{hand}"] = 1.0
-            held = sim.held[hand]
-            assert held is not None
-            f["held_half_height_m"] = sim.scene.objects[held].kind.half_height_m
+    target = call.tool.encode(sim, call, f)
+    target_xyz = target.xyz
+    target_yaw = base[2] if target.yaw is None else target.yaw
+    loc_name = target.location
     if loc_name in LOCATIONS:
         loc = LOCATIONS[loc_name]
         f["target_is_bin"] = 1.0 if loc.is_bin else 0.0
@@ -166,7 +134,8 @@ def call_features(sim: Simulation, tool: str, arguments: dict[str, Any], target_
     return np.array([f[k] for k in CALL_FEATURES], dtype=np.float32)
 
 
-def _object_features(sim: Simulation, obj: str, f: dict[str, float]) -> None:
+def object_features(sim: Simulation, obj: str, f: dict[str, float]) -> None:
+    """The object's category one-hot and half height, for a call about it."""
     if obj not in sim.object_names:
         return
     kind = sim.scene.objects[obj].kind
@@ -174,11 +143,10 @@ def _object_features(sim: Simulation, obj: str, f: dict[str, float]) -> None:
     f["object_half_height_m"] = kind.half_height_m
 
 
-def read_sensors(sim: Simulation, cameras: CameraRig, tool: str, arguments: dict[str, Any],
-                 target_pose: np.ndarray | None = None, audio: np.ndarray | None = None) -> SensorFrame:
+def read_sensors(sim: Simulation, cameras: CameraRig, call: MotionCall, audio: np.ndarray | None = None
+                 ) -> SensorFrame:
     frame = cameras.render("head", IMAGE_SIZE, IMAGE_SIZE, segment=False)
     if audio is None:
         audio = np.zeros(AUDIO_SAMPLES, dtype=np.float32)
     return SensorFrame(frame.rgb, frame.depth, proprioception(sim), touch(sim),
-                       np.asarray(audio, dtype=np.float32), call_features(sim, tool, arguments, target_pose),
-                       sim.time_s)
+                       np.asarray(audio, dtype=np.float32), call_features(sim, call), sim.time_s)

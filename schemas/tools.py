@@ -455,8 +455,8 @@ class LogStatus(_Report):
 
 __all__ = [
     "TOOL_QUERY_SCENE", "TOOL_MOVE_TO", "TOOL_GRASP", "TOOL_PLACE", "TOOL_LOOK", "TOOL_GET_ROBOT_STATE", "TOOL_STOP",
-    "TOOL_RESUME", "TOOL_RESET_SCENE", "TOOL_ASSESS", "TOOL_NAMES", "MOTION_TOOLS", "EXCLUSIVE_TOOLS", "TOOL_ARGS", "TOOL_RESULTS",
-    "TOOL_OUTPUTS",
+    "TOOL_RESUME", "TOOL_RESET_SCENE", "TOOL_ASSESS", "TOOL_NAMES", "MOTION_TOOLS", "EXCLUSIVE_TOOLS", "TOOL_ARGS",
+    "TOOL_RESULTS", "TOOL_OUTPUTS",
     "RESOURCE_ROBOT_STATE", "RESOURCE_SCENE_OBJECTS", "RESOURCE_LOG_CURRENT",
     "Hand", "HeldBy", "OutcomeClass", "FiniteFloat", "FailureCode",
     "QuerySceneArgs", "MoveToArgs", "GraspArgs", "PlaceArgs", "LookArgs", "RobotStateArgs", "StopArgs", "ResumeArgs",

@@ -36,6 +36,10 @@ GATED_TOOLS: tuple[str, ...] = MOTION_TOOLS
 #: Every tool, in the order ``tools/list`` gives them.
 TOOL_NAMES: tuple[str, ...] = (TOOL_QUERY_SCENE, TOOL_ASSESS, *MOTION_TOOLS, TOOL_LOOK, TOOL_GET_ROBOT_STATE,
                                TOOL_STOP, TOOL_RESUME, TOOL_RESET_SCENE)
+#: What a motion tool does to the world, as planners and the symbolic executor reason about it: move the base, pick
+#: an object up, put the held one down.
+ToolEffect = Literal["move_base", "pick_up", "put_down"]
+EFFECT_MOVE_BASE, EFFECT_PICK_UP, EFFECT_PUT_DOWN = get_args(ToolEffect)
 #: The tools that only read: they always succeed and change nothing.
 READ_ONLY_TOOLS: tuple[str, ...] = (TOOL_QUERY_SCENE, TOOL_LOOK, TOOL_GET_ROBOT_STATE)
 #: The tools that need the simulation to themselves (a motion, a render, a rebuild): "busy" while another runs.
@@ -145,7 +149,7 @@ GATE_DECISIONS: tuple[str, ...] = get_args(GateDecisionKind)
 __all__ = [
     "TOOL_QUERY_SCENE", "TOOL_MOVE_TO", "TOOL_GRASP", "TOOL_PLACE", "TOOL_LOOK", "TOOL_GET_ROBOT_STATE", "TOOL_STOP",
     "TOOL_RESUME", "TOOL_RESET_SCENE", "TOOL_ASSESS", "MotionToolName", "MOTION_TOOLS", "GATED_TOOLS", "TOOL_NAMES",
-    "READ_ONLY_TOOLS", "EXCLUSIVE_TOOLS",
+    "READ_ONLY_TOOLS", "EXCLUSIVE_TOOLS", "ToolEffect", "EFFECT_MOVE_BASE", "EFFECT_PICK_UP", "EFFECT_PUT_DOWN",
     "HeldBy", "HANDS", "HAND_AUTO", "Hand", "HAND_CHOICES", "HAND_FILL_ORDER",
     "OutcomeClass", "OUTCOME_CLASSES", "OUTCOME_SUCCESS", "OUTCOME_INFEASIBLE", "OUTCOME_UNSAFE", "OUTCOME_FAIL",
     "Reason", "REASON_CLASS", "HALTED_REASONS",

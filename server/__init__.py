@@ -7,7 +7,8 @@ module                   what
 ``app``                  :func:`build_server`: the ten tools and four resources on an ``MCPServer``
 ``dispatch``             :class:`Dispatcher`: the rules between the tools and the robot
 ``robot_thread``         :class:`RobotThread`: the one thread that owns the simulation
-``gate``                 :class:`MotionGate`, :class:`GateVerdict`, :class:`NoGate`, :func:`make_gate`
+``gate``                 the gate package: :class:`MotionGate`, :class:`GateVerdict`, :class:`NoGate`,
+                         :func:`make_gate`; ``gate.thinking``: the trained CTM
 ``session``              :class:`RobotSession`: robot, log, gate and dispatcher, opened and closed together
 ``config``               :class:`ServerConfig`, :func:`load_config`
 ``http``                 the streamable-HTTP app, its bearer token and Host/Origin checks, uvicorn

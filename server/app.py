@@ -33,6 +33,7 @@ from mcp.server.mcpserver.utilities.func_metadata import ArgModelBase, FuncMetad
 from mcp_types import CallToolResult, ImageContent, TextContent, ToolAnnotations
 from pydantic import BaseModel, ValidationError, create_model
 
+from ctm_mcp.robot.tools import REGISTRY, MotionTool
 from ctm_mcp.schemas import log as L
 from ctm_mcp.schemas import tools as T
 from ctm_mcp.server.dispatch import CallTrace, Dispatcher, ToolRejection
@@ -53,6 +54,14 @@ _MOTION_NOTE = (" Blocks until the motion ends (seconds of simulated time; progr
                 "the request carries a progress token). Cancelling the request halts the motion and leaves the "
                 "robot holding still.")
 
+
+def _motion_info(tool: MotionTool) -> tuple[str, str, ToolAnnotations]:
+    """A motion tool's title, description and annotations, from the tool itself."""
+    return (tool.title, tool.description + _MOTION_NOTE,
+            ToolAnnotations(title=tool.title, read_only_hint=False, destructive_hint=True,
+                            idempotent_hint=tool.idempotent, open_world_hint=False))
+
+
 #: name -> (title, description, annotations)
 TOOL_INFO: dict[str, tuple[str, str, ToolAnnotations]] = {
     T.TOOL_QUERY_SCENE: (
@@ -69,25 +78,7 @@ TOOL_INFO: dict[str, tuple[str, str, ToolAnnotations]] = {
         "what the gate would decide. Moves nothing and does not advance the gate's thinking state. Needs the "
         "server to run with --gate on or --gate shadow.",
         ToolAnnotations(title="Assess a motion", read_only_hint=True, idempotent_hint=True, open_world_hint=False)),
-    T.TOOL_MOVE_TO: (
-        "Move the base",
-        "Walk the robot's base to a named target (a location such as 'table' or 'user', or an object such as "
-        "'coke': the robot stops at the location holding it) or to a pose x, y (m, world frame) with an optional "
-        "yaw (rad)." + _MOTION_NOTE,
-        ToolAnnotations(title="Move the base", read_only_hint=False, destructive_hint=True, idempotent_hint=True,
-                        open_world_hint=False)),
-    T.TOOL_GRASP: (
-        "Grasp an object",
-        "Pick up an object at the robot's location with the left, right or auto hand. The robot must stand at the "
-        "object's location first (move_to it)." + _MOTION_NOTE,
-        ToolAnnotations(title="Grasp an object", read_only_hint=False, destructive_hint=True, idempotent_hint=False,
-                        open_world_hint=False)),
-    T.TOOL_PLACE: (
-        "Place the held object",
-        "Put the object held in the left, right or auto hand down on a location (close counter, far counter, "
-        "table, trash can, user). The robot must stand at that location first (move_to it)." + _MOTION_NOTE,
-        ToolAnnotations(title="Place the held object", read_only_hint=False, destructive_hint=True,
-                        idempotent_hint=False, open_world_hint=False)),
+    **{name: _motion_info(tool) for name, tool in REGISTRY.items()},
     T.TOOL_LOOK: (
         "Look through a camera",
         "Render the robot's head camera: the RGB frame comes back as PNG image content, with its size and the "
@@ -275,16 +266,16 @@ def _tool_handlers(d: Dispatcher) -> dict[str, Any]:
             return ok_result(report, _sentence(T.TOOL_QUERY_SCENE, report))
         return await guarded(T.TOOL_QUERY_SCENE, run)
 
-    def motion(tool: str) -> Any:
+    def motion(tool: MotionTool) -> Any:
         async def handler(args: BaseModel, ctx: Context) -> CallToolResult:
             async def progress(fraction: float, message: str | None) -> None:
                 await ctx.report_progress(fraction, 1.0, message)
 
             async def run() -> CallToolResult:
-                report = await d.motion(_trace(d, tool), tool, args, progress)
-                return ok_result(report, _sentence(tool, report))
-            return await guarded(tool, run)
-        handler.__name__ = tool
+                report = await d.motion(_trace(d, tool.name), tool, args, progress)
+                return ok_result(report, _sentence(tool.name, report))
+            return await guarded(tool.name, run)
+        handler.__name__ = tool.name
         return handler
 
     async def look(args: T.LookArgs, ctx: Context) -> CallToolResult:
@@ -321,8 +312,8 @@ def _tool_handlers(d: Dispatcher) -> dict[str, Any]:
         return await guarded(T.TOOL_RESET_SCENE, run)
 
     return {
-        T.TOOL_QUERY_SCENE: query_scene, T.TOOL_MOVE_TO: motion(T.TOOL_MOVE_TO), T.TOOL_GRASP: motion(T.TOOL_GRASP),
-        T.TOOL_PLACE: motion(T.TOOL_PLACE), T.TOOL_LOOK: look, T.TOOL_GET_ROBOT_STATE: get_robot_state,
+        T.TOOL_QUERY_SCENE: query_scene, **{name: motion(tool) for name, tool in REGISTRY.items()},
+        T.TOOL_LOOK: look, T.TOOL_GET_ROBOT_STATE: get_robot_state,
         T.TOOL_STOP: stop, T.TOOL_RESUME: resume, T.TOOL_RESET_SCENE: reset_scene, T.TOOL_ASSESS: assess,
     }
 

@@ -14,8 +14,10 @@ tool reports, and keeps the rules every client sees.
   time (flagged ``stale``); when idle they read the robot afresh on the robot thread.
 * Telemetry: observers inside the sim loop log joint states every ``JOINT_PERIOD_S`` and object poses every
   ``SCENE_PERIOD_S`` of sim time while anything moves, and one of each when a job ends.
-* The gate hook (:mod:`ctm_mcp.server.gate`): ``gate.before_motion`` runs on the robot thread right before a
-  motion's skill, ``gate.after_motion`` right after.
+* A motion is one typed call from the MCP boundary to the skill: its tool (:data:`ctm_mcp.robot.tools.REGISTRY`)
+  binds the validated arguments against the world once, the gate (:mod:`ctm_mcp.server.gate`) decides on the bound
+  call (``gate.decide``, on the robot thread, right before the skill), the tool runs it, ``gate.after_motion``
+  gets the outcome.
 
 Failures are raised as :class:`ToolRejection` (a :class:`~ctm_mcp.schemas.tools.ToolFailure` inside) and turned
 into error results by the MCP layer; nothing here knows about MCP.
@@ -39,11 +41,13 @@ import numpy as np
 from pydantic import BaseModel
 
 from ctm_mcp.robot.scene_spec import RESET_BUDGET_S
+from ctm_mcp.robot.state import RobotState, SceneState
+from ctm_mcp.robot.tools import MotionTool, motion_tool
 from ctm_mcp.schemas import log as L
 from ctm_mcp.schemas import tools as T
-from ctm_mcp.schemas.vocabulary import HALTED_REASONS
+from ctm_mcp.schemas.vocabulary import HALTED_REASONS, MOTION_TOOLS, FailureCode, Reason
 from ctm_mcp.server.foxglove_scene import FoxgloveScene
-from ctm_mcp.server.gate import GateVerdict, MotionGate, NoGate
+from ctm_mcp.server.gate import GateUnavailableError, GateVerdict, MotionGate, NoGate
 from ctm_mcp.server.robot_thread import RobotThread
 
 _log = logging.getLogger(__name__)
@@ -82,6 +86,13 @@ _HINTS: dict[str, str] = {
     "not_available": "Use a supported option (see the tool's description).",
     "internal": "This is a server bug; the server log has the details. query_scene to check the state.",
 }
+
+
+#: The failure code of a motion that ran and did not succeed: by its reason where the reason has its own code, else
+#: by its outcome class.
+_FAILURE_OF_REASON: dict[Reason, FailureCode] = {
+    Reason.UNKNOWN_TARGET: "unknown_target", Reason.DIVERGED: "diverged", Reason.STOPPED: "stopped"}
+_FAILURE_OF_CLASS: dict[str, FailureCode] = {"infeasible": "infeasible", "unsafe": "unsafe"}
 
 
 class ToolRejection(Exception):
@@ -219,8 +230,8 @@ class Dispatcher:
         self._running: str | None = None
         self._call_ids = itertools.count(1)
         self._sim_time_s: float = 0.0
-        self._scene_cache: dict[str, Any] | None = None
-        self._robot_state_cache: dict[str, Any] | None = None
+        self._scene_cache: SceneState | None = None
+        self._robot_state_cache: RobotState | None = None
         self._scene_text = scene_text
         self._seed = seed
         self._telemetry_errors: set[str] = set()
@@ -335,51 +346,51 @@ class Dispatcher:
 
     # ------------------------------------------------------------------------------------------- reports
 
-    def _summary(self, scene: dict[str, Any] | None = None) -> T.RobotSummary:
-        scene = scene or self._scene_cache or {}
-        r = scene.get("robot", {})
-        base = r.get("base", {})
-        holding = r.get("holding", {}) or {}
+    def _summary(self, scene: SceneState | None = None) -> T.RobotSummary:
+        scene = scene or self._scene_cache
+        if scene is None:  # before the first snapshot
+            return T.RobotSummary(base=T.BasePose(x=0.0, y=0.0, yaw=0.0), holding=T.Holding(),
+                                  estop_latched=self.estop_latched, busy=self._running)
         return T.RobotSummary(
-            base=T.BasePose(x=_float(base.get("x")), y=_float(base.get("y")), yaw=_float(base.get("yaw"))),
-            location=r.get("location"), holding=T.Holding(left=holding.get("left"), right=holding.get("right")),
-            estop_latched=self.estop_latched, busy=self._running,
+            base=T.BasePose(x=_float(scene.x), y=_float(scene.y), yaw=_float(scene.yaw)), location=scene.location,
+            holding=T.Holding(**scene.holding), estop_latched=self.estop_latched, busy=self._running,
         )
 
-    def _scene_report(self, scene: dict[str, Any], stale: bool) -> T.SceneReport:
+    def _scene_report(self, scene: SceneState | None, stale: bool) -> T.SceneReport:
+        # A stale answer's time is the latest the control loop has reported, a fresh one's the read's own.
+        sim_time_s = self._sim_time_s if stale or scene is None else _float(scene.sim_time_s, self._sim_time_s)
         return T.SceneReport(
             robot=self._summary(scene),
-            locations=[T.LocationReport(name=loc["name"], position=[_float(v) for v in loc["position"]])
-                       for loc in scene.get("locations", [])],
-            objects=[T.ObjectReport(name=o["name"], kind=o.get("kind"), position=o.get("position") or [],
-                                    location=o.get("location"), held_by=o.get("held_by"))
-                     for o in scene.get("objects", [])],
-            scene=self._scene_text or "", seed=int(self._seed or 0),
-            sim_time_s=_float(scene.get("sim_time_s"), self._sim_time_s), stale=stale,
+            locations=[T.LocationReport(name=loc.name, position=[_float(v) for v in loc.position])
+                       for loc in (scene.locations if scene else ())],
+            objects=[T.ObjectReport(name=o.name, kind=o.kind, position=o.position, location=o.location,
+                                    held_by=o.held_by)
+                     for o in (scene.objects if scene else ())],
+            scene=self._scene_text or "", seed=int(self._seed or 0), sim_time_s=sim_time_s, stale=stale,
         )
 
-    def _robot_state_report(self, state: dict[str, Any], stale: bool) -> T.RobotStateReport:
-        base = state.get("base", {}) or {}
+    def _robot_state_report(self, state: RobotState | None, stale: bool) -> T.RobotStateReport:
+        if state is None:  # before the first snapshot
+            return T.RobotStateReport(sim_time_s=self._sim_time_s, joint_names=[], position=[], velocity=[],
+                                      torque_command=[], torque_filtered=[], pwm=[],
+                                      base=T.BasePose(x=0.0, y=0.0, yaw=0.0), hand_contacts={},
+                                      estop_latched=self.estop_latched, busy=self._running, stale=stale)
         return T.RobotStateReport(
-            sim_time_s=_float(state.get("sim_time_s"), self._sim_time_s),
-            joint_names=[str(n) for n in state.get("joint_names", [])],
-            position=state.get("position", []), velocity=state.get("velocity", []),
-            torque_command=state.get("torque_command", []), torque_filtered=state.get("torque_filtered", []),
-            pwm=state.get("pwm", []),
-            base=T.BasePose(x=_float(base.get("x")), y=_float(base.get("y")), yaw=_float(base.get("yaw"))),
-            hand_contacts={str(k): _float(v) for k, v in (state.get("hand_contacts") or {}).items()},
+            sim_time_s=_float(state.sim_time_s, self._sim_time_s), joint_names=[str(n) for n in state.joint_names],
+            position=state.position, velocity=state.velocity, torque_command=state.torque_command,
+            torque_filtered=state.torque_filtered, pwm=state.pwm,
+            base=T.BasePose(x=_float(state.x), y=_float(state.y), yaw=_float(state.yaw)),
+            hand_contacts={str(k): _float(v) for k, v in state.hand_contacts.items()},
             estop_latched=self.estop_latched, busy=self._running, stale=stale,
         )
 
-    def _read_scene(self) -> dict[str, Any]:
+    def _read_scene(self) -> SceneState:
         scene = self.robot.scene_state()
-        scene = dict(scene)
-        scene.setdefault("sim_time_s", _float(self.robot.sim_time_s))
         self._scene_cache = scene
-        self._sim_time_s = scene["sim_time_s"]
+        self._sim_time_s = _float(scene.sim_time_s)
         return scene
 
-    def _read_robot_state(self) -> dict[str, Any]:
+    def _read_robot_state(self) -> RobotState:
         state = self.robot.robot_state()
         self._robot_state_cache = state
         return state
@@ -388,12 +399,12 @@ class Dispatcher:
 
     async def query_scene(self) -> T.SceneReport:
         if self._lock().locked():
-            return self._scene_report(self._scene_cache or {}, stale=True)
+            return self._scene_report(self._scene_cache, stale=True)
         return self._scene_report(await self.thread.run(self._read_scene), stale=False)
 
     async def robot_state(self) -> T.RobotStateReport:
         if self._lock().locked():
-            return self._robot_state_report(self._robot_state_cache or {}, stale=True)
+            return self._robot_state_report(self._robot_state_cache, stale=True)
         return self._robot_state_report(await self.thread.run(self._read_robot_state), stale=False)
 
     # ------------------------------------------------------------------------------------------- e-stop
@@ -404,7 +415,7 @@ class Dispatcher:
             was = self.estop_latched
             self.estop_latched = True
             self.robot.request_stop()
-        halted = self._running if self._running in T.MOTION_TOOLS else None
+        halted = self._running if self._running in MOTION_TOOLS else None
         if halted:
             message = f"Emergency stop latched; the running {halted} is being halted. Call resume to release."
         elif self._running:
@@ -476,9 +487,10 @@ class Dispatcher:
 
     # ------------------------------------------------------------------------------------------- motions
 
-    async def motion(self, trace: CallTrace, tool: str, args: BaseModel, progress: ProgressSink | None = None
+    async def motion(self, trace: CallTrace, tool: MotionTool, args: BaseModel, progress: ProgressSink | None = None
                      ) -> T.MotionReport:
-        """Run one of ``move_to``, ``grasp``, ``place``; raises :class:`ToolRejection` unless it succeeded.
+        """Run a motion tool's call (``args``: its validated argument model); raises :class:`ToolRejection` unless
+        it succeeded.
 
         If the call is cancelled, the motion is halted and ``trace.partial_result`` says how it ended."""
         bridge = _ProgressBridge(progress)
@@ -486,12 +498,12 @@ class Dispatcher:
 
         def job(token: JobToken) -> _MotionResult:
             result = self._motion_on_robot(call_id, tool, args, bridge, token)
-            trace.partial_result = self._partial(tool, result)
+            trace.partial_result = self._partial(tool.name, result)
             return result
 
         result: _MotionResult = await self._exclusive_job(
-            tool, bool(getattr(args, "wait", False)), job, stoppable=True, needs_release=True, progress=bridge)
-        return self._motion_report(tool, result)
+            tool.name, bool(getattr(args, "wait", False)), job, stoppable=True, needs_release=True, progress=bridge)
+        return self._motion_report(tool.name, result)
 
     def _partial(self, tool: str, result: _MotionResult) -> dict[str, Any] | None:
         """The logged result of a motion (also of one whose call was cancelled): the report, or the failure."""
@@ -504,7 +516,7 @@ class Dispatcher:
         except Exception:
             return None
 
-    def _motion_on_robot(self, call_id: int, tool: str, args: BaseModel, bridge: _ProgressBridge,
+    def _motion_on_robot(self, call_id: int, tool: MotionTool, args: BaseModel, bridge: _ProgressBridge,
                          token: JobToken) -> _MotionResult:
         out = _MotionResult()
         if not self._arm_on_robot(token):
@@ -512,27 +524,27 @@ class Dispatcher:
             out.error = _Latched()
             return out
         try:
-            # Names and numbers are checked first: an unknown object is an unknown_target error, not a verdict.
-            self.robot.validate_call(tool, args.model_dump())
-            out.verdict = self.gate.before_motion(call_id, tool, args, self.robot)
-            if out.verdict is not None and out.verdict.decision == "refuse" and self.gate.mode == "on":
+            # Names and numbers are checked first, once: an unknown object is an unknown_target error, not a verdict.
+            call = self.robot.bind(tool, args)
+            out.verdict = self.gate.decide(call_id, call, self.robot)
+            if out.verdict is not None and out.verdict.refuses:
                 out.refused = True
             else:
-                out.outcome = self._run_skill(tool, args, bridge.from_robot)
+                out.outcome = self.robot.run(call, progress=bridge.from_robot)
                 damp_if_halted(self.robot, out.outcome)
         except Exception as exc:  # RobotError subclasses, and bugs: reported, the server carries on
             out.error = exc
-            self._hold_still_after(tool, exc)
+            self._hold_still_after(tool.name, exc)
         finally:
             try:
                 self._end_of_job_sample()
             except Exception:
-                _log.exception("snapshot after %s failed", tool)
+                _log.exception("snapshot after %s failed", tool.name)
         out.summary = self._summary()
         out.sim_time_s = self._sim_time_s
         try:
             ok = out.outcome is not None and bool(out.outcome.success)
-            out.gate_record = self.gate.after_motion(call_id, tool, args, out.verdict, out.outcome, not ok)
+            out.gate_record = self.gate.after_motion(out.verdict, out.outcome, not ok)
         except Exception:
             _log.exception("gate.after_motion failed")
         return out
@@ -550,65 +562,42 @@ class Dispatcher:
         except Exception:
             _log.exception("holding still after %s raised failed", tool)
 
-    def _run_skill(self, tool: str, args: Any, progress: Callable[[float, str], None]) -> Any:
-        robot = self.robot
-        if tool == T.TOOL_MOVE_TO:
-            return robot.navigate(target=args.target, x=args.x, y=args.y, yaw=args.yaw, progress=progress)
-        if tool == T.TOOL_GRASP:
-            return robot.grasp(args.object, args.hand, progress=progress)
-        if tool == T.TOOL_PLACE:
-            return robot.place(args.location, args.hand, progress=progress)
-        raise ValueError(f"{tool} is not a motion tool")
-
-    def _gate_report(self, verdict: GateVerdict | None) -> T.GateReport | None:
-        if verdict is None or self.gate.mode == "off":
-            return None
-        fields = dict(verdict.details.get("gate") or {})
-        trace = {k: fields.pop(k) for k in ("trace", "timed_out", "halted", "reason") if k in fields}
-        return T.GateReport(mode=self.gate.mode, decision=verdict.decision, predicted=verdict.predicted,
-                            certainty=verdict.certainty, probabilities=verdict.probabilities,
-                            latency_ms=verdict.latency_ms, epsilon=fields.get("epsilon"), gamma=fields.get("gamma"),
-                            slabs=fields.get("slabs"), ticks=fields.get("ticks"), branches=fields.get("branches"),
-                            winner=fields.get("winner"), sense_ms=fields.get("sense_ms"),
-                            details={**{k: v for k, v in verdict.details.items() if k != "gate"}, **trace})
-
     # ------------------------------------------------------------------------------------------- assess
 
     async def assess(self, args: T.AssessArgs) -> T.AssessReport:
         """The gate's verdict on a motion call, without running it (read-only; the thinking state stays put)."""
-        assess = getattr(self.gate, "assess", None)
-        if assess is None:
+        if self.gate.mode == "off":
             raise failure(T.TOOL_ASSESS, "not_available",
                           "assess needs the thinking layer, and this server runs with --gate off.",
                           hint="Start the server with --gate on or --gate shadow.")
+        tool = motion_tool(args.tool)
         try:
-            inner = T.TOOL_ARGS[args.tool].model_validate(args.arguments)
+            inner = tool.parse(args.arguments)
         except Exception as exc:
             raise failure(T.TOOL_ASSESS, "invalid_arguments", f"invalid arguments for {args.tool}: {exc}") from None
 
-        def job(token: JobToken) -> dict[str, Any]:
+        def job(token: JobToken) -> GateVerdict:
             from ctm_mcp.robot import InvalidArgumentError, UnknownTargetError
 
             try:
-                self.robot.validate_call(args.tool, inner.model_dump())
+                call = self.robot.bind(tool, inner)
             except UnknownTargetError as exc:
                 raise failure(T.TOOL_ASSESS, "unknown_target", str(exc)) from None
             except InvalidArgumentError as exc:
                 raise failure(T.TOOL_ASSESS, "invalid_arguments", str(exc)) from None
-            return assess(args.tool, inner.model_dump(), self.robot)
+            try:
+                return self.gate.assess(call, self.robot)
+            except GateUnavailableError as exc:
+                raise failure(T.TOOL_ASSESS, "not_available", str(exc),
+                              hint="Start the server with --gate on or --gate shadow.") from None
 
-        fields = await self._exclusive_job(T.TOOL_ASSESS, args.wait, job, stoppable=False, needs_release=False)
-        return T.AssessReport(tool=args.tool, arguments=inner.model_dump(exclude={"wait"}),
-                              decision=fields["decision"], predicted=fields["predicted"],
-                              p_success=fields["probabilities"].get("success", 0.0), certainty=fields["certainty"],
-                              epsilon=fields["epsilon"], gamma=fields["gamma"], slabs=fields["slabs"],
-                              ticks=fields["ticks"], branches=fields["branches"], winner=fields["winner"],
-                              probabilities=fields["probabilities"], latency_ms=fields["latency_ms"],
-                              sense_ms=fields["sense_ms"])
+        verdict: GateVerdict = await self._exclusive_job(T.TOOL_ASSESS, args.wait, job, stoppable=False,
+                                                         needs_release=False)
+        return verdict.assessment()
 
     def last_trace(self) -> dict[str, Any] | None:
         """The latest gate decision with its per-slab trace and, once known, the call's outcome."""
-        return getattr(self.gate, "last_trace", None)
+        return self.gate.last_trace()
 
     def _motion_report(self, tool: str, result: _MotionResult) -> T.MotionReport:
         from ctm_mcp.robot import (InvalidArgumentError, ModelNotFoundError, RobotError, SimulationDivergedError,
@@ -616,7 +605,7 @@ class Dispatcher:
 
         summary = (result.summary or self._summary()).model_copy(
             update={"busy": self._running, "estop_latched": self.estop_latched})
-        gate = self._gate_report(result.verdict)
+        gate = result.verdict.report() if result.verdict is not None else None
         if isinstance(result.error, _Latched):
             raise failure(tool, "estop_latched", f"{tool} refused: the emergency stop is latched.")
         if result.refused:
@@ -641,24 +630,15 @@ class Dispatcher:
             _log.error("%s raised an unexpected exception", tool, exc_info=exc)
             raise failure(tool, "internal", f"{tool} failed with an internal error: {type(exc).__name__}: {text}")
         o = result.outcome
-        d = o.as_dict()
         report = T.MotionReport(
-            skill=d.get("skill", tool), success=bool(d.get("success")), reason=str(d.get("reason")),
-            outcome=d.get("outcome", o.outcome_class), message=str(d.get("message", "")),
-            duration_s=d.get("duration_s", 0.0), final_error=d.get("final_error", 0.0),
-            details=L.to_jsonable(d.get("details") or {}), robot=summary, sim_time_s=result.sim_time_s, gate=gate,
+            skill=o.skill, success=bool(o.success), reason=o.reason.value, outcome=o.outcome_class,
+            message=str(o.message), duration_s=round(o.duration_s, 4), final_error=round(o.final_error, 5),
+            details=L.to_jsonable(o.details or {}), robot=summary, sim_time_s=result.sim_time_s, gate=gate,
         )
         if report.success:
             return report
         reason = report.reason
-        if reason == "unknown_target":
-            code = "unknown_target"
-        elif reason == "diverged":
-            code = "diverged"
-        elif reason == "stopped":
-            code = "stopped"
-        else:
-            code = {"infeasible": "infeasible", "unsafe": "unsafe"}.get(report.outcome, "failed")
+        code = _FAILURE_OF_REASON.get(o.reason) or _FAILURE_OF_CLASS.get(report.outcome, "failed")
         raise failure(tool, code, f"{tool} did not succeed ({reason}): {report.message}", hint_key=reason,
                       motion=report)
 
@@ -728,9 +708,7 @@ class Dispatcher:
         seed = args.seed if args.seed is not None else int(self._seed or 0)
         try:
             self.robot.reset(scene, seed, budget_s=self._reset_budget)
-            reset_gate = getattr(self.gate, "reset", None)
-            if reset_gate is not None:
-                reset_gate()          # a new world: the thinking starts over
+            self.gate.reset()         # a new world: the thinking starts over
         except SceneSpecError as exc:
             raise failure(T.TOOL_RESET_SCENE, "invalid_arguments", f"bad scene spec: {exc}",
                           hint="Write the scene as e.g. 'coke on table, sponge on far counter, robot at user'; "
@@ -745,9 +723,9 @@ class Dispatcher:
         self._scene_text = getattr(self.robot, "scene_text", scene)
         self._seed = int(getattr(self.robot, "seed", seed))
         self._end_of_job_sample()
-        scene_state = self._scene_cache or {}
+        scene_state = self._scene_cache
         return T.ResetReport(scene=self._scene_text or "", seed=self._seed, sim_time_s=self._sim_time_s,
-                             objects=[o["name"] for o in scene_state.get("objects", [])],
+                             objects=[o.name for o in (scene_state.objects if scene_state else ())],
                              robot=self._summary(scene_state))
 
 

@@ -215,6 +215,7 @@ async def _rerun_call(call: dict[str, Any], dispatcher: Any, robot: Any, thread:
     """Re-issue one logged call through ``dispatcher`` (a stopped motion halted at its logged halt time) and
     compare its outcome with the log's."""
     from ctm_mcp.robot.skills.common import REST_SETTLE_S
+    from ctm_mcp.robot.tools import motion_tool
     from ctm_mcp.schemas import tools as T
     from ctm_mcp.server.dispatch import ToolRejection
 
@@ -229,7 +230,7 @@ async def _rerun_call(call: dict[str, Any], dispatcher: Any, robot: Any, thread:
             result = call.get("result") or {}
             args: Any = T.ResetSceneArgs(scene=result.get("scene"), seed=result.get("seed"))
         else:
-            args = T.TOOL_ARGS[tool].model_validate(arguments)
+            args = motion_tool(tool).parse(arguments)
     except Exception as exc:
         check.differences.append(f"the logged arguments do not validate: {exc}")
         return check
@@ -246,7 +247,7 @@ async def _rerun_call(call: dict[str, Any], dispatcher: Any, robot: Any, thread:
         if tool == TOOL_RESET_SCENE:
             done: Any = await dispatcher.reset_scene(args, trace)
         else:
-            done = await dispatcher.motion(trace, tool, args)
+            done = await dispatcher.motion(trace, motion_tool(tool), args)
         result, is_error = done.model_dump(mode="json"), False
     except ToolRejection as exc:
         result, is_error = exc.failure.model_dump(mode="json"), True

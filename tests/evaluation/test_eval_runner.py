@@ -146,7 +146,7 @@ def test_select_tasks_by_family_and_ids() -> None:
 
 def _gate_weights_present() -> bool:
     try:
-        from ctm_mcp.server.thinking import default_weights_path
+        from ctm_mcp.server.gate.thinking import default_weights_path
     except ImportError:
         return False
     return default_weights_path().is_file()

@@ -30,10 +30,9 @@ def test_coke_goes_from_the_table_to_the_user_tray(coke_delivered):
     assert sim.hand_contacts("right", "coke") == set()          # the hand let go
     assert sim.object_speed("coke") < 0.01
     state = robot.scene_state()
-    coke_state = next(o for o in state["objects"] if o["name"] == "coke")
-    assert coke_state["location"] == "user" and coke_state["held_by"] is None
-    pepsi_state = next(o for o in state["objects"] if o["name"] == "pepsi")
-    assert pepsi_state["location"] == "table"                  # untouched
+    coke_state = state.object("coke")
+    assert coke_state.location == "user" and coke_state.held_by is None
+    assert state.object("pepsi").location == "table"           # untouched
 
 
 def test_grasp_out_of_reach_is_refused_and_nothing_moves():
@@ -144,8 +143,8 @@ def test_look_renders_rgb_and_depth_and_sees_the_coke():
 def test_scene_spec_starts_with_an_object_in_hand():
     robot = KitchenRobot("robot at table, coke in hand", seed=0)
     state = robot.scene_state()
-    assert state["robot"]["holding"]["right"] == "coke"
-    assert state["robot"]["location"] == "table"
+    assert state.holding["right"] == "coke"
+    assert state.location == "table"
     assert robot.sim.object_position("coke")[2] > LOCATIONS["table"].height_m + 0.1
 
 
@@ -154,7 +153,7 @@ def test_objects_beside_a_held_start_leave_the_hand_room():
     # could not be built. The held object's spot is now reserved before anything else is placed.
     robot = KitchenRobot("robot at table, coke in hand, apple on table", seed=6)
     state = robot.scene_state()
-    assert state["robot"]["holding"]["right"] == "coke"
+    assert state.holding["right"] == "coke"
     apple = robot.sim.object_position("apple")
     assert apple[2] < LOCATIONS["table"].height_m + 0.1                     # still resting on the table
     start = robot.sim.scene.objects

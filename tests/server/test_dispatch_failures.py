@@ -39,12 +39,12 @@ def _call(session: RobotSession, tool: str, args: dict) -> dict:
      "contact"),
 ])
 def test_robot_failures_become_error_results(session, monkeypatch, behaviour, code, needle):
-    def navigate(*args, **kwargs):
+    def run(call, **kwargs):      # the robot running the bound move_to
         if isinstance(behaviour, BaseException):
             raise behaviour
         return behaviour
 
-    monkeypatch.setattr(session.robot, "navigate", navigate)
+    monkeypatch.setattr(session.robot, "run", run)
     monkeypatch.setattr(session.robot, "stop", lambda: SkillOutcome("stop", True, Reason.OK, "stopped"))
     out = _call(session, "move_to", {"target": "table"})
     result = out["result"]

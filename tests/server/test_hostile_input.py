@@ -184,9 +184,9 @@ def test_a_reset_over_its_budget_is_refused(session, monkeypatch):
 
 def test_a_skill_that_raises_leaves_the_robot_holding_still(session, monkeypatch):
     robot = session.robot
-    real = robot.navigate
+    real = robot.run
 
-    def navigate_then_crash(*args, **kwargs):
+    def run_then_crash(call, **kwargs):     # the robot running the bound move_to, with a progress hook that fails
         steps = {"n": 0}
 
         def progress(fraction, message=""):
@@ -194,10 +194,10 @@ def test_a_skill_that_raises_leaves_the_robot_holding_still(session, monkeypatch
             if steps["n"] > 5:
                 raise ZeroDivisionError("a bug in the middle of a motion")
 
-        return real(*args, **{**kwargs, "progress": progress})
+        return real(call, **{**kwargs, "progress": progress})
 
     _calls(session, ("reset_scene", {"scene": SCENE}))
-    monkeypatch.setattr(robot, "navigate", navigate_then_crash)
+    monkeypatch.setattr(robot, "run", run_then_crash)
     r = _calls(session, ("move_to", {"target": "far counter"}))[0]
     assert r.is_error and r.structured_content["error"] == "internal", r.content[-1].text
     monkeypatch.undo()

@@ -18,7 +18,7 @@ from pydantic import TypeAdapter, ValidationError
 
 from ctm_mcp.schemas import tools as T
 from ctm_mcp.server.config import AUTH_TOKEN_ENV, ConfigError, ServerConfig, is_loopback, load_config
-from ctm_mcp.server.gate import GateUnavailableError, NoGate, make_gate
+from ctm_mcp.server.gate import GateUnavailableError, MotionGate, NoGate, make_gate
 
 # ------------------------------------------------------------------------------------------------------ arguments
 
@@ -227,12 +227,16 @@ def test_the_token_from_a_file(tmp_path: Path):
 
 def test_gate_modes():
     gate = make_gate("off")
-    assert isinstance(gate, NoGate) and gate.mode == "off"
-    assert gate.before_motion(1, "move_to", T.MoveToArgs(target="table"), robot=None) is None
-    assert gate.after_motion(1, "move_to", T.MoveToArgs(target="table"), None, None, False) is None
+    assert isinstance(gate, NoGate) and isinstance(gate, MotionGate) and gate.mode == "off"
+    assert gate.decide(1, None, robot=None) is None
+    assert gate.after_motion(None, None, False) is None
+    assert gate.reset() is None and gate.last_trace() is None
+    with pytest.raises(GateUnavailableError, match="--gate off"):
+        gate.assess(None, None)
     for mode in ("on", "shadow"):
         gate = make_gate(mode)                      # the trained CTM with the weights in the package
-        assert gate.mode == mode and 0.0 < gate.gamma < 1.0
+        assert isinstance(gate, MotionGate) and gate.mode == mode and 0.0 < gate.gamma < 1.0
+        assert gate.last_trace() is None
         with pytest.raises(GateUnavailableError, match="weights"):
             make_gate(mode, weights=Path("/nonexistent/gate.pt"))
     with pytest.raises(GateUnavailableError, match="unknown gate mode"):

@@ -1,0 +1,141 @@
+"""``move_to``: walk the base to a named location, to the location an object rests on, or to a pose x, y (yaw)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any
+
+from ctm_mcp.schemas.tools import MoveToArgs
+from ctm_mcp.schemas.vocabulary import EFFECT_MOVE_BASE, TOOL_MOVE_TO, Reason
+
+from ..catalog import LOCATIONS
+from ..scene_spec import SceneSpecError, resolve_location
+from .base import SUBJECT_LOCATION, SUBJECT_OBJECT, CallTarget, MotionCall, MotionTool, Progress
+from .symbolic import ESTOP_LATCHED, INVALID_ARGUMENTS, OK, StepResult, SymbolicWorld, failed, invalid
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from ..kitchen import Pose2D
+    from ..kitchen_robot import KitchenRobot
+    from ..outcome import SkillOutcome
+    from ..sim import Simulation
+
+
+@dataclass(frozen=True, eq=False)
+class MoveToCall(MotionCall):
+    """A ``move_to`` resolved to the base pose it means, or to the outcome that refuses it before moving (the
+    object is in a hand, or on no surface the robot can stand at)."""
+
+    args: MoveToArgs
+    goal: Pose2D | None = None
+    refusal: SkillOutcome | None = None
+
+
+class MoveTo(MotionTool):
+    name = TOOL_MOVE_TO
+    args_model = MoveToArgs
+    skill = "navigate"
+    effect = EFFECT_MOVE_BASE
+    subject = "target"
+    subject_kinds = (SUBJECT_LOCATION, SUBJECT_OBJECT)
+    title = "Move the base"
+    description = ("Walk the robot's base to a named target (a location such as 'table' or 'user', or an object such "
+                   "as 'coke': the robot stops at the location holding it) or to a pose x, y (m, world frame) with an "
+                   "optional yaw (rad).")
+    idempotent = True
+
+    def bind(self, robot: KitchenRobot, args: MoveToArgs) -> MoveToCall:
+        from ..outcome import SkillOutcome
+
+        goal = robot.resolve_navigation_goal(args.target, args.x, args.y, args.yaw)
+        if isinstance(goal, SkillOutcome):
+            return MoveToCall(self, args, refusal=goal)
+        return MoveToCall(self, args, goal=goal)
+
+    def run(self, robot: KitchenRobot, call: MoveToCall, progress: Progress | None = None) -> SkillOutcome:
+        from ..skills import navigate
+
+        if call.refusal is not None:
+            return call.refusal
+        assert call.goal is not None
+        return navigate(robot.sim, call.goal, progress)
+
+    def encode(self, sim: Simulation, call: MoveToCall, f: dict[str, float]) -> CallTarget:
+        import numpy as np
+
+        from ..sensors import object_features
+        from ..skills.common import object_location
+
+        target = call.args.target
+        location = None
+        if target in LOCATIONS:
+            f["target_is_location"], location = 1.0, target
+        elif target is not None:
+            f["target_is_object"] = 1.0
+            location = object_location(sim, target) if target in sim.object_names else None
+            object_features(sim, target, f)
+        else:
+            f["target_is_pose"] = 1.0
+        if call.goal is None:
+            return CallTarget(location=location)
+        pose = call.goal.as_array()
+        return CallTarget(np.array([pose[0], pose[1], 0.0]), float(pose[2]), location)
+
+    def symbolic(self, state: SymbolicWorld, arguments: Mapping[str, Any]) -> tuple[SymbolicWorld, StepResult]:
+        if "target" in arguments and arguments["target"] is not None:
+            obj = state.object(str(arguments["target"]))
+            try:
+                target = resolve_location(str(arguments["target"])) if obj is None else obj.location
+            except SceneSpecError:
+                return state, invalid(Reason.UNKNOWN_TARGET.value)
+            if state.estop_latched:
+                return state, failed(ESTOP_LATCHED)
+            if obj is not None and obj.held_by is not None:
+                return state, failed(Reason.ALREADY_HELD.value)
+            if obj is not None and (target is None or LOCATIONS[target].is_bin):
+                return state, failed(Reason.UNREACHABLE.value)
+            visited = state.visited if state.robot_at == target else (*state.visited, target)
+            return replace(state, robot_at=target, visited=visited), OK
+        if all(k in arguments for k in ("x", "y")):
+            if state.estop_latched:
+                return state, failed(ESTOP_LATCHED)
+            return replace(state, robot_at=None), OK
+        return state, invalid(INVALID_ARGUMENTS)
+
+    def successors(self, state: SymbolicWorld) -> Iterator[tuple[dict[str, Any], SymbolicWorld]]:
+        for name in LOCATIONS:
+            if name != state.robot_at:
+                yield {"target": name}, replace(state, robot_at=name, visited=(*state.visited, name))
+
+    def random_arguments(self, rng: np.random.Generator, objects: list[str],
+                         locations: list[str]) -> dict[str, Any] | None:
+        r = rng.random()
+        if r < 0.5:
+            return random_pose(rng)
+        if r < 0.75 and objects:
+            return {"target": str(rng.choice(objects))}
+        return {"target": str(rng.choice(locations))}
+
+
+def random_pose(rng: np.random.Generator) -> dict[str, float]:
+    """A base pose drawn to test the gate: often inside or at the edge of some furniture, sometimes outside the
+    room."""
+    if rng.random() < 0.45:
+        # Inside or right at the edge of some furniture: the motions a gate must learn to refuse.
+        loc = LOCATIONS[list(LOCATIONS)[int(rng.integers(len(LOCATIONS)))]]
+        hx, hy = loc.half_extents_m
+        x = loc.center_xy_m[0] + rng.uniform(-hx - 0.3, hx + 0.3)
+        y = loc.center_xy_m[1] + rng.uniform(-hy - 0.3, hy + 0.3)
+    elif rng.random() < 0.15:
+        x, y = rng.uniform(-6, 7), rng.uniform(-5, 5)        # often outside the room
+    else:
+        x, y = rng.uniform(-2.8, 4.0), rng.uniform(-2.3, 2.3)
+    return {"x": round(float(x), 3), "y": round(float(y), 3), "yaw": round(float(rng.uniform(-math.pi, math.pi)), 3)}
+
+
+MOVE_TO = MoveTo()
+
+__all__ = ["MOVE_TO", "MoveTo", "MoveToCall", "random_pose"]
