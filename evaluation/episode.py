@@ -24,7 +24,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-from ctm_mcp.schemas.vocabulary import MOTION_TOOLS
+from ctm_mcp.robot.tools import find_motion_tool
+from ctm_mcp.schemas.vocabulary import EFFECT_MOVE_BASE, MOTION_TOOLS
 
 from .goals import goal_satisfied
 from .records import CallRecord, EpisodeRecord
@@ -91,11 +92,13 @@ class EpisodeContext:
         return sum(1 for c in self.calls if c.tool in MOTION_TOOLS)
 
     async def call(self, tool: str, arguments: dict[str, Any] | None = None) -> ToolOutcome:
-        """Issue one tool call as a step of the episode: recorded, and a ``move_to`` updates the visited list."""
+        """Issue one tool call as a step of the episode: recorded, and a call that moves the base (``move_to``)
+        updates the visited list."""
         outcome = await self.server.call(tool, arguments)
         self.calls.append(outcome.call_record())
         self.messages.append(_short(outcome.text) if outcome.is_error else None)
-        if tool == "move_to":
+        motion = find_motion_tool(tool)
+        if motion is not None and motion.effect == EFFECT_MOVE_BASE:
             location = (outcome.robot or {}).get("location")
             if location is not None and (not self.visited or self.visited[-1] != location):
                 self.visited.append(location)

@@ -40,6 +40,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ctm_mcp.robot.tools import find_motion_tool
+from ctm_mcp.schemas.vocabulary import EFFECT_MOVE_BASE, EFFECT_PICK_UP, EFFECT_PUT_DOWN
+
 from .saycan import SayCanPlan, load_saycan_plans
 
 
@@ -104,26 +107,35 @@ def _article(word: str) -> str:
     return "an" if word[:1].lower() in "aeiou" else "a"
 
 
+def _effect(tool: str, what: str) -> str:
+    """What a candidate does (the motion tool's effect), or ``done``: the phrasing follows it, not the tool's name."""
+    if tool == DONE_TEXT:
+        return DONE_TEXT
+    motion = find_motion_tool(tool)
+    if motion is None:
+        raise ValueError(f"no {what} for tool {tool!r}")
+    return motion.effect
+
+
 def skill_text(tool: str, arguments: dict[str, str], kind_of: dict[str, str]) -> str:
     """The text of a candidate skill, in the reference plans' phrasing: ``move_to`` a location "go to the table"
     (the user: "bring it to you"), ``move_to`` an object "find a coke", ``grasp`` "pick up the coke", ``place``
     "put down the coke" (the held object's kind, from ``kind_of``: instance name -> kind), "done"."""
-    if tool == "done":
-        return DONE_TEXT
-    if tool == "move_to":
+    effect = _effect(tool, "text")
+    if effect == EFFECT_MOVE_BASE:
         target = arguments["target"]
         if target in GO_TO_TEXT:
             return GO_TO_TEXT[target]
         kind = kind_of.get(target, target)
         return f"find {_article(kind)} {kind}"
-    if tool == "grasp":
+    if effect == EFFECT_PICK_UP:
         return f"pick up the {kind_of.get(arguments['object'], arguments['object'])}"
-    if tool == "place":
+    if effect == EFFECT_PUT_DOWN:
         # The reference plans never say where ("bring it to you, put down the coke"): a place can only happen where
         # the robot stands, so its text is the same at every location and the instruction term tells them apart.
         held = arguments.get("held")
         return f"put down the {kind_of.get(held, held)}" if held else "put it down"
-    raise ValueError(f"no text for tool {tool!r}")
+    return DONE_TEXT
 
 
 #: What a location is called when an instruction is about it.
@@ -138,26 +150,30 @@ def skill_content(tool: str, arguments: dict[str, str], kind_of: dict[str, str])
     ``grasp`` and of a ``place`` (the held one), the location of a ``move_to`` a location ("the table"; the user:
     "me"); "done" for ``done``. A place happens where the robot stands, so where things go is decided by the
     ``move_to`` before it, whose content is the destination."""
-    if tool == "done":
-        return DONE_TEXT
-    if tool == "move_to":
+    effect = _effect(tool, "content")
+    if effect == EFFECT_MOVE_BASE:
         target = arguments["target"]
         return LOCATION_NOUN.get(target) or f"the {kind_of.get(target, target)}"
-    if tool == "grasp":
+    if effect == EFFECT_PICK_UP:
         return f"the {kind_of.get(arguments['object'], arguments['object'])}"
-    if tool == "place":
+    if effect == EFFECT_PUT_DOWN:
         held = arguments.get("held")
         return f"the {kind_of.get(held, held)}" if held else "it"
-    raise ValueError(f"no content for tool {tool!r}")
+    return DONE_TEXT
 
 
 def step_type(tool: str, arguments: dict[str, str]) -> str:
     """The kind of step a candidate is, as the reference plans tell them apart: ``find`` (move_to an object),
     ``go`` (move_to a location), ``deliver`` (move_to the user: "bring it to you"), ``pick``, ``put``, ``done``."""
-    if tool == "move_to":
+    effect = _effect(tool, "step type")
+    if effect == EFFECT_MOVE_BASE:
         target = arguments["target"]
         return "deliver" if target == "user" else "go" if target in GO_TO_TEXT else "find"
-    return {"grasp": "pick", "place": "put", "done": "done"}[tool]
+    return _STEP_OF_EFFECT[effect]
+
+
+#: The step type of each effect but moving the base (a move is a find, a go or a deliver by where it goes).
+_STEP_OF_EFFECT = {EFFECT_PICK_UP: "pick", EFFECT_PUT_DOWN: "put", DONE_TEXT: "done"}
 
 
 def _norm(text: str) -> str:

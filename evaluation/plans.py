@@ -6,6 +6,7 @@ write them as text, one call per ``;``-separated step::
     "move_to table; grasp coke; move_to user; place user"
     "grasp coke hand=right; grasp coke_2 hand=left; move_to trash can; place trash can hand=right"
 
+A motion tool's words name its subject argument (:attr:`~ctm_mcp.robot.tools.MotionTool.subject`):
 ``move_to <location>`` -> ``{"target": <location>}``; ``grasp <object> [hand=<hand>]`` ->
 ``{"object": ..., "hand": ...}``; ``place <location> [hand=<hand>]`` -> ``{"location": ..., "hand": ...}``; any
 other tool takes no arguments (``query_scene``, ``stop``). A hand left out means the tool's ``hand='auto'``.
@@ -18,6 +19,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from ctm_mcp.robot.tools import SUBJECT_OBJECT, find_motion_tool
 from ctm_mcp.schemas import vocabulary as V
 
 MOTION_TOOLS: frozenset[str] = frozenset(V.MOTION_TOOLS)
@@ -44,7 +46,8 @@ class ToolCall(BaseModel):
     def as_text(self) -> str:
         """The step in the text form of :func:`parse_plan`."""
         args = dict(self.arguments)
-        head = {"move_to": "target", "grasp": "object", "place": "location"}.get(self.tool)
+        motion = find_motion_tool(self.tool)
+        head = motion.subject if motion is not None else None
         words = [self.tool]
         if head and head in args:
             words.append(str(args.pop(head)))
@@ -62,18 +65,16 @@ def parse_plan(text: str) -> tuple[ToolCall, ...]:
         while rest and "=" in rest[-1]:
             key, _, value = rest.pop().partition("=")
             extras[key] = value
-        if tool == "move_to":
+        motion = find_motion_tool(tool)
+        args: dict[str, Any]
+        if motion is not None:
+            # The subject: one word for an object (instance names have no spaces), the rest of the step for a name
+            # that may be a location.
+            if motion.subject_kinds == (SUBJECT_OBJECT,) and len(rest) != 1:
+                raise PlanSyntaxError(f"{tool} takes one object name, in {step!r}")
             if not rest:
-                raise PlanSyntaxError(f"move_to needs a target, in {step!r}")
-            args: dict[str, Any] = {"target": " ".join(rest)}
-        elif tool == "grasp":
-            if len(rest) != 1:
-                raise PlanSyntaxError(f"grasp takes one object name, in {step!r}")
-            args = {"object": rest[0]}
-        elif tool == "place":
-            if not rest:
-                raise PlanSyntaxError(f"place needs a location, in {step!r}")
-            args = {"location": " ".join(rest)}
+                raise PlanSyntaxError(f"{tool} needs a {motion.subject}, in {step!r}")
+            args = {motion.subject: " ".join(rest)}
         elif tool in TOOLS:
             if rest:
                 raise PlanSyntaxError(f"{tool} takes no positional arguments, in {step!r}")

@@ -2,14 +2,16 @@
 
 It reads the scene once (``query_scene``, recorded as a call of the episode) for the object names, then issues
 :func:`~ctm_mcp.evaluation.episode.step_budget` motion calls (twice the gold plan's, at least 4), each drawn with the
-episode's seeded RNG: a tool uniformly from move_to / grasp / place, then its argument uniformly: ``move_to`` a
-location or an object, ``grasp`` an object, ``place`` at a location, the hand left to ``auto``. The names always
-exist (the calls are valid); whether they make sense is left to chance. It never says "done" early.
+episode's seeded RNG: a tool uniformly from the motion tools (move_to / grasp / place), then its subject argument
+uniformly from the names it takes: ``move_to`` a location or an object, ``grasp`` an object, ``place`` at a
+location, the hand left to ``auto``. The names always exist (the calls are valid); whether they make sense is left
+to chance. It never says "done" early.
 """
 
 from __future__ import annotations
 
 from ctm_mcp.robot.catalog import LOCATIONS
+from ctm_mcp.robot.tools import REGISTRY
 
 from .episode import EpisodeContext
 
@@ -23,14 +25,11 @@ class RandomPlanner:
         scene = await ctx.call("query_scene", {})
         objects = sorted(o["name"] for o in scene.content.get("objects", []))
         locations = list(LOCATIONS)
+        # Every motion tool that has something to act on (no grasp in a scene without objects).
+        tools = [t for t in REGISTRY.values() if t.subject_names(locations, objects)]
         for _ in range(ctx.budget):
-            tool = ctx.rng.choice(("move_to", "grasp", "place") if objects else ("move_to", "place"))
-            if tool == "move_to":
-                await ctx.call(tool, {"target": ctx.rng.choice(locations + objects)})
-            elif tool == "grasp":
-                await ctx.call(tool, {"object": ctx.rng.choice(objects)})
-            else:
-                await ctx.call(tool, {"location": ctx.rng.choice(locations)})
+            tool = ctx.rng.choice(tools)
+            await ctx.call(tool.name, {tool.subject: ctx.rng.choice(tool.subject_names(locations, objects))})
 
 
 __all__ = ["RandomPlanner"]

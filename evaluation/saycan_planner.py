@@ -38,6 +38,8 @@ from typing import Any
 import numpy as np
 
 from ctm_mcp.robot.catalog import LOCATIONS
+from ctm_mcp.robot.tools import find_motion_tool
+from ctm_mcp.schemas.vocabulary import EFFECT_PICK_UP, EFFECT_PUT_DOWN, TOOL_GRASP, TOOL_MOVE_TO, TOOL_PLACE
 
 from .affordance import Affordance, AffordanceUnavailable, GateAffordance, SymbolicAffordance
 from .episode import EpisodeContext
@@ -59,11 +61,18 @@ def _undoes(candidate: tuple[str, dict[str, Any], str | None], last_ok: tuple[st
         return False
     tool, args, held = candidate
     last_tool, last_object = last_ok
-    if tool == "grasp" and last_tool == "place":
+    effect, last_effect = _effect(tool), _effect(last_tool)
+    if effect == EFFECT_PICK_UP and last_effect == EFFECT_PUT_DOWN:
         return args.get("object") == last_object
-    if tool == "place" and last_tool == "grasp":
+    if effect == EFFECT_PUT_DOWN and last_effect == EFFECT_PICK_UP:
         return held == last_object
     return False
+
+
+def _effect(tool: str) -> str | None:
+    """What a motion tool does to the world (None for ``done``)."""
+    motion = find_motion_tool(tool)
+    return None if motion is None else motion.effect
 
 
 class SayCanPlanner:
@@ -153,10 +162,11 @@ class SayCanPlanner:
                 done_steps += 1
                 failed_since_success.clear()
                 last_ok = (tool, None)
-                if tool == "grasp":
+                effect = _effect(tool)
+                if effect == EFFECT_PICK_UP:
                     where[args["object"]] = None
                     last_ok = (tool, args["object"])
-                elif tool == "place":
+                elif effect == EFFECT_PUT_DOWN:
                     placed = (outcome.motion or {}).get("details", {}).get("object") or held_name
                     if placed:
                         where[str(placed)] = args["location"]
@@ -172,11 +182,11 @@ class SayCanPlanner:
         held = set(holding.values())
         here = robot.get("location")
         out: list[tuple[str, dict[str, Any], str | None]] = []
-        out += [("move_to", {"target": loc}, None) for loc in LOCATIONS if loc != here]
-        out += [("move_to", {"target": name}, None) for name, _ in objects
+        out += [(TOOL_MOVE_TO, {"target": loc}, None) for loc in LOCATIONS if loc != here]
+        out += [(TOOL_MOVE_TO, {"target": name}, None) for name, _ in objects
                 if name not in held and (here is None or where.get(name) != here)]
-        out += [("grasp", {"object": name}, None) for name, _ in objects if name not in held]
-        out += [("place", {"location": loc, "hand": hand}, name) for hand, name in sorted(holding.items())
+        out += [(TOOL_GRASP, {"object": name}, None) for name, _ in objects if name not in held]
+        out += [(TOOL_PLACE, {"location": loc, "hand": hand}, name) for hand, name in sorted(holding.items())
                 for loc in LOCATIONS]
         out.append(("done", {}, None))
         return out
