@@ -93,7 +93,7 @@ def main() -> None:
 
     sensing: tuple[float, float, float] | None = None
     if args.inputs == "real":
-        from ctm_mcp.ctm.robot_inputs import robot_gate_config
+        from ctm_mcp.ctm.training.robot_inputs import robot_gate_config
         from ctm_mcp.server.gate.thinking import default_weights_path
 
         cfg = robot_gate_config(args.preset)

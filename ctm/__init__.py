@@ -11,6 +11,10 @@ Paper module → class (one equation each, see the docstrings):
 * emotional state loop: ``AffectDecoder``, ``CertaintyModulator``, the gated carry in ``CTMGate``
 * the whole: ``ContinuousThoughtMachine``; at run time ``CTMGate`` (halting, timeout safe-pass, persistent state)
   and ``policy_gate``
+
+This package is the runtime: it never imports the robot layer. Training, data generation and offline evaluation are
+:mod:`ctm_mcp.ctm.training` (``GateDataset``, ``train``, ``evaluate``, the metrics), which importing this package
+does not load.
 """
 
 from .affect import AffectDecoder, CertaintyModulator
@@ -18,7 +22,6 @@ from .branches import BranchStarts, ThoughtState
 from .certainty import CertaintyHead, normalised_certainty
 from .config import OUTCOMES, RUNTIME_FIELDS, CTMConfig
 from .consensus import consensus_merge, consensus_weights
-from .dataset import GateDataset, split_by_scene, write_dataset
 from .encoders import (
     CallEncoder,
     FusionDense,
@@ -28,9 +31,7 @@ from .encoders import (
     SpectroCNN,
     VisionBackbone,
 )
-from .evaluate import EvaluationReport, evaluate
 from .exceptions import CTMError, DatasetError, InputShapeError, WeightsError
-from .metrics import auroc, balanced_accuracy, expected_calibration_error, reliability
 from .model import ContinuousThoughtMachine
 from .neuron_models import LowRankNeuronModels, push_history
 from .policy import GateDecision, policy_gate
@@ -38,19 +39,15 @@ from .runtime import CTMGate
 from .sensors import MAX_DEPTH_M, GateInputs, pack_rgbd
 from .synapse import Synapse
 from .synchrony import Synchrony, neuron_pairs
-from .train import TrainReport, TrainSettings, ctm_loss, train
 from .verdict import SlabTrace, Verdict
 from .weights import load_weights, save_weights, weights_metadata
 
 __all__ = [
     "OUTCOMES", "RUNTIME_FIELDS", "MAX_DEPTH_M",
     "AffectDecoder", "BranchStarts", "CTMConfig", "CTMError", "CTMGate", "CallEncoder", "CertaintyHead",
-    "CertaintyModulator", "ContinuousThoughtMachine", "DatasetError", "EvaluationReport", "FusionDense",
-    "GateDataset", "GateDecision", "GateInputs", "InputShapeError", "JointAngleMLP", "LogSpectrogram",
-    "LowRankNeuronModels", "PerceptionEncoder", "SlabTrace", "SpectroCNN", "Synapse", "Synchrony", "ThoughtState",
-    "TrainReport", "TrainSettings", "Verdict", "VisionBackbone", "WeightsError",
-    "auroc", "balanced_accuracy", "consensus_merge", "consensus_weights", "ctm_loss", "evaluate",
-    "expected_calibration_error", "load_weights", "neuron_pairs", "normalised_certainty", "pack_rgbd",
-    "policy_gate", "push_history", "reliability", "save_weights", "split_by_scene", "train", "weights_metadata",
-    "write_dataset",
+    "CertaintyModulator", "ContinuousThoughtMachine", "DatasetError", "FusionDense", "GateDecision", "GateInputs",
+    "InputShapeError", "JointAngleMLP", "LogSpectrogram", "LowRankNeuronModels", "PerceptionEncoder", "SlabTrace",
+    "SpectroCNN", "Synapse", "Synchrony", "ThoughtState", "Verdict", "VisionBackbone", "WeightsError",
+    "consensus_merge", "consensus_weights", "load_weights", "neuron_pairs", "normalised_certainty", "pack_rgbd",
+    "policy_gate", "push_history", "save_weights", "weights_metadata",
 ]

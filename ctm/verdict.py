@@ -1,4 +1,7 @@
-"""What one gate decision returns: the predicted outcome of the tool call, how sure the CTM is, and how it got there."""
+"""What one gate decision returns: the predicted outcome of the tool call, how sure the CTM is, and how it got there.
+
+The per-slab trace is the session log's :class:`~ctm_mcp.schemas.log_messages.SlabTrace` (the one definition: the
+``/ctm/gate`` message carries the same records)."""
 
 from __future__ import annotations
 
@@ -6,18 +9,10 @@ from typing import Literal
 
 from pydantic import BaseModel, Field
 
+from ctm_mcp.schemas.log_messages import SlabTrace
 from ctm_mcp.schemas.vocabulary import OutcomeClass as Outcome
 
-
-class SlabTrace(BaseModel):
-    """The halting check after one completed slab."""
-
-    slab: int = Field(description="1-based slab index")
-    ticks: int = Field(description="ticks run so far in this decision")
-    branch_certainty: list[float] = Field(description="c_k = 1 − H(softmax(W_c S_k))/log C, one per branch")
-    consensus_certainty: float = Field(description="certainty of the logits read from S_merged")
-    epsilon: float = Field(description="ε = min(ε0(1 + α‖e‖), ε_cap) at this slab")
-    affect_norm: float = Field(description="‖e‖ of the affect decoded from S_merged")
+__all__ = ["Outcome", "SlabTrace", "Verdict"]
 
 
 class Verdict(BaseModel):

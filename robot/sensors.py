@@ -49,6 +49,9 @@ CALL_FEATURES = (
     *(f"object_{c}" for c in CATEGORIES), "object_half_height_m", "held_half_height_m",
 )
 CALL_DIM = len(CALL_FEATURES)
+#: The sizes of what the thinking layer is given, by the names of its configuration's fields (``ctm.CTMConfig``).
+GATE_INPUT_SIZES: dict[str, int] = {"proprio_dim": PROPRIO_DIM, "tactile_dim": TACTILE_DIM, "call_dim": CALL_DIM,
+                                    "audio_samples": AUDIO_SAMPLES, "image_size": IMAGE_SIZE}
 
 
 @dataclass

@@ -16,10 +16,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from ctm_mcp.ctm import CTMGate, GateInputs, Verdict, policy_gate
+from ctm_mcp.ctm import CTMConfig, CTMGate, GateInputs, Verdict, policy_gate
 from ctm_mcp.ctm.exceptions import WeightsError
 from ctm_mcp.ctm.sensors import pack_rgbd
-from ctm_mcp.ctm.robot_inputs import robot_gate_config
+from ctm_mcp.robot.sensors import GATE_INPUT_SIZES
 from ctm_mcp.schemas.vocabulary import GateDecisionKind, GateMode
 
 from .protocol import GateUnavailableError
@@ -52,8 +52,10 @@ class ThinkingGate:
         path = weights or default_weights_path()
         # One decision is a few thousand small tensor ops: one thread beats two (bench/bench_gate.py).
         torch.set_num_threads(1)
+        # The paper's constants with the robot's sensor sizes: weights trained for other inputs are refused.
+        config = CTMConfig.preset("paper", **{**GATE_INPUT_SIZES, **(config_overrides or {})})
         try:
-            self.gate = CTMGate.from_weights(path, robot_gate_config(**(config_overrides or {})))
+            self.gate = CTMGate.from_weights(path, config)
         except WeightsError as exc:
             raise GateUnavailableError(f"--gate {mode}: {exc} (run ctm-mcp-train, pass --gate-weights, or start "
                                        "with --gate off)") from exc

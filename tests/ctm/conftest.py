@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from ctm_mcp.ctm import CTMConfig, GateDataset, GateInputs
+from ctm_mcp.ctm import CTMConfig, GateInputs
+from ctm_mcp.ctm.training import GateDataset
 
 
 def small_config(**overrides: object) -> CTMConfig:

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from ctm_mcp.ctm.datagen import generate, scene_seed
+from ctm_mcp.ctm.training.datagen import generate, scene_seed
 
 SCENES, CALLS, SEED = 3, 2, 0
 

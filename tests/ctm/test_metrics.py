@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ctm_mcp.ctm import auroc, balanced_accuracy, expected_calibration_error, reliability
-from ctm_mcp.ctm.metrics import average_ranks, bootstrap_interval
+from ctm_mcp.ctm.training import auroc, balanced_accuracy, expected_calibration_error, reliability
+from ctm_mcp.ctm.training.metrics import average_ranks, bootstrap_interval
 
 
 def test_auroc_matches_pairwise_counting_with_ties() -> None:

@@ -11,9 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from ctm_mcp.ctm import (
-    CTMGate,
-    DatasetError,
+from ctm_mcp.ctm import CTMGate, DatasetError
+from ctm_mcp.ctm.training import (
     GateDataset,
     TrainSettings,
     ctm_loss,
@@ -22,8 +21,8 @@ from ctm_mcp.ctm import (
     train,
     write_dataset,
 )
-from ctm_mcp.ctm.train import balanced_class_weights, carried_starts
-from ctm_mcp.ctm.train import main as train_main
+from ctm_mcp.ctm.training.train import balanced_class_weights, carried_starts
+from ctm_mcp.ctm.training.train import main as train_main
 
 
 def test_ctm_loss_by_hand() -> None:

@@ -35,12 +35,12 @@ import torch.nn.functional as F
 from pydantic import BaseModel, Field
 from tqdm import tqdm
 
-from .branches import ThoughtState
-from .config import OUTCOMES, CTMConfig
-from .consensus import consensus_merge
+from ..branches import ThoughtState
+from ..config import OUTCOMES, CTMConfig
+from ..consensus import consensus_merge
+from ..model import ContinuousThoughtMachine
+from ..weights import save_weights
 from .dataset import GateDataset, split_by_scene
-from .model import ContinuousThoughtMachine
-from .weights import save_weights
 
 
 class TrainSettings(BaseModel):
@@ -246,13 +246,14 @@ def train(
 def main(argv: Sequence[str] | None = None) -> int:
     """``ctm-mcp-train``: train on a dataset, hold out whole scenes, evaluate on them, write weights and report."""
     from .evaluate import evaluate
-    from .runtime import CTMGate
+    from ..runtime import CTMGate
 
     p = argparse.ArgumentParser(
         prog="ctm-mcp-train",
         description="Generate labelled gate examples in the simulation (unless --data is given), train the CTM with "
                     "the official loss, hold out whole scenes and evaluate on them.")
-    p.add_argument("--data", type=Path, help="an existing dataset .npz (see ctm.dataset); generated when absent")
+    p.add_argument("--data", type=Path,
+                   help="an existing dataset .npz (see ctm.training.dataset); generated when absent")
     p.add_argument("--data-out", type=Path, help="where a generated dataset goes (default: beside --out)")
     p.add_argument("--scenes", type=int, default=200, help="scenes to generate")
     p.add_argument("--calls", type=int, default=20, help="calls tried per generated scene")

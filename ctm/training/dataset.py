@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .config import OUTCOMES, CTMConfig
-from .exceptions import DatasetError
-from .sensors import GateInputs, rgbd_to_float
+from ..config import OUTCOMES, CTMConfig
+from ..exceptions import DatasetError
+from ..sensors import GateInputs, rgbd_to_float
 
 REQUIRED = ("rgbd", "proprio", "tactile", "call", "label", "scene_id")
 

@@ -32,7 +32,10 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, Field
 
-from .config import OUTCOMES
+from ..config import OUTCOMES
+from ..policy import policy_gate
+from ..runtime import CTMGate
+from ..verdict import Verdict
 from .dataset import GateDataset
 from .metrics import (
     accuracy,
@@ -42,9 +45,6 @@ from .metrics import (
     confusion_matrix,
     reliability,
 )
-from .policy import policy_gate
-from .runtime import CTMGate
-from .verdict import Verdict
 
 SUCCESS = OUTCOMES.index("success")
 
@@ -218,7 +218,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """``ctm-mcp-gate-eval``: evaluate a weights file on a dataset (by default on the scenes it held out)."""
     import torch
 
-    from .weights import weights_metadata
+    from ..weights import weights_metadata
 
     p = argparse.ArgumentParser(prog="ctm-mcp-gate-eval", description="Evaluate a CTM gate on held-out scenes.")
     p.add_argument("--weights", required=True, type=Path)

@@ -37,7 +37,7 @@ from ctm_mcp.schemas.vocabulary import (
     TOOL_PLACE,
 )
 
-from .config import OUTCOMES
+from ..config import OUTCOMES
 
 LOCATION_WEIGHTS = {"table": 0.35, "close counter": 0.25, "far counter": 0.25, "user": 0.15}
 START_AT = ("user", "table", "close counter", "far counter")

@@ -1,0 +1,28 @@
+"""Training, data generation and offline evaluation of the gate's CTM: everything of the thinking layer that is not
+needed to decide at run time, and the one part of it that may read the robot layer (it drives the simulation to
+label calls, and sizes the CTM's inputs after the robot's sensors). ``from ctm_mcp.ctm import CTMGate`` (the
+server's gate) loads nothing of it.
+
+==================  =================================================================================================
+module              what
+==================  =================================================================================================
+``datagen``         ``ctm-mcp-datagen``: labelled calls from the simulation (Ray tasks, one scene each)
+``dataset``         :class:`GateDataset`: the ``.npz`` of labelled calls, its held-out split by scene
+``train``           ``ctm-mcp-train``: the official CTM loss, class weighting, carried thought states
+``evaluate``        ``ctm-mcp-gate-eval``: a weights file on held-out scenes (accuracy, AUROC, calibration)
+``metrics``         the metrics, with bootstrap intervals
+``robot_inputs``    :func:`robot_gate_config`: the paper's constants with the G1's sensor sizes
+==================  =================================================================================================
+"""
+
+from .dataset import GateDataset, split_by_scene, write_dataset
+from .evaluate import EvaluationReport, evaluate
+from .metrics import auroc, balanced_accuracy, expected_calibration_error, reliability
+from .robot_inputs import robot_gate_config
+from .train import TrainReport, TrainSettings, ctm_loss, train
+
+__all__ = [
+    "EvaluationReport", "GateDataset", "TrainReport", "TrainSettings", "auroc", "balanced_accuracy", "ctm_loss",
+    "evaluate", "expected_calibration_error", "reliability", "robot_gate_config", "split_by_scene", "train",
+    "write_dataset",
+]
