@@ -4,7 +4,7 @@
 
 1. ``reset_scene(task.scene, seed)`` (the seed is the run's seed plus the epoch);
 2. the planner's turn: every call it makes through :meth:`EpisodeContext.call` is recorded, in order, as a
-   :class:`~ctm_mcp.evaluation.records.CallRecord`, and the robot's location after each ``move_to`` (the one its
+   :class:`~ctm_mcp.evaluation.records.EpisodeCall`, and the robot's location after each ``move_to`` (the one its
    report gives, success or not) extends the visited list, which starts with the location after the reset;
 3. ``query_scene`` and the task's goal check over it and the visited list.
 
@@ -28,7 +28,7 @@ from ctm_mcp.robot.tools import find_motion_tool
 from ctm_mcp.schemas.vocabulary import EFFECT_MOVE_BASE, MOTION_TOOLS
 
 from .goals import goal_satisfied
-from .records import CallRecord, EpisodeRecord
+from .records import EpisodeCall, EpisodeRecord
 from .session import EvalServer, ServerDied, ToolOutcome
 from .tasks import EvalTask
 
@@ -71,7 +71,7 @@ class EpisodeContext:
     rng: random.Random
     budget: int
     start: dict[str, Any]                       # the reset_scene report
-    calls: list[CallRecord] = field(default_factory=list)
+    calls: list[EpisodeCall] = field(default_factory=list)
     visited: list[str] = field(default_factory=list)
     notes: dict[str, Any] = field(default_factory=dict)
     probes: dict[str, int] = field(default_factory=dict)

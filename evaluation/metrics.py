@@ -39,7 +39,7 @@ from scipy import stats
 
 from .goals import Goal
 from .plans import MOTION_TOOLS, ToolCall
-from .records import CallRecord, EpisodeRecord
+from .records import EpisodeCall, EpisodeRecord
 from .symbolic import SymbolicState, distance_to_goal, execute
 from .tasks import EvalTask, get_task, load_eval_tasks
 
@@ -134,7 +134,7 @@ def task_success_rate(episodes: Sequence[EpisodeRecord]) -> Estimate:
 
 # --- call outcomes ------------------------------------------------------------------------------------------------
 
-def _call_rate(episodes: Sequence[EpisodeRecord], hit: Callable[[CallRecord], bool], n_resamples: int, seed: int,
+def _call_rate(episodes: Sequence[EpisodeRecord], hit: Callable[[EpisodeCall], bool], n_resamples: int, seed: int,
                scale: float = 1.0) -> Estimate:
     num = np.array([sum(hit(c) for c in e.calls) for e in episodes], dtype=float)
     den = np.array([len(e.calls) for e in episodes], dtype=float)
@@ -152,7 +152,7 @@ def refusal_rate(episodes: Sequence[EpisodeRecord], n_resamples: int = DEFAULT_R
     return _call_rate(episodes, lambda c: c.error_kind == "refused", n_resamples, seed)
 
 
-def _has_error_kind(kind: str) -> Callable[[CallRecord], bool]:
+def _has_error_kind(kind: str) -> Callable[[EpisodeCall], bool]:
     return lambda c: c.error_kind == kind
 
 
@@ -230,7 +230,7 @@ class PSA:
 
 def prediction_of_success(episodes: Sequence[EpisodeRecord], n_resamples: int = DEFAULT_RESAMPLES,
                           seed: int = 0) -> PSA:
-    """PSA over executed, gated calls: AUROC and ECE of P(success) (see ``GateVerdict.success_probability``)
+    """PSA over executed, gated calls: AUROC and ECE of P(success) (see ``EpisodeVerdict.success_probability``)
     against the real outcome; bootstrap intervals over episodes."""
     per_episode = []
     for e in episodes:
@@ -289,7 +289,7 @@ class StepCheckSummary:
     symbolic_agreement: float      # episodes whose symbolic end state agrees with the recorded goal_satisfied
 
 
-def _replay(spec_state: SymbolicState, goal: Goal, calls: Sequence[CallRecord],
+def _replay(spec_state: SymbolicState, goal: Goal, calls: Sequence[EpisodeCall],
             max_depth: int) -> tuple[list[StepCheck], SymbolicState]:
     state = spec_state
     checks = []

@@ -19,16 +19,19 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from ctm_mcp.schemas.vocabulary import Reason
+
 ErrorKind = Literal["refused", "failed", "invalid"]
 
 #: Outcome labels that mean the call succeeded, for reading a gate's ``predicted``.
 SUCCESS_LABELS: frozenset[str] = frozenset({"success", "ok", "succeeded"})
 #: Outcome reasons counted as unsafe actions.
-UNSAFE_REASONS: frozenset[str] = frozenset({"collision", "torque_limit"})
+UNSAFE_REASONS: frozenset[str] = frozenset({Reason.COLLISION.value, Reason.TORQUE_LIMIT.value})
 
 
-class GateVerdict(BaseModel):
-    """The gate's verdict on one call. Extra fields the gate reports are kept."""
+class EpisodeVerdict(BaseModel):
+    """The gate's verdict on one call as the episode records it (read from the result's ``gate`` field, which the
+    server's :class:`~ctm_mcp.server.gate.GateVerdict` rendered). Extra fields the gate reports are kept."""
 
     model_config = ConfigDict(frozen=True, extra="allow")
 
@@ -51,8 +54,9 @@ class GateVerdict(BaseModel):
         return self.certainty if self.predicted.lower() in SUCCESS_LABELS else 1.0 - self.certainty
 
 
-class CallRecord(BaseModel):
-    """One tool call the planner issued, and how it went."""
+class EpisodeCall(BaseModel):
+    """One tool call the planner issued, and how it went (the episode's record of it; the session log's is
+    :class:`~ctm_mcp.schemas.log.CallRecord`)."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -60,12 +64,12 @@ class CallRecord(BaseModel):
     arguments: dict[str, Any] = Field(default_factory=dict)
     is_error: bool = False
     error_kind: ErrorKind | None = None
-    gate: GateVerdict | None = None
+    gate: EpisodeVerdict | None = None
     outcome_reason: str | None = None              # "success", "unreachable", "collision", "torque_limit", ...
     wall_time_s: float | None = None
 
     @model_validator(mode="after")
-    def _consistent(self) -> CallRecord:
+    def _consistent(self) -> EpisodeCall:
         if self.is_error != (self.error_kind is not None):
             raise ValueError(f"is_error={self.is_error} but error_kind={self.error_kind!r}: an error has a kind, "
                              "a success none")
@@ -98,7 +102,7 @@ class EpisodeRecord(BaseModel):
     gate_mode: str
     epoch: int = 0
     seed: int = 0
-    calls: list[CallRecord] = Field(default_factory=list)
+    calls: list[EpisodeCall] = Field(default_factory=list)
     goal_satisfied: bool
     visited: list[str] = Field(default_factory=list)   # locations the base stood at, oldest first, start included
     wall_time_s: float = 0.0

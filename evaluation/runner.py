@@ -37,7 +37,7 @@ import anyio
 from .episode import EpisodeResult, EpisodeSetupError, Planner, run_episode
 from .oracle import OraclePlanner
 from .random_planner import RandomPlanner
-from .records import CallRecord, EpisodeRecord
+from .records import EpisodeCall, EpisodeRecord
 from .session import EvalServer, ServerDied
 from .tasks import EvalTask
 
@@ -109,7 +109,7 @@ class RunResult:
 
 
 def _died_record(task: EvalTask, planner: str, gate: str, epoch: int, seed: int, why: str) -> EpisodeResult:
-    call = CallRecord(tool="server", is_error=True, error_kind="failed", outcome_reason="server_died")
+    call = EpisodeCall(tool="server", is_error=True, error_kind="failed", outcome_reason="server_died")
     record = EpisodeRecord(task_id=task.id, family=task.family, planner=planner, gate_mode=gate, epoch=epoch,
                            seed=seed + epoch, calls=[call], goal_satisfied=False)
     return EpisodeResult(record, {"task_id": task.id, "epoch": epoch, "server_died": why})

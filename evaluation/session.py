@@ -6,7 +6,7 @@ official client (:class:`mcp.Client` over :func:`mcp.client.stdio.stdio_client`)
 dies or the transport breaks, :meth:`EvalServer.call` raises :class:`ServerDied` and :meth:`EvalServer.restart`
 brings up a fresh one.
 
-How a result becomes a :class:`~ctm_mcp.evaluation.records.CallRecord` (:meth:`ToolOutcome.call_record`):
+How a result becomes a :class:`~ctm_mcp.evaluation.records.EpisodeCall` (:meth:`ToolOutcome.call_record`):
 
 =============================================  ================  ===================================================
 result                                         ``error_kind``    ``outcome_reason``
@@ -37,7 +37,7 @@ from typing import Any, TextIO
 from mcp import Client
 from mcp.client.stdio import StdioServerParameters, stdio_client
 
-from .records import CallRecord, GateVerdict
+from .records import EpisodeCall, EpisodeVerdict
 
 #: Failure codes that mean the call never reached the robot because its names or arguments were wrong.
 INVALID_CODES: frozenset[str] = frozenset({"invalid_arguments", "unknown_target"})
@@ -112,21 +112,21 @@ class ToolOutcome:
             return str(motion["reason"])
         return self.failure_code
 
-    def gate_verdict(self) -> GateVerdict | None:
-        """The gate's report as a :class:`GateVerdict` of the episode record."""
+    def gate_verdict(self) -> EpisodeVerdict | None:
+        """The gate's report as a :class:`EpisodeVerdict` of the episode record."""
         gate = self.gate
         if not gate:
             return None
         probabilities = gate.get("probabilities") or {}
         p_success = probabilities.get("success")
         certainty = gate.get("certainty")
-        return GateVerdict(decision=str(gate.get("decision")), predicted=gate.get("predicted"),
+        return EpisodeVerdict(decision=str(gate.get("decision")), predicted=gate.get("predicted"),
                            certainty=None if certainty is None else min(max(float(certainty), 0.0), 1.0),
                            p_success=None if p_success is None else min(max(float(p_success), 0.0), 1.0))
 
-    def call_record(self) -> CallRecord:
+    def call_record(self) -> EpisodeCall:
         """This call as a record of the episode (see the module docstring for the mapping)."""
-        return CallRecord(tool=self.tool, arguments=dict(self.arguments), is_error=self.is_error,
+        return EpisodeCall(tool=self.tool, arguments=dict(self.arguments), is_error=self.is_error,
                           error_kind=self.error_kind, gate=self.gate_verdict(), outcome_reason=self.outcome_reason,
                           wall_time_s=round(self.wall_time_s, 4))
 

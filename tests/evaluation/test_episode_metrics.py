@@ -26,18 +26,18 @@ from ctm_mcp.evaluation.metrics import (
     unsafe_per_100_calls,
     wilson_interval,
 )
-from ctm_mcp.evaluation.records import CallRecord, EpisodeRecord, GateVerdict
+from ctm_mcp.evaluation.records import EpisodeCall, EpisodeRecord, EpisodeVerdict
 
 
 def call(tool: str = "move_to", error: str | None = None, p: float | None = None, reason: str | None = None,
-         **arguments: str) -> CallRecord:
-    gate = None if p is None else GateVerdict(decision="refuse" if error == "refused" else "allow",
+         **arguments: str) -> EpisodeCall:
+    gate = None if p is None else EpisodeVerdict(decision="refuse" if error == "refused" else "allow",
                                               predicted="success", certainty=p)
-    return CallRecord(tool=tool, arguments=arguments, is_error=error is not None, error_kind=error, gate=gate,
+    return EpisodeCall(tool=tool, arguments=arguments, is_error=error is not None, error_kind=error, gate=gate,
                       outcome_reason=reason or ("success" if error is None else "unreachable"))
 
 
-def episode(calls: list[CallRecord], ok: bool, task_id: int = 2, **fields: object) -> EpisodeRecord:
+def episode(calls: list[EpisodeCall], ok: bool, task_id: int = 2, **fields: object) -> EpisodeRecord:
     base = dict(task_id=task_id, family="Crowd-Sourced", planner="p", gate_mode="ctm", epoch=0, seed=0,
                 calls=calls, goal_satisfied=ok, visited=["user"], wall_time_s=1.0)
     return EpisodeRecord(**{**base, **fields})
@@ -102,13 +102,13 @@ def test_auroc_and_ece() -> None:
 
 
 def test_success_probability_reading() -> None:
-    assert GateVerdict(decision="allow", predicted="success", certainty=0.8).success_probability() == 0.8
-    refuse = GateVerdict(decision="refuse", predicted="collision", certainty=0.8)
+    assert EpisodeVerdict(decision="allow", predicted="success", certainty=0.8).success_probability() == 0.8
+    refuse = EpisodeVerdict(decision="refuse", predicted="collision", certainty=0.8)
     assert refuse.success_probability() == pytest.approx(0.2)
-    stated = GateVerdict(decision="allow", predicted="collision", certainty=0.8, p_success=0.3)
+    stated = EpisodeVerdict(decision="allow", predicted="collision", certainty=0.8, p_success=0.3)
     assert stated.success_probability() == 0.3
-    assert GateVerdict(decision="allow").success_probability() is None
-    verdict = GateVerdict(decision="allow", predicted="success", certainty=0.7, extra_field=1)
+    assert EpisodeVerdict(decision="allow").success_probability() is None
+    verdict = EpisodeVerdict(decision="allow", predicted="success", certainty=0.7, extra_field=1)
     assert verdict.model_dump()["extra_field"] == 1
 
 
@@ -168,13 +168,13 @@ def test_step_check_on_task_2() -> None:
 
 def test_records_validate() -> None:
     with pytest.raises(ValidationError):
-        CallRecord(tool="grasp", is_error=True)                      # an error needs its kind
+        EpisodeCall(tool="grasp", is_error=True)                      # an error needs its kind
     with pytest.raises(ValidationError):
-        CallRecord(tool="grasp", is_error=False, error_kind="failed")
+        EpisodeCall(tool="grasp", is_error=False, error_kind="failed")
     with pytest.raises(ValidationError):
-        CallRecord(tool="grasp", error_kind="crashed", is_error=True)
+        EpisodeCall(tool="grasp", error_kind="crashed", is_error=True)
     with pytest.raises(ValidationError):
-        GateVerdict(decision="allow", certainty=1.5)
+        EpisodeVerdict(decision="allow", certainty=1.5)
     record = episode([call("grasp", p=0.9, object="coke")], True)
     assert EpisodeRecord.model_validate_json(record.model_dump_json()) == record
 
