@@ -6,7 +6,8 @@
   functions too (a lazy import is still a dependency) but not those under ``if TYPE_CHECKING:``;
 * the longest module, by lines;
 * the files that spell out the motion-tool list: a tuple, list, set, dict (its keys) or ``Literal[...]`` holding
-  every motion tool, by string or by its ``TOOL_*`` constant;
+  every motion tool and no other tool, by string or by its ``TOOL_*`` constant (a table of every tool, such as the
+  contract's argument models by tool, is not that list);
 * the comparisons on a motion tool's name outside the tool registry (``robot/tools/``): ``==``, ``!=``, ``in``,
   ``not in`` with a motion tool's name (string or ``TOOL_*`` constant, alone or in a collection) on either side;
 * the layer rules: ``robot/`` and ``ctm/`` import nothing of ``server/``, and of ``ctm/`` only ``ctm/training/``
@@ -30,6 +31,8 @@ PACKAGE_DIRS = {"ctm_mcp": "ctm_mcp", "schemas": "ctm_mcp.schemas", "robot": "ct
                 "server": "ctm_mcp.server", "evaluation": "ctm_mcp.evaluation"}
 MOTION_TOOL_NAMES = ("move_to", "grasp", "place")
 MOTION_TOOL_CONSTANTS = ("TOOL_MOVE_TO", "TOOL_GRASP", "TOOL_PLACE")
+OTHER_TOOL_NAMES = ("query_scene", "look", "get_robot_state", "stop", "resume", "reset_scene", "assess")
+OTHER_TOOL_CONSTANTS = tuple(f"TOOL_{n.upper()}" for n in OTHER_TOOL_NAMES)
 #: Where the motion tools are defined: the vocabulary names them, the registry holds their objects.
 REGISTRY_PREFIXES = ("ctm_mcp.robot.tools",)
 VOCABULARY = "ctm_mcp.schemas.vocabulary"
@@ -194,6 +197,13 @@ def _motion_tool_named(node: ast.AST) -> str | None:
     return None
 
 
+def _other_tool_named(node: ast.AST) -> bool:
+    if isinstance(node, ast.Constant) and node.value in OTHER_TOOL_NAMES:
+        return True
+    name = node.id if isinstance(node, ast.Name) else node.attr if isinstance(node, ast.Attribute) else None
+    return name in OTHER_TOOL_CONSTANTS
+
+
 def _elements(node: ast.AST) -> list[ast.AST]:
     if isinstance(node, (ast.Tuple, ast.List, ast.Set)):
         return list(node.elts)
@@ -207,8 +217,9 @@ def _elements(node: ast.AST) -> list[ast.AST]:
 
 def spells_out_motion_tools(module: Module) -> bool:
     for node in ast.walk(module.tree):
-        named = {_motion_tool_named(e) for e in _elements(node)}
-        if set(MOTION_TOOL_NAMES) <= named:
+        elements = _elements(node)
+        named = {_motion_tool_named(e) for e in elements}
+        if set(MOTION_TOOL_NAMES) <= named and not any(_other_tool_named(e) for e in elements):
             return True
     return False
 
@@ -264,8 +275,9 @@ def figures(root: Path = ROOT) -> Figures:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    p.add_argument("--root", type=Path, default=ROOT, help="the checkout to read (default: this one)")
     args = p.parse_args(argv)
-    f = figures()
+    f = figures(args.root)
     if args.json:
         print(json.dumps(f.as_dict(), indent=2))
         return 0
