@@ -6,6 +6,7 @@ module                   what
 =======================  ==========================================================================================
 ``app``                  :func:`build_server`: the ten tools and four resources on an ``MCPServer``
 ``dispatch``             :class:`Dispatcher`: the rules between the tools and the robot
+``failures``             :class:`ToolRejection`, :func:`failure`: the failure codes and hints a client sees
 ``robot_thread``         :class:`RobotThread`: the one thread that owns the simulation
 ``gate``                 the gate package: :class:`MotionGate`, :class:`GateVerdict`, :class:`NoGate`,
                          :func:`make_gate`; ``gate.thinking``: the trained CTM

@@ -19,8 +19,8 @@ tool reports, and keeps the rules every client sees.
   call (``gate.decide``, on the robot thread, right before the skill), the tool runs it, ``gate.after_motion``
   gets the outcome.
 
-Failures are raised as :class:`ToolRejection` (a :class:`~ctm_mcp.schemas.tools.ToolFailure` inside) and turned
-into error results by the MCP layer; nothing here knows about MCP.
+Failures are raised as :class:`~ctm_mcp.server.failures.ToolRejection` (a :class:`~ctm_mcp.schemas.tools.ToolFailure`
+inside; :mod:`ctm_mcp.server.failures`) and turned into error results by the MCP layer; nothing here knows about MCP.
 """
 
 from __future__ import annotations
@@ -45,7 +45,8 @@ from ctm_mcp.robot.state import RobotState, SceneState
 from ctm_mcp.robot.tools import MotionTool, motion_tool
 from ctm_mcp.schemas import log as L
 from ctm_mcp.schemas import tools as T
-from ctm_mcp.schemas.vocabulary import HALTED_REASONS, MOTION_TOOLS, FailureCode, Reason
+from ctm_mcp.schemas.vocabulary import HALTED_REASONS, MOTION_TOOLS
+from ctm_mcp.server.failures import ToolRejection, failure, outcome_failure_code, robot_error_failure
 from ctm_mcp.server.foxglove_scene import FoxgloveScene
 from ctm_mcp.server.gate import GateUnavailableError, GateVerdict, MotionGate, NoGate
 from ctm_mcp.server.robot_thread import RobotThread
@@ -58,57 +59,6 @@ JOINT_PERIOD_S = 0.01
 SCENE_PERIOD_S = 0.05
 
 ProgressSink = Callable[[float, str | None], Awaitable[None]]
-
-# What to try next, by the robot's reason (or our own failure code).
-_HINTS: dict[str, str] = {
-    "unknown_target": "Call query_scene for the object and location names (e.g. coke, coke_2, water_bottle; "
-                      "close counter, far counter, table, trash can, user).",
-    "unreachable": "Move the base closer first (move_to the object or its location), or pick another target.",
-    "no_ik": "Move the base to the object's location first (move_to it), then try again.",
-    "no_path": "Try another target or a nearby x, y; something blocks every path there.",
-    "hand_full": "Place what the hand holds first (query_scene shows what each hand holds), or use the other hand.",
-    "hand_empty": "Grasp an object first; query_scene shows what each hand holds.",
-    "already_held": "The object is in a hand already: move_to where it should go and place it.",
-    "not_at_location": "move_to the object's location (or the place location) first, then try again.",
-    "collision": "The motion was halted on contact; query_scene to see where things are, then try another "
-                 "approach or reset_scene.",
-    "torque_limit": "The arm needed more torque than its motors give; try the other hand or a lighter object.",
-    "diverged": "The simulation diverged and was restored to its last good state; try again, or reset_scene.",
-    "slipped": "The object slipped out of the hand; query_scene to see where it is and grasp it again.",
-    "not_held": "The fingers closed on nothing; move_to the object and grasp again.",
-    "not_placed": "The object did not end up on the location; query_scene to see where it is.",
-    "missed": "The hand did not reach its target; move_to the object and try again.",
-    "stopped": "The motion was halted (stop or cancellation). If the e-stop is latched, call resume first.",
-    "estop_latched": "Call resume to release the emergency stop, then try again.",
-    "busy": "Wait for it to finish (query_scene shows 'busy'), call again with wait=true to queue, or call stop.",
-    "refused_by_gate": "The gate predicted this call would not succeed; query_scene and choose another action.",
-    "invalid_arguments": "Fix the arguments to match the tool's input schema.",
-    "not_available": "Use a supported option (see the tool's description).",
-    "internal": "This is a server bug; the server log has the details. query_scene to check the state.",
-}
-
-
-#: The failure code of a motion that ran and did not succeed: by its reason where the reason has its own code, else
-#: by its outcome class.
-_FAILURE_OF_REASON: dict[Reason, FailureCode] = {
-    Reason.UNKNOWN_TARGET: "unknown_target", Reason.DIVERGED: "diverged", Reason.STOPPED: "stopped"}
-_FAILURE_OF_CLASS: dict[str, FailureCode] = {"infeasible": "infeasible", "unsafe": "unsafe"}
-
-
-class ToolRejection(Exception):
-    """A call that fails in a way the client can act on."""
-
-    def __init__(self, failure: T.ToolFailure) -> None:
-        super().__init__(failure.message)
-        self.failure = failure
-
-
-def failure(tool: str, code: str, message: str, *, hint_key: str | None = None, hint: str | None = None,
-            motion: T.MotionReport | None = None, gate: T.GateReport | None = None) -> ToolRejection:
-    return ToolRejection(T.ToolFailure(tool=tool, error=code, message=message,
-                                       hint=hint or _HINTS.get(hint_key or code, _HINTS["internal"]), motion=motion,
-                                       gate=gate))
-
 
 @dataclass
 class CallTrace:
@@ -600,9 +550,6 @@ class Dispatcher:
         return self.gate.last_trace()
 
     def _motion_report(self, tool: str, result: _MotionResult) -> T.MotionReport:
-        from ctm_mcp.robot import (InvalidArgumentError, ModelNotFoundError, RobotError, SimulationDivergedError,
-                                   UnknownTargetError)
-
         summary = (result.summary or self._summary()).model_copy(
             update={"busy": self._running, "estop_latched": self.estop_latched})
         gate = result.verdict.report() if result.verdict is not None else None
@@ -613,22 +560,7 @@ class Dispatcher:
             raise failure(tool, "refused_by_gate", f"{tool} refused by the gate: {v.message if v else ''}".strip(),
                           gate=gate)
         if result.error is not None:
-            exc = result.error
-            text = str(exc) or type(exc).__name__
-            if isinstance(exc, UnknownTargetError):
-                raise failure(tool, "unknown_target", text)
-            if isinstance(exc, InvalidArgumentError):
-                raise failure(tool, "invalid_arguments", text)
-            if isinstance(exc, SimulationDivergedError):
-                raise failure(tool, "diverged", f"{tool}: the simulation diverged ({text}); the state was restored "
-                              "to the last good snapshot.")
-            if isinstance(exc, ModelNotFoundError):
-                raise failure(tool, "not_available", text)
-            if isinstance(exc, RobotError):
-                raise failure(tool, "failed", text, hint_key="internal",
-                              hint="query_scene to see the state, then try another action.")
-            _log.error("%s raised an unexpected exception", tool, exc_info=exc)
-            raise failure(tool, "internal", f"{tool} failed with an internal error: {type(exc).__name__}: {text}")
+            raise robot_error_failure(tool, result.error)
         o = result.outcome
         report = T.MotionReport(
             skill=o.skill, success=bool(o.success), reason=o.reason.value, outcome=o.outcome_class,
@@ -638,7 +570,7 @@ class Dispatcher:
         if report.success:
             return report
         reason = report.reason
-        code = _FAILURE_OF_REASON.get(o.reason) or _FAILURE_OF_CLASS.get(report.outcome, "failed")
+        code = outcome_failure_code(o.reason, report.outcome)
         raise failure(tool, code, f"{tool} did not succeed ({reason}): {report.message}", hint_key=reason,
                       motion=report)
 
