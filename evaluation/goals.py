@@ -32,6 +32,7 @@ from typing import Annotated, Any, Literal
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter
 
 from ctm_mcp.robot.catalog import LOCATIONS, OBJECT_KINDS
+from ctm_mcp.schemas.vocabulary import HeldBy
 
 
 @dataclass(frozen=True)
@@ -147,7 +148,7 @@ class Held(_Goal):
 
     op: Literal["held"] = "held"
     kinds: Kinds
-    hand: Literal["right", "left"] | None = None
+    hand: HeldBy | None = None
     count: int = Field(1, ge=1)
 
 
@@ -261,7 +262,7 @@ def none_at(location: str | Iterable[str], kinds: str | Iterable[str] | None = N
     return NoneAt(locations=_names(location), kinds=None if kinds is None else _names(kinds))
 
 
-def held(kinds: str | Iterable[str], hand: Literal["right", "left"] | None = None, count: int = 1) -> Held:
+def held(kinds: str | Iterable[str], hand: HeldBy | None = None, count: int = 1) -> Held:
     """``held("coke")``."""
     return Held(kinds=_names(kinds), hand=hand, count=count)
 

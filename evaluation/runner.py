@@ -34,6 +34,8 @@ from typing import Any
 
 import anyio
 
+from ctm_mcp.schemas.vocabulary import GATE_MODES
+
 from .episode import EpisodeResult, EpisodeSetupError, Planner, run_episode
 from .oracle import OraclePlanner
 from .random_planner import RandomPlanner
@@ -42,7 +44,6 @@ from .session import EvalServer, ServerDied
 from .tasks import EvalTask
 
 PLANNERS = ("oracle", "saycan", "random")
-GATE_MODES = ("on", "off", "shadow")
 
 
 def make_planner(name: str, **options: Any) -> Planner:
