@@ -20,6 +20,8 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import signal
+import threading
 from collections.abc import Iterator
 from typing import Any
 
@@ -37,10 +39,19 @@ def runtime_env() -> dict[str, Any]:
     return {"env_vars": worker_env_vars()}
 
 
+#: The process's SIGINT/SIGTERM handlers before ``ray.init`` replaced them, put back by :func:`shutdown_ray`.
+_saved_handlers: dict[int, Any] = {}
+
+
 def init_ray(address: str | None = None, num_cpus: int | None = None) -> None:
     """Connect to the cluster at ``address``, or start a local Ray (``num_cpus``, default one per core), quietly."""
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     import ray
+
+    # ray.init installs its own SIGTERM handler (exit status 15) and keeps it after ray.shutdown; the session
+    # log's handlers, installed later by a server in this process, would chain to it.
+    if threading.current_thread() is threading.main_thread():
+        _saved_handlers.update({s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)})
 
     options: dict[str, Any] = {"include_dashboard": False, "logging_level": logging.ERROR,
                                "runtime_env": runtime_env()}
@@ -62,7 +73,19 @@ def ray_session(address: str | None = None) -> Iterator[bool]:
     try:
         yield True
     finally:
-        ray.shutdown()
+        shutdown_ray()
+
+
+def shutdown_ray() -> None:
+    """Disconnect (stopping a local Ray we started) and put back the signal handlers ``ray.init`` replaced."""
+    import ray
+
+    ray.shutdown()
+    if threading.current_thread() is threading.main_thread():
+        for sig, handler in _saved_handlers.items():
+            if handler is not None:
+                signal.signal(sig, handler)
+    _saved_handlers.clear()
 
 
 def cluster_cpus() -> int:
@@ -80,5 +103,5 @@ def worker_count(requested: int | None, jobs: int) -> int:
     return max(1, min(n, jobs))
 
 
-__all__ = ["MAX_RETRIES", "worker_env_vars", "runtime_env", "init_ray", "ray_session", "cluster_cpus",
-           "worker_count"]
+__all__ = ["MAX_RETRIES", "worker_env_vars", "runtime_env", "init_ray", "shutdown_ray", "ray_session",
+           "cluster_cpus", "worker_count"]

@@ -27,14 +27,14 @@ def local_ray() -> Any:
     """One local Ray (two CPUs, whatever the machine) for the module; generate() uses it and leaves it up."""
     import ray
 
-    from ctm_mcp.cluster import init_ray
+    from ctm_mcp.cluster import init_ray, shutdown_ray
 
     if ray.is_initialized():
         yield ray
         return
     init_ray(num_cpus=2)
     yield ray
-    ray.shutdown()
+    shutdown_ray()
 
 
 def _arrays(path: Path) -> dict[str, np.ndarray]:

@@ -28,14 +28,14 @@ def local_ray() -> object:
     """One local Ray for the module's runs (each run would otherwise start and stop its own: seconds each)."""
     import ray
 
-    from ctm_mcp.cluster import init_ray
+    from ctm_mcp.cluster import init_ray, shutdown_ray
 
     if ray.is_initialized():
         yield ray
         return
     init_ray(num_cpus=2)
     yield ray
-    ray.shutdown()
+    shutdown_ray()
 
 
 @pytest.fixture(scope="module")

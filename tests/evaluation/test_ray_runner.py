@@ -28,14 +28,14 @@ def local_ray() -> Any:
     """One local Ray (two CPUs, whatever the machine) for the module; the runs use it and leave it up."""
     import ray
 
-    from ctm_mcp.cluster import init_ray
+    from ctm_mcp.cluster import init_ray, shutdown_ray
 
     if ray.is_initialized():
         yield ray
         return
     init_ray(num_cpus=2)
     yield ray
-    ray.shutdown()
+    shutdown_ray()
 
 
 def _run(tmp: Path, workers: int, task_ids: tuple[int, ...] = TASKS) -> RunResult:
