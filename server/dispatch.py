@@ -25,15 +25,11 @@ inside; :mod:`ctm_mcp.server.failures`) and turned into error results by the MCP
 
 from __future__ import annotations
 
-import asyncio
-import io
 import itertools
 import logging
-import math
 import threading
 import time
-from collections.abc import Awaitable, Callable
-from dataclasses import dataclass
+from collections.abc import Callable
 from typing import Any
 
 import anyio
@@ -45,10 +41,23 @@ from ctm_mcp.robot.state import RobotState, SceneState
 from ctm_mcp.robot.tools import MotionTool, motion_tool
 from ctm_mcp.schemas import log as L
 from ctm_mcp.schemas import tools as T
-from ctm_mcp.schemas.vocabulary import HALTED_REASONS, MOTION_TOOLS
+from ctm_mcp.schemas.vocabulary import MOTION_TOOLS
 from ctm_mcp.server.failures import ToolRejection, failure, outcome_failure_code, robot_error_failure
+from ctm_mcp.server.dispatch_views import DispatcherViews
 from ctm_mcp.server.foxglove_scene import FoxgloveScene
 from ctm_mcp.server.gate import GateUnavailableError, GateVerdict, MotionGate, NoGate
+from ctm_mcp.server.jobs import (
+    CallTrace,
+    JobToken,
+    LookFrame,
+    ProgressSink,
+    _float,
+    _Latched,
+    _MotionResult,
+    _png,
+    _ProgressBridge,
+    damp_if_halted,
+)
 from ctm_mcp.server.robot_thread import RobotThread
 
 _log = logging.getLogger(__name__)
@@ -58,113 +67,7 @@ JOINT_PERIOD_S = 0.01
 #: Object poses (and the snapshot queries read during a motion) every this many seconds of sim time (20 Hz).
 SCENE_PERIOD_S = 0.05
 
-ProgressSink = Callable[[float, str | None], Awaitable[None]]
-
-@dataclass
-class CallTrace:
-    """One call in flight, for the ``/mcp/calls`` record."""
-
-    call_id: int
-    tool: str
-    arguments: dict[str, Any]
-    wall_start_ns: int
-    sim_start_s: float | None
-    partial_result: dict[str, Any] | None = None  # what a cancelled call did before it ended (for the log)
-
-
-@dataclass
-class LookFrame:
-    """What ``look`` returns: the report and the PNG bytes."""
-
-    report: T.LookReport
-    png: bytes
-
-
-@dataclass
-class _MotionResult:
-    outcome: Any = None  # SkillOutcome
-    error: BaseException | None = None
-    verdict: GateVerdict | None = None
-    refused: bool = False
-    summary: T.RobotSummary | None = None
-    sim_time_s: float = 0.0
-    gate_record: L.GateMsg | None = None
-
-
-def _float(v: Any, default: float = 0.0) -> float:
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        return default
-    return f if math.isfinite(f) else default
-
-
-_JOINT_FIELDS = frozenset(L.JointStateMsg.model_fields) - {"timestamp"}
-
-
-def _joint_state(sample: dict[str, Any]) -> L.JointStateMsg:
-    return L.JointStateMsg(**{k: v for k, v in sample.items() if k in _JOINT_FIELDS})
-
-
-def _png(rgb: np.ndarray) -> bytes:
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(rgb, dtype=np.uint8)).save(buf, format="PNG", compress_level=3)
-    return buf.getvalue()
-
-
-class _ProgressBridge:
-    """Carries the robot's progress callbacks (robot thread) to the event loop, newest value wins."""
-
-    def __init__(self, sink: ProgressSink | None) -> None:
-        self._sink = sink
-        self._loop = asyncio.get_running_loop()
-        self._event = anyio.Event()
-        self._latest: tuple[float, str | None] | None = None
-        self._sent = 0.0
-        self._message: str | None = None
-
-    def from_robot(self, fraction: float, message: str = "") -> None:
-        """The robot's ``progress`` callback; runs on the robot thread, never blocks it."""
-        self._latest = (_float(fraction), message or None)
-        try:
-            self._loop.call_soon_threadsafe(self._wake)
-        except RuntimeError:  # loop closed at shutdown
-            pass
-
-    def _wake(self) -> None:
-        self._event.set()  # the pump's current event (it replaces it after each wake)
-
-    async def pump(self) -> None:
-        if self._sink is None:
-            return
-        while True:
-            await self._event.wait()
-            self._event = anyio.Event()
-            latest, self._latest = self._latest, None
-            if latest is None:
-                continue
-            fraction = max(min(max(latest[0], 0.0), 1.0), self._sent)  # progress never goes back
-            if fraction == self._sent and latest[1] == self._message:
-                continue
-            self._sent, self._message = fraction, latest[1]
-            try:
-                await self._sink(fraction, latest[1])
-            except Exception:  # a broken client stream must not break the motion
-                _log.debug("progress notification failed", exc_info=True)
-
-
-def damp_if_halted(robot: Any, outcome: Any) -> None:
-    """After a motion halted by a stop, a cancellation or a safety monitor, damp the robot to rest where it is
-    (``robot.stop()``: 0.3 s of sim time with every trajectory dropped), so it holds still. The re-run of a log
-    does the same, which keeps it deterministic."""
-    reason = getattr(getattr(outcome, "reason", None), "value", getattr(outcome, "reason", None))
-    if reason in HALTED_REASONS:
-        robot.stop()
-
-
-class Dispatcher:
+class Dispatcher(DispatcherViews):
     """The rules between the tools and one robot. Create it on the event loop's side; ``start()`` once."""
 
     def __init__(self, robot: Any, thread: RobotThread, *, log: Any | None = None, gate: MotionGate | None = None,
@@ -250,100 +153,6 @@ class Dispatcher:
             error=error, wall_time_ns=L.WallSpanNs(start=trace.wall_start_ns, end=self._now_ns()),
             sim_time_s=L.SimSpanS(start=trace.sim_start_s, end=self._sim_time_s),
         ))
-
-    # --------------------------------------------------------------------------------- telemetry (robot thread)
-
-    # The observers run inside the control loop: whatever goes wrong in them is logged (once) and swallowed, so
-    # telemetry can never break a motion.
-
-    def _on_joint_tick(self, robot: Any, force: bool = False) -> None:
-        try:
-            sample = robot.joint_state_sample()
-            self._sim_time_s = _float(sample.get("sim_time_s"), self._sim_time_s)
-            if self.log is not None:
-                self.log.log_joint_state(_joint_state(sample), force=force)
-        except Exception:
-            self._telemetry_failed("joint state")
-
-    def _on_scene_tick(self, robot: Any) -> None:
-        try:
-            self._snapshot(log=True)
-        except Exception:
-            self._telemetry_failed("scene snapshot")
-
-    def _telemetry_failed(self, what: str) -> None:
-        if what not in self._telemetry_errors:
-            self._telemetry_errors.add(what)
-            _log.exception("telemetry (%s) failed; the motion carries on", what)
-
-    def _snapshot(self, *, log: bool, force: bool = False) -> None:
-        """Read the scene and the robot state (robot thread): the cache queries use during a motion, and the log."""
-        robot = self.robot
-        self._sim_time_s = _float(robot.sim_time_s, self._sim_time_s)
-        self._scene_cache = robot.scene_state()
-        self._robot_state_cache = robot.robot_state()
-        if log and self.log is not None:
-            base_pose = [_float(v) for v in robot.pelvis_pose()]
-            self.log.log_objects(robot.object_poses(), self._sim_time_s, base_pose=base_pose,
-                                 info=robot.object_info(), force=force)
-            self._scene3d.on_snapshot(robot, self.log, force)  # a new world (start, reset): its scene first
-
-    def _end_of_job_sample(self) -> None:
-        """One joint state and one object snapshot when a job ends (and at the start), at full fidelity: never
-        decimated or dropped, they are what ``--rerun`` compares each call's end state against."""
-        self._on_joint_tick(self.robot, force=True)
-        self._snapshot(log=True, force=True)
-
-    # ------------------------------------------------------------------------------------------- reports
-
-    def _summary(self, scene: SceneState | None = None) -> T.RobotSummary:
-        scene = scene or self._scene_cache
-        if scene is None:  # before the first snapshot
-            return T.RobotSummary(base=T.BasePose(x=0.0, y=0.0, yaw=0.0), holding=T.Holding(),
-                                  estop_latched=self.estop_latched, busy=self._running)
-        return T.RobotSummary(
-            base=T.BasePose(x=_float(scene.x), y=_float(scene.y), yaw=_float(scene.yaw)), location=scene.location,
-            holding=T.Holding(**scene.holding), estop_latched=self.estop_latched, busy=self._running,
-        )
-
-    def _scene_report(self, scene: SceneState | None, stale: bool) -> T.SceneReport:
-        # A stale answer's time is the latest the control loop has reported, a fresh one's the read's own.
-        sim_time_s = self._sim_time_s if stale or scene is None else _float(scene.sim_time_s, self._sim_time_s)
-        return T.SceneReport(
-            robot=self._summary(scene),
-            locations=[T.LocationReport(name=loc.name, position=[_float(v) for v in loc.position])
-                       for loc in (scene.locations if scene else ())],
-            objects=[T.ObjectReport(name=o.name, kind=o.kind, position=o.position, location=o.location,
-                                    held_by=o.held_by)
-                     for o in (scene.objects if scene else ())],
-            scene=self._scene_text or "", seed=int(self._seed or 0), sim_time_s=sim_time_s, stale=stale,
-        )
-
-    def _robot_state_report(self, state: RobotState | None, stale: bool) -> T.RobotStateReport:
-        if state is None:  # before the first snapshot
-            return T.RobotStateReport(sim_time_s=self._sim_time_s, joint_names=[], position=[], velocity=[],
-                                      torque_command=[], torque_filtered=[], pwm=[],
-                                      base=T.BasePose(x=0.0, y=0.0, yaw=0.0), hand_contacts={},
-                                      estop_latched=self.estop_latched, busy=self._running, stale=stale)
-        return T.RobotStateReport(
-            sim_time_s=_float(state.sim_time_s, self._sim_time_s), joint_names=[str(n) for n in state.joint_names],
-            position=state.position, velocity=state.velocity, torque_command=state.torque_command,
-            torque_filtered=state.torque_filtered, pwm=state.pwm,
-            base=T.BasePose(x=_float(state.x), y=_float(state.y), yaw=_float(state.yaw)),
-            hand_contacts={str(k): _float(v) for k, v in state.hand_contacts.items()},
-            estop_latched=self.estop_latched, busy=self._running, stale=stale,
-        )
-
-    def _read_scene(self) -> SceneState:
-        scene = self.robot.scene_state()
-        self._scene_cache = scene
-        self._sim_time_s = _float(scene.sim_time_s)
-        return scene
-
-    def _read_robot_state(self) -> RobotState:
-        state = self.robot.robot_state()
-        self._robot_state_cache = state
-        return state
 
     # ------------------------------------------------------------------------------------------- queries
 
@@ -659,20 +468,6 @@ class Dispatcher:
         return T.ResetReport(scene=self._scene_text or "", seed=self._seed, sim_time_s=self._sim_time_s,
                              objects=[o.name for o in (scene_state.objects if scene_state else ())],
                              robot=self._summary(scene_state))
-
-
-class JobToken:
-    """One exclusive job's cancellation flag: set on the event loop by a cancelled call, read by that job alone on
-    the robot thread, so a cancel can neither be lost to the job's own stop-clearing nor leak into the next job."""
-
-    __slots__ = ("cancelled",)
-
-    def __init__(self) -> None:
-        self.cancelled = False
-
-
-class _Latched(Exception):
-    """The e-stop was latched between the call's check and its job starting."""
 
 
 __all__ = ["Dispatcher", "ToolRejection", "CallTrace", "LookFrame", "failure", "JOINT_PERIOD_S", "SCENE_PERIOD_S"]
