@@ -22,21 +22,6 @@ from ctm_mcp.ctm.training.datagen import generate, scene_seed
 SCENES, CALLS, SEED = 3, 2, 0
 
 
-@pytest.fixture(scope="module")
-def local_ray() -> Any:
-    """One local Ray (two CPUs, whatever the machine) for the module; generate() uses it and leaves it up."""
-    import ray
-
-    from ctm_mcp.cluster import init_ray, shutdown_ray
-
-    if ray.is_initialized():
-        yield ray
-        return
-    init_ray(num_cpus=2)
-    yield ray
-    shutdown_ray()
-
-
 def _arrays(path: Path) -> dict[str, np.ndarray]:
     with np.load(path) as data:
         return {k: data[k] for k in data.files}

@@ -23,19 +23,8 @@ from ctm_mcp.server.replay import read_session
 ORACLE_TASKS = (97, 87, 2)   # move_to table; grasp coke; the four-step coke delivery
 
 
-@pytest.fixture(scope="module", autouse=True)
-def local_ray() -> object:
-    """One local Ray for the module's runs (each run would otherwise start and stop its own: seconds each)."""
-    import ray
-
-    from ctm_mcp.cluster import init_ray, shutdown_ray
-
-    if ray.is_initialized():
-        yield ray
-        return
-    init_ray(num_cpus=2)
-    yield ray
-    shutdown_ray()
+# One local Ray for the whole module (tests/conftest.py).
+pytestmark = pytest.mark.usefixtures("local_ray")
 
 
 @pytest.fixture(scope="module")

@@ -23,21 +23,6 @@ from ctm_mcp.evaluation.tasks import get_task
 TASKS = (97, 87, 88)   # NL Single Primitive, one motion each: move_to table; grasp coke (two phrasings)
 
 
-@pytest.fixture(scope="module")
-def local_ray() -> Any:
-    """One local Ray (two CPUs, whatever the machine) for the module; the runs use it and leave it up."""
-    import ray
-
-    from ctm_mcp.cluster import init_ray, shutdown_ray
-
-    if ray.is_initialized():
-        yield ray
-        return
-    init_ray(num_cpus=2)
-    yield ray
-    shutdown_ray()
-
-
 def _run(tmp: Path, workers: int, task_ids: tuple[int, ...] = TASKS) -> RunResult:
     return run(RunConfig(planner="oracle", gate="off", tasks=tuple(get_task(t) for t in task_ids), seed=0,
                          workers=workers, server_log_dir=tmp))
