@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from ctm_mcp.ctm.training.datagen import generate, scene_seed
+from process_tree import cmdline, descendants
 
 SCENES, CALLS, SEED = 3, 2, 0
 
@@ -57,30 +58,6 @@ def test_two_workers_give_the_one_worker_arrays(one_worker: dict[str, np.ndarray
     assert list(two["scene_id"]) == sorted(two["scene_id"])       # listed by scene id, not by arrival
 
 
-def _descendants(root: int) -> list[int]:
-    children: dict[int, list[int]] = {}
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                ppid = int(Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()[1])
-            except (OSError, IndexError, ValueError):
-                continue
-            children.setdefault(ppid, []).append(int(entry))
-    found, stack = [], [root]
-    while stack:
-        for child in children.get(stack.pop(), []):
-            found.append(child)
-            stack.append(child)
-    return found
-
-
-def _cmdline(pid: int) -> str:
-    try:
-        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-    except OSError:
-        return ""
-
-
 def test_a_worker_killed_mid_scene_is_rerun_and_nothing_changes(one_worker: dict[str, np.ndarray],
                                                                  tmp_path: Path) -> None:
     killed: list[int] = []
@@ -89,7 +66,7 @@ def test_a_worker_killed_mid_scene_is_rerun_and_nothing_changes(one_worker: dict
         # a worker of this process's Ray while it runs a scene (Ray titles it after the task)
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
-            busy = [p for p in _descendants(os.getpid()) if _cmdline(p).startswith("ray::_scene_job")]
+            busy = [p for p in descendants(os.getpid()) if cmdline(p).startswith("ray::_scene_job")]
             if busy:
                 time.sleep(0.5)
                 os.kill(busy[0], signal.SIGKILL)

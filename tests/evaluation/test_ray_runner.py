@@ -19,6 +19,7 @@ import pytest
 from ctm_mcp.evaluation.metrics import summarize
 from ctm_mcp.evaluation.runner import RunConfig, RunResult, run
 from ctm_mcp.evaluation.tasks import get_task
+from process_tree import cmdline, descendants
 
 TASKS = (97, 87, 88)   # NL Single Primitive, one motion each: move_to table; grasp coke (two phrasings)
 
@@ -58,30 +59,6 @@ def test_two_workers_give_the_one_worker_results(local_ray: Any, one_worker: Run
     assert sorted(p.parent.name for p in logs.glob("worker-*/session-*.mcap")) == ["worker-0", "worker-1"]
 
 
-def _descendants(root: int) -> list[int]:
-    children: dict[int, list[int]] = {}
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                ppid = int(Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()[1])
-            except (OSError, IndexError, ValueError):
-                continue
-            children.setdefault(ppid, []).append(int(entry))
-    found, stack = [], [root]
-    while stack:
-        for child in children.get(stack.pop(), []):
-            found.append(child)
-            stack.append(child)
-    return found
-
-
-def _cmdline(pid: int) -> str:
-    try:
-        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-    except OSError:
-        return ""
-
-
 def test_a_worker_killed_mid_episode_is_restarted_and_the_episode_rerun(local_ray: Any, one_worker: RunResult,
                                                                         tmp_path: Path) -> None:
     killed: dict[str, int] = {}
@@ -90,9 +67,9 @@ def test_a_worker_killed_mid_episode_is_restarted_and_the_episode_rerun(local_ra
         # the actor of this run, once its server subprocess is up and the episode is under way
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and not killed:
-            for pid in _descendants(os.getpid()):
-                if _cmdline(pid).startswith("ray::EpisodeWorker"):
-                    servers = [c for c in _descendants(pid) if "ctm_mcp.server.cli" in _cmdline(c)]
+            for pid in descendants(os.getpid()):
+                if cmdline(pid).startswith("ray::EpisodeWorker"):
+                    servers = [c for c in descendants(pid) if "ctm_mcp.server.cli" in cmdline(c)]
                     if servers and list(tmp_path.glob("worker-0/session-*.mcap")):
                         time.sleep(1.0)
                         os.kill(pid, signal.SIGKILL)
@@ -111,6 +88,6 @@ def test_a_worker_killed_mid_episode_is_restarted_and_the_episode_rerun(local_ra
     assert len(list(tmp_path.glob("worker-0/session-*.mcap"))) == 2       # a second server, from the restart
     # the dead actor's server saw its stdin close and exited
     deadline = time.monotonic() + 30
-    while Path(f"/proc/{killed['server']}").exists() and "ctm_mcp.server.cli" in _cmdline(killed["server"]):
+    while Path(f"/proc/{killed['server']}").exists() and "ctm_mcp.server.cli" in cmdline(killed["server"]):
         assert time.monotonic() < deadline, "the killed worker's server subprocess is still running"
         time.sleep(0.5)
