@@ -40,7 +40,7 @@ from .skills import reach as reach_skill
 from .skills import stop as stop_skill
 from .skills.common import free_hand, object_location
 from .skills.grasp import grasp_base_lateral
-from .skills.look import CAMERAS, CameraRig, LookResult
+from .skills.look import CameraRig, LookResult
 
 if TYPE_CHECKING:
     from pydantic import BaseModel
@@ -240,9 +240,8 @@ class KitchenRobot:
 
     def look(self, camera: str = "head", width: int = 320, height: int = 240) -> LookResult:
         """One head-camera frame of ``width`` x ``height`` (at most MAX_WIDTH x MAX_HEIGHT); raises
-        :class:`InvalidArgumentError` for a bad camera or size and :class:`RenderError` when rendering fails."""
-        if camera not in CAMERAS:
-            raise InvalidArgumentError(f"unknown camera {camera!r}; cameras: {', '.join(CAMERAS)}")
+        :class:`InvalidArgumentError` for a bad camera or size (checked by the rig) and :class:`RenderError` when
+        rendering fails."""
         try:
             return self.cameras.render(camera, width, height)
         except RobotError:

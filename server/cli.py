@@ -74,7 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="certainty a predicted success needs to execute (default 0.45, the paper's γ)")
     p.add_argument("--gate-deadline-ms", type=float, default=None, metavar="MS",
                    help="wall-clock deadline of one gate decision; on expiry it decides from the last completed "
-                        "slab (safe pass) (default 300)")
+                        "slab of this call (safe pass), or refuses with reason timeout if none completed (default "
+                        "300)")
     p.add_argument("--joint-state-hz", type=float, default=None, metavar="HZ",
                    help="rate of /robot/joint_states in sim time while anything moves (default 100, at least 50)")
     p.add_argument("--log-max-mb", type=float, default=None, metavar="MB",
