@@ -76,6 +76,10 @@ def _box(body: mujoco.MjsBody, name: str, center: tuple[float, float, float], ha
          rgba: tuple[float, float, float, float], contact: tuple[int, int] = FURNITURE_CONTACT,
          yaw: float = 0.0) -> None:
     quat = np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+    # Each box in a static body of its own (at the origin, so the geom's pose stays its world pose): MuJoCo's
+    # broadphase prunes body pairs by their bounding boxes, and one world body holding every box has a box the size
+    # of the room, so each robot link was tested against every box (bench_robot.py: mj_step 75 -> 59 µs).
+    body = body.add_body(name=name)
     body.add_geom(
         name=name, type=mujoco.mjtGeom.mjGEOM_BOX, pos=list(center), size=list(half), quat=list(quat),
         rgba=list(rgba), contype=contact[0], conaffinity=contact[1], friction=[0.8, 0.005, 0.0001],

@@ -291,10 +291,11 @@ def build_scene_update(sim: Any, stamp: S.Time) -> S.SceneUpdate:
     objects."""
     model = sim.model
     entities: list[S.SceneEntity] = []
-    # --- the kitchen: the world body's geoms, one entity per location (geom names are <location>/<part>)
+    # --- the kitchen: the static geoms, one entity per location (geom names are <location>/<part>)
     groups: dict[str, list[int]] = {}
     for g in range(model.ngeom):
-        if int(model.geom_bodyid[g]) != 0 or int(model.geom_type[g]) == _MESH:
+        # Static geometry: the world body's geoms and those of bodies welded to it (each kitchen box has its own).
+        if int(model.body_weldid[model.geom_bodyid[g]]) != 0 or int(model.geom_type[g]) == _MESH:
             continue
         name = _geom_name(model, g)
         part = name.split("/", 1)[0] if "/" in name else ("room" if name == "floor" or name.startswith("wall")
