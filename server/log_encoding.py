@@ -11,6 +11,8 @@ import math
 from collections.abc import Callable, Mapping
 from typing import Any
 
+import pydantic_core
+
 from ctm_mcp.schemas import log as S
 from ctm_mcp.schemas.jsonable import _safe_repr
 
@@ -111,16 +113,61 @@ _TYPED_MODELS: frozenset[type] = frozenset({S.JointStateMsg, S.ObjectsInfo, S.Im
                                             S.CompressedImage})
 
 
+# Models with free-form (``dict[str, Any]``) fields whose values are JSON values in practice: a call's arguments
+# (parsed from the JSON-RPC request), its result (a report's JSON dump), a gate decision's arguments. For them
+# pydantic's JSON is the same as to_jsonable's, at a tenth of the cost; a value that is not plain JSON (bytes,
+# numpy, a custom object) sends the message down the general path.
+_PLAIN_JSON_MODELS: frozenset[type] = frozenset({S.CallRecord, S.GateMsg})
+_JSON_SCALARS = (str, int, float, bool, type(None))
+
+
+def _plain_json(value: Any) -> bool:
+    """``value`` holds only dicts with str keys, lists and JSON scalars (NaN/inf allowed: written as null)."""
+    stack = [value]
+    pop, push = stack.pop, stack.extend
+    while stack:
+        v = pop()
+        t = type(v)
+        if t is dict:
+            for k in v:
+                if type(k) is not str:
+                    return False
+            push(v.values())
+        elif t is list:
+            push(v)
+        elif t not in _JSON_SCALARS:
+            return False
+    return True
+
+
+def _encode_plain(msg: Any, now: int) -> bytes | None:
+    """A :data:`_PLAIN_JSON_MODELS` message through pydantic (None: not plain JSON, take the general path)."""
+    payload = msg.model_dump(mode="python", warnings=False)
+    if not all(_plain_json(payload.get(k)) for k in ("arguments", "result")):
+        return None
+    if payload.get("timestamp", 0) is None:
+        payload["timestamp"] = {"sec": now // 1_000_000_000, "nsec": now % 1_000_000_000}
+    return pydantic_core.to_json(payload, inf_nan_mode="null")
+
+
 def encode(msg: Any, now: int, on_error: OnError) -> bytes:
     """The JSON bytes of one message logged at ``now`` (ns): a message that encodes itself (``encode_json``), a
-    typed model through pydantic, anything else through :func:`ctm_mcp.schemas.log.to_jsonable`; our messages'
-    ``timestamp`` left None is filled in."""
+    typed model through pydantic (a call record or gate decision too, when its free-form fields are plain JSON),
+    anything else through :func:`ctm_mcp.schemas.log.to_jsonable`; our messages' ``timestamp`` left None is filled
+    in."""
     encode_json = getattr(msg, "encode_json", None)  # a message that encodes itself (the 3D scene's link frames)
     if callable(encode_json):
         try:
             return encode_json()
         except Exception as exc:
             on_error(exc)
+    if type(msg) in _PLAIN_JSON_MODELS:
+        try:
+            data = _encode_plain(msg, now)
+            if data is not None:
+                return data
+        except Exception:
+            pass  # the general path below
     if type(msg) in _TYPED_MODELS:  # no free-form fields: pydantic's own JSON (NaN/inf -> null) is enough
         try:
             if getattr(msg, "timestamp", 0) is None:

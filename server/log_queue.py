@@ -39,7 +39,7 @@ NOMINAL_ITEM_BYTES = 8 * 1024
 _K_MSG, _K_OBJECTS, _K_IMAGE, _K_META, _K_FLUSH, _K_CLOSE = range(6)
 # item flags
 _F_KEEP = 1  # not telemetry: never dropped for a full queue unless past the second allowance
-_F_FLUSH = 2  # flush to the OS right after writing
+_F_FLUSH = 2  # flush to the OS right after writing (no log call sets it now: calls flush within the interval)
 _F_FORCE = 4  # a forced (full-fidelity) sample: never decimated, never stopped by the total cap
 
 

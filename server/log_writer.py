@@ -218,8 +218,9 @@ class SessionLog(LogQueue, PartWriter, Decimation):
     # ------------------------------------------------------------------------------------------------ logging
 
     def log_call(self, record: S.CallRecord) -> None:
-        """One tool call on ``/mcp/calls`` (flushed to the OS as soon as it is written; never decimated or
-        stopped by the total cap)."""
+        """One tool call on ``/mcp/calls`` (never decimated or stopped by the total cap). It reaches the OS with
+        the next chunk flush, within ``flush_interval_s`` (and at ``flush``, ``close`` and the signal handlers):
+        a flush per call cost more than the rest of an idle query's round trip."""
         with self._guard():
             try:
                 cid = record.call_id if isinstance(record, S.CallRecord) else None
@@ -227,11 +228,11 @@ class SessionLog(LogQueue, PartWriter, Decimation):
                     self._last_call_id = cid
             except Exception:
                 pass
-            self._put(_K_MSG, S.TOPIC_CALLS, record, _F_KEEP | _F_FLUSH)
+            self._put(_K_MSG, S.TOPIC_CALLS, record, _F_KEEP)
 
     def log_gate(self, msg: S.GateMsg) -> None:
-        """One gate decision on ``/ctm/gate`` (flushed as soon as written; never decimated or stopped)."""
-        self._put(_K_MSG, S.TOPIC_GATE, msg, _F_KEEP | _F_FLUSH)
+        """One gate decision on ``/ctm/gate`` (never decimated or stopped; flushed like a call record)."""
+        self._put(_K_MSG, S.TOPIC_GATE, msg, _F_KEEP)
 
     def log_joint_state(self, msg: S.JointStateMsg, *, force: bool = False) -> None:
         """One joint state on ``/robot/joint_states``. The caller picks the rate (>= 50 Hz of sim time in motion).

@@ -58,8 +58,10 @@ Durability
 Messages are written into MCAP *chunks* (lz4 or zstd compressed when available). A chunk is closed and handed to
 the OS when it reaches ``chunk_size`` bytes, every ``flush_every`` messages, within ``flush_interval_s`` (0.5 s) of
 wall time after the oldest unflushed message was logged (the writer thread sees to this even when nothing else is
-logged), and right after every ``/mcp/calls`` and ``/ctm/gate`` message. Data handed to the OS survives the process
-being killed (SIGKILL), so a kill loses at most the last ~0.5 s. Nothing is fsync'ed: a power cut can lose more.
+logged), ``/mcp/calls`` and ``/ctm/gate`` messages included (no flush per call: it cost more than the rest of an
+idle query's round trip), and at ``flush()``, ``close()`` and in the signal handlers. Data handed to the OS survives
+the process being killed (SIGKILL), so a kill loses at most the last ~0.5 s, calls included. Nothing is fsync'ed: a
+power cut can lose more.
 
 A killed process leaves a file without its summary and footer. It is still readable front to back:
 
