@@ -11,7 +11,8 @@ tool reports, and keeps the rules every client sees.
   when the skill has returned (see :class:`~ctm_mcp.server.robot_thread.RobotThread`); the e-stop is not latched,
   so the next motion runs normally.
 * Queries while a job runs are answered from the snapshot the control loop takes every ``SCENE_PERIOD_S`` of sim
-  time (flagged ``stale``); when idle they read the robot afresh on the robot thread.
+  time (flagged ``stale``); when idle, from the snapshot if the sim has not stepped since it was taken (the one at
+  the end of every job), else they read the robot afresh on the robot thread.
 * Telemetry: observers inside the sim loop log joint states every ``JOINT_PERIOD_S`` and object poses every
   ``SCENE_PERIOD_S`` of sim time while anything moves, and one of each when a job ends.
 * A motion is one typed call from the MCP boundary to the skill: its tool (:data:`ctm_mcp.robot.tools.REGISTRY`)
@@ -159,12 +160,12 @@ class Dispatcher(DispatcherViews):
     async def query_scene(self) -> T.SceneReport:
         if self._lock().locked():
             return self._scene_report(self._scene_cache, stale=True)
-        return self._scene_report(await self.thread.run(self._read_scene), stale=False)
+        return self._scene_report(await self._idle_scene(), stale=False)
 
     async def robot_state(self) -> T.RobotStateReport:
         if self._lock().locked():
             return self._robot_state_report(self._robot_state_cache, stale=True)
-        return self._robot_state_report(await self.thread.run(self._read_robot_state), stale=False)
+        return self._robot_state_report(await self._idle_robot_state(), stale=False)
 
     # ------------------------------------------------------------------------------------------- e-stop
 
@@ -230,6 +231,7 @@ class Dispatcher(DispatcherViews):
             if needs_release and self.estop_latched:  # latched while this call waited
                 raise failure(tool, "estop_latched", f"{tool} refused: the emergency stop is latched.")
             self._running = tool
+            self._jobs_started += 1  # the caches taken before this job are not current any more
             try:
                 token = JobToken()
                 on_cancel = (lambda: self._cancel(token)) if stoppable else None

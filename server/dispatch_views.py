@@ -17,6 +17,12 @@ _log = logging.getLogger("ctm_mcp.server.dispatch")
 class DispatcherViews:
     """Telemetry and reports; every attribute it uses is the :class:`Dispatcher`'s."""
 
+    #: Exclusive jobs started so far (the dispatcher counts them), and the count each cache was taken under: a
+    #: cache taken before the latest job began may be of a world that job changed.
+    _jobs_started: int = 0
+    _scene_epoch: int = -1
+    _robot_state_epoch: int = -1
+
     # --------------------------------------------------------------------------------- telemetry (robot thread)
 
     # The observers run inside the control loop: whatever goes wrong in them is logged (once) and swallowed, so
@@ -48,6 +54,7 @@ class DispatcherViews:
         self._sim_time_s = _float(robot.sim_time_s, self._sim_time_s)
         self._scene_cache = robot.scene_state()
         self._robot_state_cache = robot.robot_state()
+        self._scene_epoch = self._robot_state_epoch = self._jobs_started
         if log and self.log is not None:
             base_pose = [_float(v) for v in robot.pelvis_pose()]
             self.log.log_objects(robot.object_poses(), self._sim_time_s, base_pose=base_pose,
@@ -103,13 +110,47 @@ class DispatcherViews:
     def _read_scene(self) -> SceneState:
         scene = self.robot.scene_state()
         self._scene_cache = scene
+        self._scene_epoch = self._jobs_started
         self._sim_time_s = _float(scene.sim_time_s)
         return scene
 
     def _read_robot_state(self) -> RobotState:
         state = self.robot.robot_state()
         self._robot_state_cache = state
+        self._robot_state_epoch = self._jobs_started
         return state
+
+    # ---------------------------------------------------------------------- idle queries without the thread hop
+
+    # An idle query (no job holds the robot) may answer from the cache instead of reading the robot on its thread
+    # when the cache is current: taken since the latest job began, at the sim time the robot is at now (the sim
+    # only steps inside a job, and every job ends with a snapshot, so after a motion or a reset the next query
+    # finds it current). What the robot itself does not hold (the e-stop, busy) is read live by the reports either
+    # way. Called on the event loop with no job running, so nothing changes the world while it reads.
+
+    def _is_current(self, cache: SceneState | RobotState | None, epoch: int) -> bool:
+        if cache is None or epoch != self._jobs_started:
+            return False
+        # A robot thread that was shut down (the session is closing) answers nothing: the query then fails as the
+        # read on it would, rather than answering for a robot that is going away.
+        if getattr(getattr(self.thread, "_executor", None), "_shutdown", False):
+            return False
+        try:
+            return bool(cache.sim_time_s == self.robot.sim_time_s)
+        except Exception:  # a robot that cannot say: read it afresh
+            return False
+
+    async def _idle_scene(self) -> SceneState:
+        """The scene now, for an idle query: the cache when current, else a fresh read on the robot thread."""
+        if self._is_current(self._scene_cache, self._scene_epoch):
+            return self._scene_cache  # type: ignore[return-value]
+        return await self.thread.run(self._read_scene)
+
+    async def _idle_robot_state(self) -> RobotState:
+        """The robot state now, for an idle query (as :meth:`_idle_scene`)."""
+        if self._is_current(self._robot_state_cache, self._robot_state_epoch):
+            return self._robot_state_cache  # type: ignore[return-value]
+        return await self.thread.run(self._read_robot_state)
 
 
 __all__ = ["DispatcherViews"]
