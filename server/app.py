@@ -121,6 +121,7 @@ def _json(model: BaseModel) -> dict[str, Any]:
 
 
 def _text(sentence: str, content: dict[str, Any]) -> TextContent:
+    # json.dumps of the structured content, as the tool contract has it (ASCII, Python's float text), rendered once.
     return TextContent(type="text", text=f"{sentence}\n{json.dumps(content, separators=(',', ':'))}")
 
 
@@ -237,13 +238,25 @@ def _arg_model(name: str, args_model: type[BaseModel]) -> type[ArgModelBase]:
     return create_model(f"{name}_arguments", __base__=(args_model, _WholeArgs))
 
 
+class _OwnResults(FuncMetadata):
+    """The SDK's metadata of one of our tools, less its re-validation of our results: every handler returns a
+    ``CallToolResult`` whose structured content is the JSON dump of a report (or ``ToolFailure``) model that
+    pydantic validated when it was built, so checking it again against the output model (the SDK does, for a
+    ``CallToolResult`` that is not an error) proves nothing new. Anything else is converted the SDK's way."""
+
+    def convert_result(self, result: Any) -> Any:
+        if isinstance(result, CallToolResult):
+            return result
+        return super().convert_result(result)
+
+
 def _make_tool(dispatcher: Dispatcher, name: str, handler: Any) -> RobotTool:
     title, description, annotations = TOOL_INFO[name]
     args_model, output_model = T.TOOL_ARGS[name], T.TOOL_OUTPUTS[name]
     return RobotTool(
         fn=handler, name=name, title=title, description=description,
         parameters=args_model.model_json_schema(),
-        fn_metadata=FuncMetadata(arg_model=_arg_model(name, args_model), output_model=output_model),
+        fn_metadata=_OwnResults(arg_model=_arg_model(name, args_model), output_model=output_model),
         is_async=True, context_kwarg="ctx", annotations=annotations, dispatcher=dispatcher,
     )
 
