@@ -1,27 +1,37 @@
 """Real-time factor of a full navigate–grasp–place sequence, and where each control step's time goes.
 
-    python bench/bench_robot.py [--repeats 3] [--solver daqp-direct|daqp|proxqp]
+    python bench/bench_robot.py [--repeats 3] [--solver daqp-direct|daqp|proxqp] [--no-log-figure] [--log-all-cpus]
 
 Prints the simulated and wall time of each skill, the real-time factor of the whole sequence (best of the
 repeats), and the mean time per control step spent in MuJoCo's step, in Pinocchio, in the arm QP (per solve and
 per step) and in the rest of the controller and monitors, and the mean number of MuJoCo contacts. Runs on one core
 (the thread pools of NumPy's BLAS are limited to one thread before NumPy loads).
+
+Then the same sequence as the server runs it, side by side with the MCAP session log off and on: a
+``RobotSession`` (the robot thread, the dispatcher's telemetry observers: joint states at 100 Hz, object poses and
+the 3D scene at 20 Hz) with ``log_dir=None``, and one writing a real ``SessionLog`` (the server's options, the 3D
+scene's topics) to a temporary directory. The process is pinned to one CPU for this part (unless
+``--log-all-cpus``), so that the log's writer thread (encoding, compression, file writes) competes with the control
+loop for the same core, as it does on a loaded machine. Prints both real-time factors and the log's share of the
+motion wall time, (wall_on − wall_off) / wall_on, best of the repeats each.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 
 for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(var, "1")
 
-import time  # noqa: E402
+import tempfile
+import time
+from pathlib import Path
 
-import numpy as np  # noqa: E402
-
-from ctm_mcp.robot import KitchenRobot  # noqa: E402
-from ctm_mcp.robot.control.arm_qp import DEFAULT_SOLVER, ArmInverseDynamicsQP  # noqa: E402
+import numpy as np
+from ctm_mcp.robot import KitchenRobot
+from ctm_mcp.robot.control.arm_qp import DEFAULT_SOLVER, ArmInverseDynamicsQP
 
 SEQUENCE = (("navigate", {"target": "table"}), ("grasp", {"object": "coke"}),
             ("navigate", {"target": "user"}), ("place", {"location": "user"}))
@@ -49,6 +59,48 @@ def run_once(solver: str) -> dict:
     }
 
 
+def run_session(log_dir: Path | None) -> dict:
+    """The sequence through a ``RobotSession`` (what the server runs): each skill a call on the robot thread, the
+    telemetry observers installed; the MCAP session log written to ``log_dir`` (None: no log). The wall time is the
+    motions' (the log is closed, and its tail flushed, after the clock stops)."""
+    from ctm_mcp.server.session import RobotSession
+
+    session = RobotSession.open(scene="coke on table, pepsi on table", seed=0, log_dir=log_dir,
+                                log_options={"idle_hz": 5.0})   # the server's default --log-idle-hz
+    try:
+        robot = session.robot
+        sim0 = session.thread.call(lambda: robot.sim_time_s)
+        wall0 = time.perf_counter()
+        for name, kwargs in SEQUENCE:
+            outcome = session.thread.call(functools.partial(getattr(robot, name), **kwargs))
+            if not outcome.success:
+                raise RuntimeError(f"{name} {kwargs}: {outcome.reason.value} (the figure needs the whole sequence)")
+        wall = time.perf_counter() - wall0
+        sim = session.thread.call(lambda: robot.sim_time_s) - sim0
+    finally:
+        session.close()
+    log = session.log
+    size = sum(p.stat().st_size for p in log.paths) if log is not None else 0
+    return {"wall_s": wall, "sim_s": sim, "log_bytes": size, "dropped": log.dropped if log is not None else 0}
+
+
+def log_on_off(repeats: int, one_cpu: bool = True) -> tuple[dict, dict]:
+    """Best of ``repeats`` each, the log off and on interleaved (so that a slow stretch of the machine hits
+    both); pinned to one CPU unless ``one_cpu`` is false."""
+    cpus = os.sched_getaffinity(0)
+    if one_cpu:
+        os.sched_setaffinity(0, {min(cpus)})
+    try:
+        off, on = [], []
+        with tempfile.TemporaryDirectory(prefix="bench_robot_log_") as tmp:
+            for i in range(repeats):
+                off.append(run_session(None))
+                on.append(run_session(Path(tmp) / f"run{i}"))
+    finally:
+        os.sched_setaffinity(0, cpus)
+    return min(off, key=lambda r: r["wall_s"]), min(on, key=lambda r: r["wall_s"])
+
+
 def qp_wrapper_cost(repeats: int = 3000) -> dict[str, float]:
     """One arm QP solved through qpsolvers (daqp, proxqp) and through DAQP's own binding, µs per solve."""
     rng = np.random.default_rng(0)
@@ -70,6 +122,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--solver", default=DEFAULT_SOLVER)
+    parser.add_argument("--no-log-figure", action="store_true", help="skip the session log on/off comparison")
+    parser.add_argument("--log-all-cpus", action="store_true",
+                        help="run the log on/off comparison on every CPU the process may use, not pinned to one")
     args = parser.parse_args()
     runs = [run_once(args.solver) for _ in range(args.repeats)]
     best = min(runs, key=lambda r: r["wall_s"])
@@ -94,6 +149,17 @@ def main() -> None:
     print("\none arm QP (14 variables), µs per solve:")
     for solver, us in qp_wrapper_cost().items():
         print(f"  {solver:<16} {us:6.1f}")
+    if args.no_log_figure:
+        return
+    off, on = log_on_off(args.repeats, one_cpu=not args.log_all_cpus)
+    cpus = f"{len(os.sched_getaffinity(0))} CPUs" if args.log_all_cpus else "one CPU"
+    print(f"\nthrough a RobotSession (robot thread, telemetry observers), {cpus}, best of {args.repeats}:")
+    print(f"  {'MCAP log':<10} {'sim s':>7} {'wall s':>7} {'× real time':>11} {'log MB':>7}")
+    for label, r in (("off", off), ("on", on)):
+        print(f"  {label:<10} {r['sim_s']:7.2f} {r['wall_s']:7.2f} {r['sim_s'] / r['wall_s']:11.1f} "
+              f"{r['log_bytes'] / 1e6:7.2f}")
+    share = (on["wall_s"] - off["wall_s"]) / on["wall_s"]
+    print(f"  MCAP logging share of the motion wall time: {share * 100:.1f} % (dropped items: {on['dropped']})")
 
 
 if __name__ == "__main__":
