@@ -32,8 +32,9 @@ the load average before and after. Nothing here is part of the test suite.
 the e-stop latched), driven by the SDK's in-memory ``Client(server)``. First an A/B, alternated round by round, of
 the same call with one cost taken away at a time by patching this process's objects (no server file is changed):
 no ``/mcp/calls`` record (``dispatcher.log = None``), no robot-thread hop (the dispatcher's lock reads as held, so
-the query is answered from the snapshot on the event loop), no server-side re-validation of the result against the
-output model, no client-side jsonschema check; then the time of each stage (p50 wall per call, and the thread's CPU
+the query is answered from the snapshot on the event loop, as an idle one is whenever the cache is current), no
+server-side re-validation of the result against the output model (ours already skips it: the same either way), no
+client-side jsonschema check; then the time of each stage (p50 wall per call, and the thread's CPU
 time for the robot and log-writer threads), from wrappers put around the server's functions. Stages whose function
 is not found (the code moved) are listed and skipped. In one process the client, the server and their threads share
 one GIL, so the figures say where the time goes, not what a stdio client sees.
@@ -195,8 +196,9 @@ async def _bench(args: argparse.Namespace, tmp: Path) -> int:
                 r99 = f"{pct(ours, 99) / pct(v, 99):.2f}x"
             print(f"{label:<27}{s:<13}{sizes[label, s]:>7}{statistics.median(v):>9.3f}{pct(v, 99):>9.3f}"
                   f"{statistics.fmean(v):>8.3f}   {ratio:>13}{spread:>18}{r99:>7}")
-    print(f"ratio: ours p50 / this server's p50 (target for ours / bare: <= 1.2x); per block: the same ratio in each "
-          f"of {blocks} blocks of {n // blocks} rounds (min-max); p99: ours p99 / this p99. "
+    print(f"ratio: ours p50 / this server's p50 (target for ours / bare: <= 1.2x; ours / bare+schema is our own code, "
+          f"ours / bare also counts the SDK's and the client's work on the outputSchema); per block: the same ratio "
+          f"in each of {blocks} blocks of {n // blocks} rounds (min-max); p99: ours p99 / this p99. "
           f"Load average (1, 5, 15 min) before {load_before}, after {load_after}; {os.cpu_count()} CPUs.")
     return 0
 
@@ -213,8 +215,9 @@ STAGES = [
     ("ctm_mcp.server.dispatch", "Dispatcher.query_scene", "  Dispatcher.query_scene"),
     ("ctm_mcp.server.dispatch", "Dispatcher.robot_state", "  Dispatcher.robot_state"),
     ("ctm_mcp.server.robot_thread", "RobotThread.run", "    RobotThread.run (hop + robot read)"),
-    ("ctm_mcp.server.dispatch", "Dispatcher._read_scene", "      robot thread: _read_scene"),
-    ("ctm_mcp.server.dispatch", "Dispatcher._read_robot_state", "      robot thread: _read_robot_state"),
+    ("ctm_mcp.server.dispatch", "Dispatcher._read_scene", "      robot thread: _read_scene (cache not current)"),
+    ("ctm_mcp.server.dispatch", "Dispatcher._read_robot_state",
+     "      robot thread: _read_robot_state (cache not current)"),
     ("ctm_mcp.server.dispatch", "Dispatcher._scene_report", "    SceneReport model"),
     ("ctm_mcp.server.dispatch", "Dispatcher._robot_state_report", "    RobotStateReport model"),
     ("ctm_mcp.server.app", "_sentence", "  sentence"),
@@ -222,15 +225,15 @@ STAGES = [
     ("ctm_mcp.server.app", "_json", "    model_dump(mode=json)"),
     ("ctm_mcp.server.app", "_text", "    text block (json.dumps)"),
     ("mcp.server.mcpserver.utilities.func_metadata", "FuncMetadata.convert_result",
-     "  SDK: result re-validated against the output model"),
+     "  SDK: convert_result (ours skips the re-validation)"),
     ("ctm_mcp.server.dispatch", "Dispatcher.motion", "  Dispatcher.motion (the refusal)"),
     ("ctm_mcp.server.app", "_validation_failure", "  ToolFailure from the ValidationError"),
     ("ctm_mcp.server.app", "error_result", "  error_result"),
     ("ctm_mcp.server.dispatch", "Dispatcher.end_call", "  end_call (CallRecord + log_call)"),
     ("ctm_mcp.server.log_writer", "SessionLog.log_call", "    log_call (enqueue, wake the writer)"),
     ("ctm_mcp.server.log_writer", "SessionLog._process", "writer thread: one record, whole"),
-    ("ctm_mcp.server.log_writer", "encode", "  encode (to_jsonable + dumps)"),
-    ("ctm_mcp.server.log_parts", "PartWriter._flush_part", "  flush the chunk (per /mcp/calls record)"),
+    ("ctm_mcp.server.log_writer", "encode", "  encode (pydantic; to_jsonable if not plain JSON)"),
+    ("ctm_mcp.server.log_parts", "PartWriter._flush_part", "  flush the chunk (on the timer, not per record)"),
 ]
 
 
