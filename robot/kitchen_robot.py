@@ -337,8 +337,14 @@ class KitchenRobot:
         t = motion_tool(tool) if isinstance(tool, str) else tool
         return t.bind(self, t.parse(arguments))
 
+    def precheck(self, call: MotionCall) -> SkillOutcome | None:
+        """The call's preconditions, checked exactly before anything asks the gate: None when the call can be tried,
+        else the ``infeasible`` outcome that refuses it (hand full or empty, not at the location, outside the room
+        or the arm's reach, no path, no IK, already held). Reads the world and changes nothing."""
+        return call.tool.check(self, call)
+
     def run(self, call: MotionCall, *, progress: Progress | None = None) -> SkillOutcome:
-        """Run a bound call's skill."""
+        """Run a bound call's skill (which checks the preconditions again: a refused call moves nothing)."""
         return call.tool.run(self, call, progress)
 
     def sense(self, call: MotionCall, audio: np.ndarray | None = None) -> SensorFrame:

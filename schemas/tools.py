@@ -300,8 +300,15 @@ class AssessReport(_Report):
     tool: str
     arguments: dict[str, Any]
     decision: Literal["execute", "refuse"] = Field(description="What the gate would do with the call now.")
+    source: Literal["gate", "checks"] = Field(
+        "gate", description="'checks': the robot's exact precondition checks refuse the call (infeasible: the "
+        "reason and message say why) and the thinking layer is not asked; 'gate': the CTM's verdict.")
+    reason: str | None = Field(None, description="For source 'checks': the infeasible reason (hand_full, "
+                               "not_at_location, unreachable, ...).")
+    message: str = ""
     predicted: OutcomeClass
-    p_success: float = Field(description="The CTM's probability that the call succeeds.")
+    p_success: float = Field(description="The CTM's probability that the call succeeds (0 when the checks refuse "
+                             "it).")
     certainty: float
     epsilon: float
     gamma: float

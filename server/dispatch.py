@@ -46,7 +46,7 @@ from ctm_mcp.schemas.vocabulary import MOTION_TOOLS
 from ctm_mcp.server.failures import ToolRejection, failure, outcome_failure_code, robot_error_failure
 from ctm_mcp.server.dispatch_views import DispatcherViews
 from ctm_mcp.server.foxglove_scene import FoxgloveScene
-from ctm_mcp.server.gate import GateUnavailableError, GateVerdict, MotionGate, NoGate
+from ctm_mcp.server.gate import GateUnavailableError, MotionGate, NoGate, checks_assessment
 from ctm_mcp.server.jobs import (
     CallTrace,
     JobToken,
@@ -287,12 +287,16 @@ class Dispatcher(DispatcherViews):
         try:
             # Names and numbers are checked first, once: an unknown object is an unknown_target error, not a verdict.
             call = self.robot.bind(tool, args)
-            out.verdict = self.gate.decide(call_id, call, self.robot)
-            if out.verdict is not None and out.verdict.refuses:
-                out.refused = True
-            else:
-                out.outcome = self.robot.run(call, progress=bridge.from_robot)
-                damp_if_halted(self.robot, out.outcome)
+            # The preconditions are exact and cheap: an infeasible call is refused by them, moves nothing and never
+            # becomes a gate decision. The gate judges only calls that can be tried.
+            out.outcome = self.robot.precheck(call)
+            if out.outcome is None:
+                out.verdict = self.gate.decide(call_id, call, self.robot)
+                if out.verdict is not None and out.verdict.refuses:
+                    out.refused = True
+                else:
+                    out.outcome = self.robot.run(call, progress=bridge.from_robot)
+                    damp_if_halted(self.robot, out.outcome)
         except Exception as exc:  # RobotError subclasses, and bugs: reported, the server carries on
             out.error = exc
             self._hold_still_after(tool.name, exc)
@@ -337,7 +341,7 @@ class Dispatcher(DispatcherViews):
         except Exception as exc:
             raise failure(T.TOOL_ASSESS, "invalid_arguments", f"invalid arguments for {args.tool}: {exc}") from None
 
-        def job(token: JobToken) -> GateVerdict:
+        def job(token: JobToken) -> T.AssessReport:
             from ctm_mcp.robot import InvalidArgumentError, UnknownTargetError
 
             try:
@@ -346,15 +350,16 @@ class Dispatcher(DispatcherViews):
                 raise failure(T.TOOL_ASSESS, "unknown_target", str(exc)) from None
             except InvalidArgumentError as exc:
                 raise failure(T.TOOL_ASSESS, "invalid_arguments", str(exc)) from None
+            refusal = self.robot.precheck(call)
+            if refusal is not None:
+                return checks_assessment(call, refusal, float(getattr(self.gate, "gamma", 0.0)))
             try:
-                return self.gate.assess(call, self.robot)
+                return self.gate.assess(call, self.robot).assessment()
             except GateUnavailableError as exc:
                 raise failure(T.TOOL_ASSESS, "not_available", str(exc),
                               hint="Start the server with --gate on or --gate shadow.") from None
 
-        verdict: GateVerdict = await self._exclusive_job(T.TOOL_ASSESS, args.wait, job, stoppable=False,
-                                                         needs_release=False)
-        return verdict.assessment()
+        return await self._exclusive_job(T.TOOL_ASSESS, args.wait, job, stoppable=False, needs_release=False)
 
     def last_trace(self) -> dict[str, Any] | None:
         """The latest gate decision with its per-slab trace and, once known, the call's outcome."""

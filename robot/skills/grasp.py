@@ -62,63 +62,83 @@ def grasp_base_lateral(hand: str, object_lateral_m: float) -> float:
     return object_lateral_m - side(hand) * NOMINAL_OBJECT_IN_BASE_M[1]
 
 
+def plan_grasp(sim: Simulation, obj: str, hand: str = "auto"):
+    """The grasp's preconditions, checked before anything moves, and its plan: raises :class:`SkillFailed` with an
+    infeasible reason (``already_held``, ``hand_full``, ``unreachable``, ``not_at_location``, ``no_path``,
+    ``no_ik``) when the call cannot be made. Reads the world and changes nothing, so the robot layer checks a call
+    with it before the gate sees it (:func:`check_grasp`)."""
+    if obj in sim.held.values():
+        which = next(h for h, o in sim.held.items() if o == obj)
+        raise SkillFailed(Reason.ALREADY_HELD, f"{obj} is already in the {which} hand")
+    chosen = free_hand(sim, hand)
+    if chosen is None:
+        raise SkillFailed(Reason.HAND_FULL, f"the {hand} hand is full; place what it holds first"
+                          if hand != "auto" else "both hands are full; place something first")
+    where = object_location(sim, obj)
+    here = location_of_base(sim)
+    if where is None:
+        raise SkillFailed(Reason.UNREACHABLE, f"{obj} is not on any surface the robot can reach")
+    loc = LOCATIONS[where]
+    if loc.is_bin:
+        raise SkillFailed(Reason.UNREACHABLE, f"{obj} is inside the trash can, out of the hand's reach")
+    if here != where:
+        raise SkillFailed(Reason.NOT_AT_LOCATION,
+                          f"{obj} is on the {where} but the robot is " + (f"at the {here}" if here else
+                                                                       "not at any location")
+                          + f"; call move_to with target '{where}' or '{obj}' first")
+    pos = sim.object_position(obj)
+    coords = surface_coords(loc, pos)
+    base_lateral = grasp_base_lateral(chosen, coords.lateral_m)
+    if abs(base_lateral) > lateral_limit(where) + 0.1:
+        raise SkillFailed(Reason.UNREACHABLE, f"{obj} is too close to the end of the {where} to stand before")
+    work = standoff_pose(loc, base_lateral, WORK_STANDOFF_M).as_array()
+    aligned = standoff_pose(loc, base_lateral, STANDOFF_M).as_array()
+    start = sim.base_pose()
+    if not (sim.close_floor.segment_free(start[:2], aligned[:2])
+            and sim.close_floor.segment_free(aligned[:2], work[:2])):
+        raise SkillFailed(Reason.NO_PATH, f"the robot cannot step in front of the {obj}")
+
+    R = rot_z(loc.approach_yaw_rad)
+    grasp_z = max(float(pos[2]), loc.height_m + MIN_GRASP_HEIGHT_M)
+    grasp_p = np.array([pos[0], pos[1], grasp_z]) - R @ palm_offset(sim.scene.objects[obj].kind, chosen)
+    T_grasp = pin.SE3(R, grasp_p)
+    T_pre = pin.SE3(R, grasp_p - R @ np.array([APPROACH_M, 0.0, 0.0]))
+    T_lift = pin.SE3(R, grasp_p + np.array([0.0, 0.0, LIFT_M]))
+    T_ready = base_frame_pose(aligned, np.array([READY_IN_BASE_M, -side(chosen) * 0.2]),
+                              loc.height_m + READY_HEIGHT_M)
+    # Check every pose is reachable before anything moves.
+    reach = float(np.linalg.norm(grasp_p - shoulder_position(sim, chosen, work)))
+    try:
+        q_ready = solve_hand_ik(sim, chosen, T_ready, base_pose=aligned)
+        for T in (T_pre, T_grasp, T_lift):
+            solve_hand_ik(sim, chosen, T, base_pose=work)
+    except IKFailed as exc:
+        if reach > ARM_REACH_M:
+            raise SkillFailed(Reason.UNREACHABLE, f"{obj} is {reach:.2f} m from the {chosen} shoulder, beyond "
+                              f"the arm's {ARM_REACH_M:.2f} m reach", reach) from exc
+        raise SkillFailed(Reason.NO_IK, f"no arm configuration reaches {obj} with the {chosen} hand: {exc}",
+                          exc.position_error_m) from exc
+
+    return chosen, where, aligned, work, q_ready, T_pre, T_grasp, T_lift
+
+
+def check_grasp(sim: Simulation, obj: str, hand: str = "auto") -> SkillOutcome | None:
+    """None when the grasp can be tried; else the infeasible outcome that refuses it (nothing moves)."""
+    try:
+        plan_grasp(sim, obj, hand)
+    except SkillFailed as exc:
+        return SkillOutcome("grasp", False, exc.reason, exc.message, final_error=exc.error)
+    return None
+
+
 def grasp(sim: Simulation, obj: str, hand: str = "auto", progress: Progress | None = None) -> SkillOutcome:
     def report(fraction: float, message: str) -> None:
         if progress:
             progress(fraction, message)
 
     def body() -> SkillOutcome:
-        if obj in sim.held.values():
-            which = next(h for h, o in sim.held.items() if o == obj)
-            raise SkillFailed(Reason.ALREADY_HELD, f"{obj} is already in the {which} hand")
-        chosen = free_hand(sim, hand)
-        if chosen is None:
-            raise SkillFailed(Reason.HAND_FULL, f"the {hand} hand is full; place what it holds first"
-                              if hand != "auto" else "both hands are full; place something first")
-        where = object_location(sim, obj)
-        here = location_of_base(sim)
-        if where is None:
-            raise SkillFailed(Reason.UNREACHABLE, f"{obj} is not on any surface the robot can reach")
-        loc = LOCATIONS[where]
-        if loc.is_bin:
-            raise SkillFailed(Reason.UNREACHABLE, f"{obj} is inside the trash can, out of the hand's reach")
-        if here != where:
-            raise SkillFailed(Reason.NOT_AT_LOCATION,
-                              f"{obj} is on the {where} but the robot is " + (f"at the {here}" if here else
-                                                                           "not at any location")
-                              + f"; call move_to with target '{where}' or '{obj}' first")
-        pos = sim.object_position(obj)
-        coords = surface_coords(loc, pos)
-        base_lateral = grasp_base_lateral(chosen, coords.lateral_m)
-        if abs(base_lateral) > lateral_limit(where) + 0.1:
-            raise SkillFailed(Reason.UNREACHABLE, f"{obj} is too close to the end of the {where} to stand before")
-        work = standoff_pose(loc, base_lateral, WORK_STANDOFF_M).as_array()
-        aligned = standoff_pose(loc, base_lateral, STANDOFF_M).as_array()
+        chosen, where, aligned, work, q_ready, T_pre, T_grasp, T_lift = plan_grasp(sim, obj, hand)
         start = sim.base_pose()
-        if not (sim.close_floor.segment_free(start[:2], aligned[:2])
-                and sim.close_floor.segment_free(aligned[:2], work[:2])):
-            raise SkillFailed(Reason.NO_PATH, f"the robot cannot step in front of the {obj}")
-
-        R = rot_z(loc.approach_yaw_rad)
-        grasp_z = max(float(pos[2]), loc.height_m + MIN_GRASP_HEIGHT_M)
-        grasp_p = np.array([pos[0], pos[1], grasp_z]) - R @ palm_offset(sim.scene.objects[obj].kind, chosen)
-        T_grasp = pin.SE3(R, grasp_p)
-        T_pre = pin.SE3(R, grasp_p - R @ np.array([APPROACH_M, 0.0, 0.0]))
-        T_lift = pin.SE3(R, grasp_p + np.array([0.0, 0.0, LIFT_M]))
-        T_ready = base_frame_pose(aligned, np.array([READY_IN_BASE_M, -side(chosen) * 0.2]),
-                                  loc.height_m + READY_HEIGHT_M)
-        # Check every pose is reachable before anything moves.
-        reach = float(np.linalg.norm(grasp_p - shoulder_position(sim, chosen, work)))
-        try:
-            q_ready = solve_hand_ik(sim, chosen, T_ready, base_pose=aligned)
-            for T in (T_pre, T_grasp, T_lift):
-                solve_hand_ik(sim, chosen, T, base_pose=work)
-        except IKFailed as exc:
-            if reach > ARM_REACH_M:
-                raise SkillFailed(Reason.UNREACHABLE, f"{obj} is {reach:.2f} m from the {chosen} shoulder, beyond "
-                                  f"the arm's {ARM_REACH_M:.2f} m reach", reach) from exc
-            raise SkillFailed(Reason.NO_IK, f"no arm configuration reaches {obj} with the {chosen} hand: {exc}",
-                              exc.position_error_m) from exc
 
         sim.contact_policy = ContactPolicy(grasp_target=obj)
         report(0.05, "aligning with the object")

@@ -18,6 +18,54 @@ from .common import SkillFailed, run_skill
 from .posture import travel_posture
 
 
+def plan_navigation(sim: Simulation, goal: Pose2D) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    """The drive's preconditions and its waypoints: raises :class:`SkillFailed` with ``unreachable`` (outside the
+    room) or ``no_path`` before anything moves. A goal inside furniture is not refused here (see :func:`navigate`).
+    Reads the world and changes nothing (:func:`check_navigation`)."""
+    floor = sim.floor
+    start = sim.base_pose()
+    target = goal.as_array()
+    if not floor.in_room(target[:2]):
+        raise SkillFailed(Reason.UNREACHABLE, f"({goal.x_m:.2f}, {goal.y_m:.2f}) is outside the kitchen")
+    waypoints: list[np.ndarray] = []
+    here = start[:2]
+    if not floor.is_free(here):
+        # Standing close to furniture (after a collision): first back straight out to the nearest free floor,
+        # which lies directly away from what it touches; the contact monitor still guards the move.
+        escape = floor.nearest_free(here)
+        if escape is None:
+            raise SkillFailed(Reason.NO_PATH, "the robot is boxed in and cannot back away")
+        waypoints.append(np.array([escape[0], escape[1], start[2]]))
+        here = escape
+    end = target[:2]
+    inside = not floor.is_free(end)
+    if inside:
+        end = floor.nearest_free(end)
+        if end is None:
+            raise SkillFailed(Reason.NO_PATH, "no free floor near the goal")
+    path = floor.plan(here, end)
+    if path is None:
+        raise SkillFailed(Reason.NO_PATH, f"no collision-free path to ({goal.x_m:.2f}, {goal.y_m:.2f})")
+    points = list(path[1:]) + ([target[:2]] if inside else [])
+    # Turn toward the goal heading gradually, in proportion to the distance covered.
+    covered = np.cumsum([float(np.linalg.norm(b - a)) for a, b in zip([here, *points[:-1]], points)])
+    total = max(float(covered[-1]), 1e-9)
+    dyaw = wrap_angle(target[2] - start[2])
+    for point, s in zip(points, covered):
+        waypoints.append(np.array([point[0], point[1], start[2] + dyaw * s / total]))
+    waypoints[-1][2] = start[2] + dyaw
+    return start, target, waypoints
+
+
+def check_navigation(sim: Simulation, goal: Pose2D) -> SkillOutcome | None:
+    """None when the drive can be tried; else the infeasible outcome that refuses it (nothing moves)."""
+    try:
+        plan_navigation(sim, goal)
+    except SkillFailed as exc:
+        return SkillOutcome("navigate", False, exc.reason, exc.message, final_error=exc.error)
+    return None
+
+
 def navigate(sim: Simulation, goal: Pose2D, progress: Progress | None = None) -> SkillOutcome:
     """Drive to ``goal``: arms to their travel posture, then along an A* path around the furniture.
 
@@ -28,38 +76,7 @@ def navigate(sim: Simulation, goal: Pose2D, progress: Progress | None = None) ->
     """
 
     def body() -> SkillOutcome:
-        floor = sim.floor
-        start = sim.base_pose()
-        target = goal.as_array()
-        if not floor.in_room(target[:2]):
-            raise SkillFailed(Reason.UNREACHABLE, f"({goal.x_m:.2f}, {goal.y_m:.2f}) is outside the kitchen")
-        waypoints: list[np.ndarray] = []
-        here = start[:2]
-        if not floor.is_free(here):
-            # Standing close to furniture (after a collision): first back straight out to the nearest free floor,
-            # which lies directly away from what it touches; the contact monitor still guards the move.
-            escape = floor.nearest_free(here)
-            if escape is None:
-                raise SkillFailed(Reason.NO_PATH, "the robot is boxed in and cannot back away")
-            waypoints.append(np.array([escape[0], escape[1], start[2]]))
-            here = escape
-        end = target[:2]
-        inside = not floor.is_free(end)
-        if inside:
-            end = floor.nearest_free(end)
-            if end is None:
-                raise SkillFailed(Reason.NO_PATH, "no free floor near the goal")
-        path = floor.plan(here, end)
-        if path is None:
-            raise SkillFailed(Reason.NO_PATH, f"no collision-free path to ({goal.x_m:.2f}, {goal.y_m:.2f})")
-        points = list(path[1:]) + ([target[:2]] if inside else [])
-        # Turn toward the goal heading gradually, in proportion to the distance covered.
-        covered = np.cumsum([float(np.linalg.norm(b - a)) for a, b in zip([here, *points[:-1]], points)])
-        total = max(float(covered[-1]), 1e-9)
-        dyaw = wrap_angle(target[2] - start[2])
-        for point, s in zip(points, covered):
-            waypoints.append(np.array([point[0], point[1], start[2] + dyaw * s / total]))
-        waypoints[-1][2] = start[2] + dyaw
+        start, target, waypoints = plan_navigation(sim, goal)
         travel_posture(sim)
         error = move_base(sim, [start] + waypoints, progress)
         yaw_error = abs(wrap_angle(sim.base_pose()[2] - target[2]))

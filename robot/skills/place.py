@@ -37,54 +37,70 @@ PALM_DEPTHS_M = (0.03, 0.015, 0.045)   # where the palm ends, measured in from t
 SPOT_GAP_M = 0.06
 
 
+def plan_place(sim: Simulation, location: str, hand: str = "auto"):
+    """The place's preconditions, checked before anything moves, and its plan: raises :class:`SkillFailed` with an
+    infeasible reason (``hand_empty``, ``not_at_location``, ``unreachable``: no free spot within reach) when the
+    call cannot be made. Reads the world and changes nothing (:func:`check_place`)."""
+    chosen = holding_hand(sim, hand)
+    if chosen is None:
+        raise SkillFailed(Reason.HAND_EMPTY, f"the {hand} hand holds nothing; grasp something first"
+                          if hand != "auto" else "the robot holds nothing; grasp something first")
+    obj = sim.held[chosen]
+    assert obj is not None
+    loc = LOCATIONS[location]
+    here = location_of_base(sim)
+    if here != location:
+        raise SkillFailed(Reason.NOT_AT_LOCATION,
+                          f"the robot is {'at the ' + here if here else 'not at any location'}; "
+                          f"call move_to with target '{location}' first")
+    kind = sim.scene.objects[obj].kind
+    # Where the object sits in the palm now (the grasp may have let it shift): keep that offset.
+    palm = sim.palm_pose(chosen)
+    held_in_palm = palm.rotation.T @ (sim.object_position(obj) - palm.translation)
+    R = rot_z(loc.approach_yaw_rad)
+    bottom = loc.height_m + (DROP_ABOVE_RIM_M if loc.is_bin else ABOVE_M)
+    start = sim.base_pose()
+    plan = None
+    for spot in _free_spots(sim, loc, obj, chosen, float(held_in_palm[0])):
+        base_lateral = grasp_base_lateral(chosen, surface_coords(loc, spot).lateral_m)
+        work = standoff_pose(loc, base_lateral, WORK_STANDOFF_M).as_array()
+        aligned = standoff_pose(loc, base_lateral, STANDOFF_M).as_array()
+        if not (sim.close_floor.segment_free(start[:2], aligned[:2])
+                and sim.close_floor.segment_free(aligned[:2], work[:2])):
+            continue
+        object_target = np.array([spot[0], spot[1], bottom + kind.half_height_m])
+        T_above = pin.SE3(R, object_target - R @ held_in_palm)
+        # Lower until the object touches, but never so low that the palm itself would reach the surface.
+        down_z = max(T_above.translation[2] - LOWER_M, loc.height_m + MIN_GRASP_HEIGHT_M - 0.004)
+        T_down = pin.SE3(R, np.array([*T_above.translation[:2], down_z]))
+        try:
+            for T in (T_above,) if loc.is_bin else (T_above, T_down):
+                solve_hand_ik(sim, chosen, T, base_pose=work)
+        except IKFailed:
+            continue
+        plan = (spot, work, aligned, T_above, T_down)
+        break
+    if plan is None:
+        raise SkillFailed(Reason.UNREACHABLE, f"no free spot on the {location} within the {chosen} hand's reach")
+    return chosen, obj, loc, R, start, plan
+
+
+def check_place(sim: Simulation, location: str, hand: str = "auto") -> SkillOutcome | None:
+    """None when the place can be tried; else the infeasible outcome that refuses it (nothing moves)."""
+    try:
+        plan_place(sim, location, hand)
+    except SkillFailed as exc:
+        return SkillOutcome("place", False, exc.reason, exc.message, final_error=exc.error)
+    return None
+
+
 def place(sim: Simulation, location: str, hand: str = "auto", progress: Progress | None = None) -> SkillOutcome:
     def report(fraction: float, message: str) -> None:
         if progress:
             progress(fraction, message)
 
     def body() -> SkillOutcome:
-        chosen = holding_hand(sim, hand)
-        if chosen is None:
-            raise SkillFailed(Reason.HAND_EMPTY, f"the {hand} hand holds nothing; grasp something first"
-                              if hand != "auto" else "the robot holds nothing; grasp something first")
-        obj = sim.held[chosen]
-        assert obj is not None
-        loc = LOCATIONS[location]
-        here = location_of_base(sim)
-        if here != location:
-            raise SkillFailed(Reason.NOT_AT_LOCATION,
-                              f"the robot is {'at the ' + here if here else 'not at any location'}; "
-                              f"call move_to with target '{location}' first")
-        kind = sim.scene.objects[obj].kind
-        # Where the object sits in the palm now (the grasp may have let it shift): keep that offset.
-        palm = sim.palm_pose(chosen)
-        held_in_palm = palm.rotation.T @ (sim.object_position(obj) - palm.translation)
-        R = rot_z(loc.approach_yaw_rad)
-        bottom = loc.height_m + (DROP_ABOVE_RIM_M if loc.is_bin else ABOVE_M)
-        start = sim.base_pose()
-        plan = None
-        for spot in _free_spots(sim, loc, obj, chosen, float(held_in_palm[0])):
-            base_lateral = grasp_base_lateral(chosen, surface_coords(loc, spot).lateral_m)
-            work = standoff_pose(loc, base_lateral, WORK_STANDOFF_M).as_array()
-            aligned = standoff_pose(loc, base_lateral, STANDOFF_M).as_array()
-            if not (sim.close_floor.segment_free(start[:2], aligned[:2])
-                    and sim.close_floor.segment_free(aligned[:2], work[:2])):
-                continue
-            object_target = np.array([spot[0], spot[1], bottom + kind.half_height_m])
-            T_above = pin.SE3(R, object_target - R @ held_in_palm)
-            # Lower until the object touches, but never so low that the palm itself would reach the surface.
-            down_z = max(T_above.translation[2] - LOWER_M, loc.height_m + MIN_GRASP_HEIGHT_M - 0.004)
-            T_down = pin.SE3(R, np.array([*T_above.translation[:2], down_z]))
-            try:
-                for T in (T_above,) if loc.is_bin else (T_above, T_down):
-                    solve_hand_ik(sim, chosen, T, base_pose=work)
-            except IKFailed:
-                continue
-            plan = (spot, work, aligned, T_above, T_down)
-            break
-        if plan is None:
-            raise SkillFailed(Reason.UNREACHABLE, f"no free spot on the {location} within the {chosen} hand's reach")
-        spot, work, aligned, T_above, T_down = plan
+        chosen, obj, loc, R, start, (spot, work, aligned, T_above, T_down) = plan_place(sim, location, hand)
 
         report(0.05, "aligning with the spot")
         if np.linalg.norm(aligned[:2] - start[:2]) > 0.01 or abs(aligned[2] - start[2]) > 0.02:

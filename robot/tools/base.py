@@ -7,11 +7,12 @@ A :class:`MotionTool` has
   (move the base, pick up, put down), its MCP title and description;
 * :meth:`~MotionTool.bind`: the arguments validated against the world, once, into a typed :class:`MotionCall`
   (unknown names raise ``UnknownTargetError`` here, before anything asks the gate);
+* :meth:`~MotionTool.check`: the call's preconditions (hand, location, reach, room), checked exactly before the
+  gate sees the call; an infeasible call is refused by them and never reaches the gate;
 * :meth:`~MotionTool.run`: the call's skill on the robot;
 * :meth:`~MotionTool.encode`: its part of the gate's call encoding (``robot/sensors.py``, :func:`call_features`);
 * :meth:`~MotionTool.symbolic` and :meth:`~MotionTool.successors`: what it does in the symbolic world of the
   evaluation's executor and plan search (:mod:`ctm_mcp.robot.tools.symbolic`);
-* :meth:`~MotionTool.random_arguments`: the deliberately random calls the gate's data generator tries.
 
 The dispatcher, the sensors, the re-run of a log, the data generator and the symbolic executor go through the
 registry (:data:`ctm_mcp.robot.tools.REGISTRY`). Adding a motion tool: its name in the vocabulary
@@ -116,6 +117,11 @@ class MotionTool(ABC):
         ``InvalidArgumentError`` before anything changes."""
 
     @abstractmethod
+    def check(self, robot: KitchenRobot, call: Any) -> SkillOutcome | None:
+        """The call's preconditions, exactly as its skill checks them before moving: None when it can be tried,
+        else the ``infeasible`` outcome that refuses it. Changes nothing."""
+
+    @abstractmethod
     def run(self, robot: KitchenRobot, call: Any, progress: Progress | None = None) -> SkillOutcome:
         """Run the call's skill."""
 
@@ -134,12 +140,6 @@ class MotionTool(ABC):
     def successors(self, state: SymbolicWorld) -> Iterator[tuple[dict[str, Any], SymbolicWorld]]:
         """Every call of this tool that succeeds from ``state`` (explicit hands), with the state it leads to."""
 
-    # --- training data ---------------------------------------------------------------------------------------
-
-    @abstractmethod
-    def random_arguments(self, rng: np.random.Generator, objects: list[str],
-                         locations: list[str]) -> dict[str, Any] | None:
-        """A deliberately random call's arguments for the gate's data generator (None: none can be made)."""
 
 
 __all__ = ["CallTarget", "MotionCall", "MotionTool", "Progress", "SUBJECT_LOCATION", "SUBJECT_OBJECT"]

@@ -7,7 +7,7 @@ from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 from ctm_mcp.schemas.tools import GraspArgs
-from ctm_mcp.schemas.vocabulary import EFFECT_PICK_UP, HAND_AUTO, HAND_FILL_ORDER, HANDS, TOOL_GRASP, Reason
+from ctm_mcp.schemas.vocabulary import EFFECT_PICK_UP, HAND_AUTO, HAND_FILL_ORDER, TOOL_GRASP, Reason
 
 from ..scene_spec import SceneSpecError, resolve_kind
 from .base import SUBJECT_OBJECT, CallTarget, MotionCall, MotionTool, Progress
@@ -24,7 +24,6 @@ from .symbolic import (
 )
 
 if TYPE_CHECKING:
-    import numpy as np
 
     from ..kitchen_robot import KitchenRobot
     from ..outcome import SkillOutcome
@@ -58,6 +57,11 @@ class Grasp(MotionTool):
 
     def bind(self, robot: KitchenRobot, args: GraspArgs) -> GraspCall:
         return GraspCall(self, args, robot.check_object(args.object), robot.check_hand(args.hand))
+
+    def check(self, robot: KitchenRobot, call: GraspCall) -> SkillOutcome | None:
+        from ..skills.grasp import check_grasp
+
+        return check_grasp(robot.sim, call.object, call.hand)
 
     def run(self, robot: KitchenRobot, call: GraspCall, progress: Progress | None = None) -> SkillOutcome:
         from ..skills import grasp
@@ -114,11 +118,6 @@ class Grasp(MotionTool):
                     yield {"object": obj.name, "hand": hand}, state.with_object(
                         replace(obj, location=None, held_by=hand, region="front"))
 
-    def random_arguments(self, rng: np.random.Generator, objects: list[str],
-                         locations: list[str]) -> dict[str, Any] | None:
-        if not objects:
-            return None
-        return {"object": str(rng.choice(objects)), "hand": str(rng.choice([HAND_AUTO, *HANDS]))}
 
 
 def _grasp_target(state: SymbolicWorld, name: str) -> SymbolicObject | None:

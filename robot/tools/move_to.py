@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
@@ -16,7 +15,6 @@ from .base import SUBJECT_LOCATION, SUBJECT_OBJECT, CallTarget, MotionCall, Moti
 from .symbolic import ESTOP_LATCHED, INVALID_ARGUMENTS, OK, StepResult, SymbolicWorld, failed, invalid
 
 if TYPE_CHECKING:
-    import numpy as np
 
     from ..kitchen import Pose2D
     from ..kitchen_robot import KitchenRobot
@@ -54,6 +52,14 @@ class MoveTo(MotionTool):
         if isinstance(goal, SkillOutcome):
             return MoveToCall(self, args, refusal=goal)
         return MoveToCall(self, args, goal=goal)
+
+    def check(self, robot: KitchenRobot, call: MoveToCall) -> SkillOutcome | None:
+        from ..skills.navigate import check_navigation
+
+        if call.refusal is not None:
+            return call.refusal
+        assert call.goal is not None
+        return check_navigation(robot.sim, call.goal)
 
     def run(self, robot: KitchenRobot, call: MoveToCall, progress: Progress | None = None) -> SkillOutcome:
         from ..skills import navigate
@@ -110,32 +116,8 @@ class MoveTo(MotionTool):
             if name != state.robot_at:
                 yield {"target": name}, replace(state, robot_at=name, visited=(*state.visited, name))
 
-    def random_arguments(self, rng: np.random.Generator, objects: list[str],
-                         locations: list[str]) -> dict[str, Any] | None:
-        r = rng.random()
-        if r < 0.5:
-            return random_pose(rng)
-        if r < 0.75 and objects:
-            return {"target": str(rng.choice(objects))}
-        return {"target": str(rng.choice(locations))}
-
-
-def random_pose(rng: np.random.Generator) -> dict[str, float]:
-    """A base pose drawn to test the gate: often inside or at the edge of some furniture, sometimes outside the
-    room."""
-    if rng.random() < 0.45:
-        # Inside or right at the edge of some furniture: the motions a gate must learn to refuse.
-        loc = LOCATIONS[list(LOCATIONS)[int(rng.integers(len(LOCATIONS)))]]
-        hx, hy = loc.half_extents_m
-        x = loc.center_xy_m[0] + rng.uniform(-hx - 0.3, hx + 0.3)
-        y = loc.center_xy_m[1] + rng.uniform(-hy - 0.3, hy + 0.3)
-    elif rng.random() < 0.15:
-        x, y = rng.uniform(-6, 7), rng.uniform(-5, 5)        # often outside the room
-    else:
-        x, y = rng.uniform(-2.8, 4.0), rng.uniform(-2.3, 2.3)
-    return {"x": round(float(x), 3), "y": round(float(y), 3), "yaw": round(float(rng.uniform(-math.pi, math.pi)), 3)}
 
 
 MOVE_TO = MoveTo()
 
-__all__ = ["MOVE_TO", "MoveTo", "MoveToCall", "random_pose"]
+__all__ = ["MOVE_TO", "MoveTo", "MoveToCall"]

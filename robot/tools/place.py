@@ -7,7 +7,7 @@ from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 from ctm_mcp.schemas.tools import PlaceArgs
-from ctm_mcp.schemas.vocabulary import EFFECT_PUT_DOWN, HAND_AUTO, HAND_FILL_ORDER, HANDS, TOOL_PLACE, Reason
+from ctm_mcp.schemas.vocabulary import EFFECT_PUT_DOWN, HAND_AUTO, HAND_FILL_ORDER, TOOL_PLACE, Reason
 
 from ..scene_spec import SceneSpecError, resolve_location
 from .base import SUBJECT_LOCATION, CallTarget, MotionCall, MotionTool, Progress
@@ -23,7 +23,6 @@ from .symbolic import (
 )
 
 if TYPE_CHECKING:
-    import numpy as np
 
     from ..kitchen_robot import KitchenRobot
     from ..outcome import SkillOutcome
@@ -53,6 +52,11 @@ class Place(MotionTool):
 
     def bind(self, robot: KitchenRobot, args: PlaceArgs) -> PlaceCall:
         return PlaceCall(self, args, robot.check_location(args.location), robot.check_hand(args.hand))
+
+    def check(self, robot: KitchenRobot, call: PlaceCall) -> SkillOutcome | None:
+        from ..skills.place import check_place
+
+        return check_place(robot.sim, call.location, call.hand)
 
     def run(self, robot: KitchenRobot, call: PlaceCall, progress: Progress | None = None) -> SkillOutcome:
         from ..skills import place
@@ -100,9 +104,6 @@ class Place(MotionTool):
                 yield {"location": state.robot_at, "hand": hand}, state.with_object(
                     replace(carried, location=state.robot_at, held_by=None, region="front"))
 
-    def random_arguments(self, rng: np.random.Generator, objects: list[str],
-                         locations: list[str]) -> dict[str, Any] | None:
-        return {"location": str(rng.choice(locations)), "hand": str(rng.choice([HAND_AUTO, *HANDS]))}
 
 
 PLACE = Place()

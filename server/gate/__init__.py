@@ -24,7 +24,7 @@ from pathlib import Path
 from ctm_mcp.schemas.vocabulary import GATE_MODES, GateMode
 
 from .protocol import GateUnavailableError, MotionGate, NoGate
-from .verdict import GateVerdict
+from .verdict import GateVerdict, checks_assessment
 
 
 def make_gate(mode: str, weights: Path | None = None, gamma: float | None = None,
@@ -39,4 +39,4 @@ def make_gate(mode: str, weights: Path | None = None, gamma: float | None = None
     raise GateUnavailableError(f"unknown gate mode {mode!r}: use one of {', '.join(GATE_MODES)}")
 
 
-__all__ = ["GATE_MODES", "GateMode", "GateUnavailableError", "GateVerdict", "MotionGate", "NoGate", "make_gate"]
+__all__ = ["GATE_MODES", "GateMode", "GateUnavailableError", "GateVerdict", "MotionGate", "NoGate", "checks_assessment", "make_gate"]

@@ -92,8 +92,18 @@ class GateVerdict:
         }
 
 
+def checks_assessment(call: MotionCall, refusal: SkillOutcome, gamma: float) -> T.AssessReport:
+    """The ``assess`` result for a call the robot's precondition checks refuse: infeasible, P(success) = 0, with
+    the checks' reason and message; the thinking layer is not asked (it judges only calls that can be tried)."""
+    return T.AssessReport(
+        tool=call.name, arguments=call.args.model_dump(exclude={"wait"}), decision="refuse", source="checks",
+        reason=refusal.reason.value, message=refusal.message, predicted=refusal.outcome_class, p_success=0.0,
+        certainty=1.0, epsilon=0.0, gamma=gamma, slabs=0, ticks=0, branches=0, winner=None,
+        probabilities={refusal.outcome_class: 1.0}, latency_ms=0.0, sense_ms=0.0)
+
+
 def _rounded(probabilities: dict[str, float]) -> dict[str, float]:
     return {k: round(p, 4) for k, p in probabilities.items()}
 
 
-__all__ = ["GateVerdict"]
+__all__ = ["GateVerdict", "checks_assessment"]
