@@ -24,8 +24,6 @@ from ctm_mcp.schemas.vocabulary import GATED_TOOLS
 from .catalog import LOCATIONS
 from .kitchen import surface_frame
 from .model import BASE_JOINTS, HANDS, TOUCH_LINKS
-from .motion import location_of_base, surface_coords
-from .planner import furniture_footprints
 from .sim import Simulation
 from .skills.look import CameraRig
 
@@ -40,12 +38,14 @@ BODY_DOFS = 43
 PROPRIO_DIM = 3 * BODY_DOFS + 7
 
 CATEGORIES = ("drink", "snack", "fruit", "cleaning")
+#: What the call asks, never whether it is allowed: the tool, the hand it resolves to, and where its target is in the
+#: robot's frame, with the kind of object it acts on. The preconditions (a free or holding hand, being at the
+#: location, a target in the room and in reach) are checked exactly by the robot layer before the gate
+#: (:meth:`KitchenRobot.precheck`); a network given their answers learns them and nothing else.
 CALL_FEATURES = (
     *(f"tool_{t}" for t in GATED_TOOLS),
     "target_x_base_m", "target_y_base_m", "target_z_base_m", "target_cos_yaw", "target_sin_yaw", "target_distance_m",
-    "target_is_location", "target_is_object", "target_is_pose",
-    "hand_left", "hand_right", "left_holding", "right_holding", "at_target_location",
-    "target_depth_m", "target_lateral_m", "target_clearance_m", "target_in_room", "target_is_bin",
+    "target_is_location", "target_is_object", "target_is_pose", "hand_left", "hand_right",
     *(f"object_{c}" for c in CATEGORIES), "object_half_height_m", "held_half_height_m",
 )
 CALL_DIM = len(CALL_FEATURES)
@@ -85,17 +85,6 @@ def touch(sim: Simulation) -> np.ndarray:
     return np.concatenate([np.log1p(np.maximum(forces, 0.0)), holding]).astype(np.float32)
 
 
-def _clearance(xy: np.ndarray) -> float:
-    """Signed distance from a floor point to the nearest furniture footprint (negative inside one)."""
-    best = math.inf
-    for fp in furniture_footprints():
-        d = np.abs(xy - np.array(fp.center_xy)) - np.array(fp.half_xy)
-        outside = float(np.linalg.norm(np.maximum(d, 0.0)))
-        inside = float(min(max(d[0], d[1]), 0.0))
-        best = min(best, outside + inside)
-    return best
-
-
 def call_features(sim: Simulation, call: MotionCall) -> np.ndarray:
     """The gated call as numbers: which tool, and where its target is relative to the robot.
 
@@ -107,31 +96,20 @@ def call_features(sim: Simulation, call: MotionCall) -> np.ndarray:
     base = sim.base_pose()
     c, s = math.cos(base[2]), math.sin(base[2])
     to_base = np.array([[c, s], [-s, c]])
-    for h in HANDS:
-        f[f"{h}_holding"] = 1.0 if sim.held[h] is not None else 0.0
-    here = location_of_base(sim)
     target = call.tool.encode(sim, call, f)
     target_xyz = target.xyz
     target_yaw = base[2] if target.yaw is None else target.yaw
-    loc_name = target.location
-    if loc_name in LOCATIONS:
-        loc = LOCATIONS[loc_name]
-        f["target_is_bin"] = 1.0 if loc.is_bin else 0.0
-        f["at_target_location"] = 1.0 if here == loc_name else 0.0
-        if target_xyz is None:
-            edge_mid, inward, depth, _ = surface_frame(loc)
-            mid = edge_mid + inward * (depth / 2 if loc.is_bin else 0.1)
-            target_xyz = np.array([mid[0], mid[1], loc.height_m])
-            target_yaw = loc.approach_yaw_rad
-        coords = surface_coords(loc, target_xyz)
-        f["target_depth_m"], f["target_lateral_m"] = coords.depth_m, coords.lateral_m
+    if target.location in LOCATIONS and target_xyz is None:
+        loc = LOCATIONS[target.location]
+        edge_mid, inward, depth, _ = surface_frame(loc)
+        mid = edge_mid + inward * (depth / 2 if loc.is_bin else 0.1)
+        target_xyz = np.array([mid[0], mid[1], loc.height_m])
+        target_yaw = loc.approach_yaw_rad
     if target_xyz is not None:
         rel = to_base @ (target_xyz[:2] - base[:2])
         f["target_x_base_m"], f["target_y_base_m"] = float(rel[0]), float(rel[1])
         f["target_z_base_m"] = float(target_xyz[2])
         f["target_distance_m"] = float(np.linalg.norm(rel))
-        f["target_clearance_m"] = float(np.clip(_clearance(target_xyz[:2]), -1.0, 3.0))
-        f["target_in_room"] = 1.0 if sim.floor.in_room(target_xyz[:2]) else 0.0
     dyaw = target_yaw - base[2]
     f["target_cos_yaw"], f["target_sin_yaw"] = math.cos(dyaw), math.sin(dyaw)
     return np.array([f[k] for k in CALL_FEATURES], dtype=np.float32)
