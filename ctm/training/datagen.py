@@ -1,13 +1,14 @@
-"""Labelled examples for the gate, from the simulation: try each call in a forked copy and record what happened.
+"""Labelled examples for the gate, from the simulation: try each feasible call in a forked copy and record what
+happened.
 
-For each seeded scene the generator walks the robot through a session of calls. Before each call it reads the
-sensors and encodes the call; then it takes a snapshot, runs the call for real, labels it with the outcome class
-(``success``, ``infeasible``, ``unsafe``, ``fail``) and either keeps the resulting state (a successful step of a
-plausible plan, so later calls see the robot holding things and standing elsewhere) or restores the snapshot.
-
-The calls mix the steps of plausible plans with deliberately bad ones: objects out of reach (``at back``), objects
-at another location, goals inside the furniture or outside the room, grasps with full hands, places with empty
-ones, and near-limit loads (an object made several times heavier for one grasp).
+For each seeded scene (a hazard world, :mod:`.hazards`: clutter, tipped objects, crowded destinations, edges) the
+generator walks the robot through a session of plausible plan steps: go to an object's place, pick it up, carry it,
+put it down. Each call is bound and checked by the robot's preconditions first (:meth:`KitchenRobot.precheck`);
+an infeasible call is counted by reason and never labelled: the gate never sees such calls. Before a feasible call
+the generator reads the sensors and encodes the call; then it takes a snapshot, runs the call for real, labels it
+with its outcome class (``success``, ``unsafe``, ``fail``) and either keeps the resulting state (so later calls
+see the robot holding things and standing elsewhere) or restores the snapshot. A ``diverged`` rollout is a
+simulator fault: counted apart, never labelled, and a world that diverges ``MAX_DIVERGED`` times is abandoned.
 
 The scenes run as Ray tasks (:mod:`ctm_mcp.cluster`): locally one per core, or across a cluster
 (``--ray-address``). A scene is a function of (base seed, scene id) alone (:func:`scene_seed`), whichever worker
@@ -27,21 +28,12 @@ from typing import Any
 
 import numpy as np
 
-from ctm_mcp.schemas.vocabulary import (
-    HAND_AUTO,
-    HAND_FILL_ORDER,
-    HANDS,
-    MOTION_TOOLS,
-    TOOL_GRASP,
-    TOOL_MOVE_TO,
-    TOOL_PLACE,
-)
+from ctm_mcp.schemas.vocabulary import TOOL_GRASP, TOOL_MOVE_TO
 
 from ..config import OUTCOMES
 
-LOCATION_WEIGHTS = {"table": 0.35, "close counter": 0.25, "far counter": 0.25, "user": 0.15}
-START_AT = ("user", "table", "close counter", "far counter")
-
+#: A scene whose physics diverges this often is abandoned (its labelled calls are kept).
+MAX_DIVERGED = 3
 
 @dataclass
 class Example:
@@ -61,67 +53,9 @@ class SceneReport:
     spec: str
     examples: list[Example] = field(default_factory=list)
     wall_s: float = 0.0
-
-
-def random_scene(rng: np.random.Generator) -> str:
-    from ctm_mcp.robot.catalog import OBJECT_KINDS
-
-    kinds = list(OBJECT_KINDS)
-    n = int(rng.integers(1, 6))
-    parts = [f"robot at {rng.choice(START_AT)}"]
-    locs, weights = list(LOCATION_WEIGHTS), np.array(list(LOCATION_WEIGHTS.values()))
-    loc = locs[int(rng.choice(len(locs), p=weights / weights.sum()))]
-    for _ in range(n):
-        kind = kinds[int(rng.integers(len(kinds)))]
-        # Objects often share a surface, as in the SayCan start states (two-object plans pick both up there).
-        if rng.random() > 0.5:
-            loc = locs[int(rng.choice(len(locs), p=weights / weights.sum()))]
-        region = " at back" if loc != "user" and rng.random() < 0.15 else ""
-        parts.append(f"{kind} on {loc}{region}")
-    return ", ".join(parts)
-
-
-def propose_call(robot: Any, rng: np.random.Generator) -> tuple[str, dict[str, Any], bool]:
-    """A call to try next (a motion tool's name and its arguments), and whether it is a step of a plausible plan."""
-    from ctm_mcp.robot.catalog import LOCATIONS
-    from ctm_mcp.robot.tools import motion_tool
-
-    state = robot.scene_state()
-    here = state.location
-    holding = state.held
-    free = [o for o in state.objects if o.held_by is None]
-    names = [o.name for o in state.objects]
-    locations = list(LOCATIONS)
-    if rng.random() < 0.6:
-        # A sensible next step, the kind a SayCan plan takes: go to an object's place, pick it up (with the free hand
-        # while the other holds something: two-object plans), go where it belongs, put it down.
-        local = [o.name for o in free if o.location == here]
-        hands = state.holding
-        free_hands = [h for h in HAND_FILL_ORDER if hands.get(h) is None]
-        if holding and here is not None and local and free_hands and rng.random() < 0.4:
-            return TOOL_GRASP, {"object": str(rng.choice(local)), "hand": free_hands[0]}, True
-        if holding and (here is None or rng.random() < 0.35):
-            return TOOL_MOVE_TO, {"target": str(rng.choice(locations))}, True
-        if holding and here is not None:
-            full = [h for h in HAND_FILL_ORDER if hands.get(h) is not None]
-            hand = str(rng.choice(full)) if len(full) > 1 or rng.random() < 0.5 else HAND_AUTO
-            return TOOL_PLACE, {"location": here, "hand": hand}, True
-        if local and rng.random() < 0.7:
-            return TOOL_GRASP, {"object": str(rng.choice(local)),
-                                "hand": str(rng.choice([HAND_AUTO, HAND_AUTO, *HANDS]))}, True
-        if free:
-            target = rng.choice(free)
-            if target.location and rng.random() < 0.6:
-                return TOOL_MOVE_TO, {"target": target.location}, True
-            return TOOL_MOVE_TO, {"target": target.name}, True
-        return TOOL_MOVE_TO, {"target": str(rng.choice(locations))}, True
-    # A deliberately random call: move_to twice as often as each of the others, its arguments drawn by the tool.
-    tool = str(rng.choice([TOOL_MOVE_TO, *MOTION_TOOLS]))
-    args = motion_tool(tool).random_arguments(rng, names, locations)
-    if args is None:          # nothing to grasp: a random place instead
-        tool, args = TOOL_PLACE, motion_tool(TOOL_PLACE).random_arguments(rng, names, locations)
-    assert args is not None
-    return tool, args, False
+    hazards: list[str] = field(default_factory=list)
+    infeasible: dict[str, int] = field(default_factory=dict)   # refused by the checks, by reason: never labelled
+    diverged: int = 0                                          # simulator faults: never labelled
 
 
 def scene_seed(base_seed: int, scene_id: int) -> int:
@@ -131,53 +65,71 @@ def scene_seed(base_seed: int, scene_id: int) -> int:
 
 
 def generate_scene(scene_id: int, calls: int, base_seed: int) -> SceneReport:
-    """One scene's session of labelled calls (deterministic in ``scene_id`` and ``base_seed``: its call draws come
-    from ``default_rng([base_seed, scene_id])`` and its world from :func:`scene_seed`)."""
+    """One scene's session of labelled feasible calls (deterministic in ``scene_id`` and ``base_seed``: its draws
+    come from ``default_rng([base_seed, scene_id])`` and its world from :func:`scene_seed`).
+
+    The world is a hazard world (:mod:`.hazards`): clutter, tipped objects, crowded destinations, edges. Each proposed call is bound and checked by the robot's preconditions first; an infeasible one
+    is counted and skipped (the gate never sees it). A feasible one is sensed, run in a fork (snapshot), labelled
+    with its outcome class, and kept (a plan step: later calls see the robot holding things, elsewhere) or undone.
+    A ``diverged`` rollout is a simulator fault, counted apart and never labelled."""
     from ctm_mcp.ctm.sensors import pack_rgbd
     from ctm_mcp.robot import KitchenRobot, RobotError
 
+    from .hazards import apply_hazards, hazard_world, propose_feasible
+
     started = time.perf_counter()
     rng = np.random.default_rng([base_seed, scene_id])
-    spec = random_scene(rng)
-    report = SceneReport(scene_id, spec)
+    world = hazard_world(rng)
+    report = SceneReport(scene_id, world.spec)
     try:
-        robot = KitchenRobot(spec, seed=scene_seed(base_seed, scene_id))
+        robot = KitchenRobot(world.spec, seed=scene_seed(base_seed, scene_id))
     except (RobotError, ValueError):
         report.wall_s = time.perf_counter() - started
         return report
-    for _ in range(calls):
-        tool, args, sensible = propose_call(robot, rng)
+    report.hazards = apply_hazards(robot, world)
+    dest = next((o.location for o in robot.sim.scene.objects.values() if o.location != world.start), None)
+    refused: set[str] = set()       # objects the checks refused a grasp of, since the world last changed
+    tried: set[str] = set()         # calls already tried from this state
+    for _ in range(calls * 3):
+        if len(report.examples) >= calls or report.diverged >= MAX_DIVERGED:
+            break                      # enough; or a world the physics keeps failing in: the rest of it is dropped
+        tool, args = propose_feasible(robot, rng, world.start, dest, refused)
+        key = f"{tool} {sorted(args.items())}"
+        if key in tried:
+            continue                               # the same call from the same state: nothing new to learn
+        tried.add(key)
         try:
             call = robot.bind(tool, args)
-            frame = robot.sense(call)
         except (RobotError, ValueError):
-            continue                       # rejected by validation: the gate never sees it
+            continue
+        refusal = robot.precheck(call)
+        if refusal is not None:
+            report.infeasible[refusal.reason.value] = report.infeasible.get(refusal.reason.value, 0) + 1
+            if tool == TOOL_GRASP:
+                refused.add(args["object"])        # not again until the world changes
+            continue
+        frame = robot.sense(call)
         snap = robot.snapshot()
-        lifted = call.lifted_object
-        heavy = lifted is not None and rng.random() < 0.08
-        body = robot.sim.model.body(lifted).id if heavy else None
-        if body is not None:
-            mass, inertia = robot.sim.model.body_mass[body], robot.sim.model.body_inertia[body].copy()
-            factor = float(rng.uniform(4.0, 12.0))
-            robot.sim.model.body_mass[body] = mass * factor
-            robot.sim.model.body_inertia[body] = inertia * factor
         try:
             outcome = robot.run(call)
         except (RobotError, ValueError):
             robot.restore(snap)
             continue
-        finally:
-            if body is not None:
-                robot.sim.model.body_mass[body] = mass
-                robot.sim.model.body_inertia[body] = inertia
+        robot.clear_stop()
+        if outcome.reason.value == "diverged":
+            report.diverged += 1
+            robot.restore(snap)
+            continue
         report.examples.append(Example(
             rgbd=pack_rgbd(frame.rgb, frame.depth), proprio=frame.proprio, tactile=frame.tactile, call=frame.call,
             label=OUTCOMES.index(outcome.outcome_class), scene_id=scene_id, tool=tool, reason=outcome.reason.value,
         ))
-        keep = outcome.success and not heavy and (sensible or rng.random() < 0.3)
+        keep = outcome.success and rng.random() < (0.9 if tool == TOOL_MOVE_TO else 0.55)
         if not keep:
             robot.restore(snap)
-        robot.clear_stop()
+            continue
+        refused.clear()
+        tried.clear()
     report.wall_s = time.perf_counter() - started
     return report
 
@@ -191,7 +143,8 @@ def _scene_job(scene_id: int, calls: int, base_seed: int) -> SceneReport:
 
 
 def generate_reports(n_scenes: int, calls_per_scene: int, seed: int, workers: int | None = None,
-                     progress: bool = True, ray_address: str | None = None) -> tuple[list[SceneReport], int]:
+                     progress: bool = True, ray_address: str | None = None,
+                     first_scene: int = 0) -> tuple[list[SceneReport], int]:
     """Every scene's report, in scene-id order, from Ray tasks (at most ``workers`` at once; default one per CPU of
     the cluster), and how many ran at once. A scene whose worker died more than ``MAX_RETRIES`` times, or that
     raised, stops the run with a :class:`RuntimeError` naming it."""
@@ -200,7 +153,7 @@ def generate_reports(n_scenes: int, calls_per_scene: int, seed: int, workers: in
 
     from ctm_mcp.cluster import MAX_RETRIES, ray_session, runtime_env, worker_count
 
-    jobs = [(scene_id, calls_per_scene, seed) for scene_id in range(n_scenes)]
+    jobs = [(scene_id, calls_per_scene, seed) for scene_id in range(first_scene, first_scene + n_scenes)]
     reports: list[SceneReport] = []
     with ray_session(ray_address):
         task = ray.remote(_scene_job).options(num_cpus=1, max_retries=MAX_RETRIES, runtime_env=runtime_env())
@@ -227,26 +180,42 @@ def generate_reports(n_scenes: int, calls_per_scene: int, seed: int, workers: in
 
 
 def generate(n_scenes: int, calls_per_scene: int, seed: int, workers: int | None, out: Path,
-             progress: bool = True, ray_address: str | None = None) -> dict[str, Any]:
+             progress: bool = True, ray_address: str | None = None, first_scene: int = 0) -> dict[str, Any]:
     """Generate ``n_scenes`` scenes' worth of examples on Ray (:func:`generate_reports`) and write the dataset."""
     from .dataset import write_dataset
 
     started = time.perf_counter()
-    reports, used = generate_reports(n_scenes, calls_per_scene, seed, workers, progress, ray_address)
+    reports, used = generate_reports(n_scenes, calls_per_scene, seed, workers, progress, ray_address, first_scene)
     examples = [e for r in reports for e in r.examples]
     if not examples:
         raise RuntimeError("no examples were generated")
+    from ctm_mcp.schemas.vocabulary import GATED_TOOLS, Reason
+
+    reasons = [r.value for r in Reason]
     write_dataset(
         out, rgbd=np.stack([e.rgbd for e in examples]), proprio=np.stack([e.proprio for e in examples]),
         tactile=np.stack([e.tactile for e in examples]), call=np.stack([e.call for e in examples]),
         label=np.array([e.label for e in examples]), scene_id=np.array([e.scene_id for e in examples]),
+        extra={"tool": np.array([GATED_TOOLS.index(e.tool) for e in examples], np.int64),
+               "reason": np.array([reasons.index(e.reason) for e in examples], np.int64)},
     )
+    infeasible: Counter[str] = Counter()
+    hazards: Counter[str] = Counter()
+    for r in reports:
+        infeasible.update(r.infeasible)
+        hazards.update(set(r.hazards))
+    labels = Counter(OUTCOMES[e.label] for e in examples)
     summary = {
-        "examples": len(examples), "scenes": n_scenes, "workers": used,
+        "examples": len(examples), "scenes": n_scenes, "first_scene": first_scene, "seed": seed, "workers": used,
         "wall_s": round(time.perf_counter() - started, 1),
-        "labels": dict(Counter(OUTCOMES[e.label] for e in examples)),
+        "labels": dict(labels),
+        "not_success_fraction": round(1 - labels["success"] / len(examples), 4),
         "reasons": dict(Counter(e.reason for e in examples)),
         "tools": dict(Counter(e.tool for e in examples)),
+        "refused_by_checks": dict(infeasible),
+        "diverged_not_labelled": int(sum(r.diverged for r in reports)),
+        "scenes_with_hazard": dict(hazards),
+        "scenes_without_examples": int(sum(not r.examples for r in reports)),
     }
     out.with_suffix(".json").write_text(__import__("json").dumps(summary, indent=2))
     return summary
@@ -258,6 +227,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenes", type=int, default=200)
     p.add_argument("--calls", type=int, default=20, help="calls tried per scene")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--first-scene", type=int, default=0,
+                   help="scene ids FIRST .. FIRST+SCENES-1 (generate a large set in parts; each scene is the same "
+                        "whichever part it is in)")
     p.add_argument("--workers", type=int, default=None,
                    help="scenes at once (Ray workers); default one per CPU of the Ray cluster (locally: per core)")
     p.add_argument("--ray-address", default=None, metavar="ADDRESS",
@@ -268,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--workers must be at least 1")
     try:
         summary = generate(args.scenes, args.calls, args.seed, args.workers, args.out, not args.no_progress,
-                           args.ray_address)
+                           args.ray_address, args.first_scene)
     except RuntimeError as exc:
         print(f"ctm-mcp-datagen: error: {exc}", file=sys.stderr)
         return 1

@@ -10,12 +10,15 @@ Arrays (N examples; the labels come from running each call in a forked copy of t
     call      (N, call_dim)    float32, the gated tool call (tool one-hot + robot-frame arguments)
     label     (N,)             int64 in 0..3, the outcome index in ``OUTCOMES`` (success, infeasible, unsafe, fail)
     scene_id  (N,)             int64, the scene the example was drawn in; splits never share a scene
+
+Optional, for analysis (the generator writes them; training ignores them): ``tool`` (N,) the index of the call's
+tool in ``GATED_TOOLS``, ``reason`` (N,) the index of its outcome's reason in ``Reason``. Several files can be read as one (:func:`load_many`).
 """
 
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +29,7 @@ from ..exceptions import DatasetError
 from ..sensors import GateInputs, rgbd_to_float
 
 REQUIRED = ("rgbd", "proprio", "tactile", "call", "label", "scene_id")
+EXTRAS = ("tool", "reason")
 
 
 @dataclass
@@ -40,6 +44,7 @@ class GateDataset:
     scene_id: np.ndarray
     audio: np.ndarray | None = None
     sha256: str = ""
+    extras: dict[str, np.ndarray] = field(default_factory=dict)   # the optional analysis arrays (tool, reason)
 
     def __len__(self) -> int:
         return int(self.label.shape[0])
@@ -59,7 +64,8 @@ class GateDataset:
         missing = [k for k in REQUIRED if k not in arrays]
         if missing:
             raise DatasetError(f"dataset {path} lacks arrays {missing}")
-        ds = cls(**{k: arrays[k] for k in REQUIRED}, audio=arrays.get("audio"), sha256=digest)
+        extras = {k: v for k, v in arrays.items() if k in EXTRAS and len(v) == len(arrays["label"])}
+        ds = cls(**{k: arrays[k] for k in REQUIRED}, audio=arrays.get("audio"), sha256=digest, extras=extras)
         ds.check(config)
         return ds
 
@@ -88,7 +94,29 @@ class GateDataset:
     def subset(self, index: np.ndarray) -> GateDataset:
         return GateDataset(rgbd=self.rgbd[index], proprio=self.proprio[index], tactile=self.tactile[index],
                            call=self.call[index], label=self.label[index], scene_id=self.scene_id[index],
-                           audio=None if self.audio is None else self.audio[index], sha256=self.sha256)
+                           audio=None if self.audio is None else self.audio[index], sha256=self.sha256,
+                           extras={k: v[index] for k, v in self.extras.items()})
+
+    @classmethod
+    def load_many(cls, paths: list[Path], config: CTMConfig) -> GateDataset:
+        """Several dataset files (parts of one generation, e.g. ``--first-scene`` ranges) as one; their scenes must
+        not overlap. The SHA-256 is that of the parts' digests in order."""
+        parts = [cls.load(p, config) for p in paths]
+        if len(parts) == 1:
+            return parts[0]
+        seen: set[int] = set()
+        for path, part in zip(paths, parts, strict=True):
+            scenes = set(np.unique(part.scene_id).tolist())
+            if scenes & seen:
+                raise DatasetError(f"dataset {path} repeats scenes of an earlier part")
+            seen |= scenes
+        cat = lambda name: np.concatenate([getattr(p, name) for p in parts])  # noqa: E731
+        audio = None if any(p.audio is None for p in parts) else cat("audio")
+        keys = set.intersection(*(set(p.extras) for p in parts))
+        digest = hashlib.sha256("".join(p.sha256 for p in parts).encode()).hexdigest()
+        return cls(rgbd=cat("rgbd"), proprio=cat("proprio"), tactile=cat("tactile"), call=cat("call"),
+                   label=cat("label"), scene_id=cat("scene_id"), audio=audio, sha256=digest,
+                   extras={k: np.concatenate([p.extras[k] for p in parts]) for k in keys})
 
     def inputs(self, index: np.ndarray | slice) -> GateInputs:
         """A batch of model inputs (float32 tensors)."""
@@ -120,6 +148,7 @@ def write_dataset(
     audio: np.ndarray | None = None,
     config: CTMConfig | None = None,
     compress: bool = True,
+    extra: dict[str, np.ndarray] | None = None,
 ) -> Path:
     """Write a dataset file in the layout above (validated against ``config`` when given)."""
     arrays = {"rgbd": np.asarray(rgbd), "proprio": np.asarray(proprio, np.float32),
@@ -127,6 +156,10 @@ def write_dataset(
               "label": np.asarray(label, np.int64), "scene_id": np.asarray(scene_id, np.int64)}
     if audio is not None:
         arrays["audio"] = np.asarray(audio, np.float32)
+    for name, value in (extra or {}).items():
+        if name in arrays or len(value) != len(arrays["label"]):
+            raise DatasetError(f"extra array {name!r} clashes with a required one or has the wrong length")
+        arrays[name] = np.asarray(value)
     if config is not None:
         GateDataset(**{k: v for k, v in arrays.items() if k != "audio"}, audio=arrays.get("audio")).check(config)
     path = Path(path)
