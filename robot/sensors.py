@@ -2,7 +2,8 @@
 
 The robot layer reads; the thinking layer (``ctm/``) encodes. Nothing here knows about PyTorch or MCP.
 
-* RGB-D from the head camera at 64×64 (MuJoCo offscreen, ``MUJOCO_GL=egl``).
+* RGB-D from the head camera at 64×64 (MuJoCo offscreen, ``MUJOCO_GL=egl``), one lit pass, the robot's body hidden
+  but for its arms and hands (:meth:`CameraRig.sensor_frame`).
 * Proprioception: joint positions, velocities and commanded torques (as a fraction of each motor's rating) of the
   43 body joints, and the base's pose and velocity.
 * Touch: the eight palm and fingertip touch sensors (log-compressed newtons) and whether each hand holds something.
@@ -126,7 +127,7 @@ def object_features(sim: Simulation, obj: str, f: dict[str, float]) -> None:
 
 def read_sensors(sim: Simulation, cameras: CameraRig, call: MotionCall, audio: np.ndarray | None = None
                  ) -> SensorFrame:
-    frame = cameras.render("head", IMAGE_SIZE, IMAGE_SIZE, segment=False)
+    frame = cameras.sensor_frame("head", IMAGE_SIZE, IMAGE_SIZE)
     if audio is None:
         audio = np.zeros(AUDIO_SAMPLES, dtype=np.float32)
     return SensorFrame(frame.rgb, frame.depth, proprioception(sim), touch(sim),

@@ -23,6 +23,8 @@ MIN_VISIBLE_PIXELS = 12
 MAX_WIDTH, MAX_HEIGHT = 1280, 960
 MIN_SIZE = 16
 _MAX_GEOM = 10000
+#: A geom group no visualisation option shows (MuJoCo has groups 0-5; the default option shows 0-2).
+_SENSOR_HIDDEN_GROUP = 5
 
 
 @dataclass
@@ -75,6 +77,7 @@ class CameraRig:
         self._camera = mujoco.MjvCamera()
         # Flat buffers of the largest frame; a frame of w x h uses their first w*h pixels, contiguous.
         self._rgb = np.empty(MAX_WIDTH * MAX_HEIGHT * 3, dtype=np.uint8)
+        self._hidden: np.ndarray | None = None
         self._depth = np.empty(MAX_WIDTH * MAX_HEIGHT, dtype=np.float32)
         self._closed = False
 
@@ -163,6 +166,43 @@ class CameraRig:
         depth = self._metric_depth(np.flipud(depth_buf))
         visible = self._visible(np.flipud(rgb_buf)) if segment else []
         return LookResult(camera, rgb, depth, visible, sim.time_s)
+
+    def sensor_frame(self, camera: str, width: int, height: int) -> LookResult:
+        """What the thinking layer sees: colour and depth from one lit pass, at the network's resolution, with the
+        robot's own body hidden except the arms and hands (the legs, pelvis, torso and head are out of the head
+        camera's view or at its edge, and their 150k mesh vertices were most of the software rasteriser's time).
+        ``look`` (:meth:`render`) shows the whole robot."""
+        _check_size(width, height)
+        if camera not in CAMERAS:
+            raise InvalidArgumentError(f"unknown camera {camera!r}; cameras: {', '.join(CAMERAS)}")
+        self._ensure()
+        sim, scene, context = self.sim, self._scene, self._context
+        rect = mujoco.MjrRect(0, 0, width, height)
+        n = width * height
+        rgb_buf = self._rgb[:3 * n].reshape(height, width, 3)
+        depth_buf = self._depth[:n].reshape(height, width)
+        hidden = self._sensor_hidden()
+        groups = sim.model.geom_group[hidden].copy()
+        # The hidden geoms leave the scene through a group no option shows, for this one scene update only.
+        sim.model.geom_group[hidden] = _SENSOR_HIDDEN_GROUP
+        try:
+            self._update(camera)
+        finally:
+            sim.model.geom_group[hidden] = groups
+        mujoco.mjr_render(rect, scene, context)
+        mujoco.mjr_readPixels(rgb_buf, depth_buf, rect, context)
+        return LookResult(camera, np.flipud(rgb_buf).copy(), self._metric_depth(np.flipud(depth_buf)), [], sim.time_s)
+
+    def _sensor_hidden(self) -> np.ndarray:
+        if self._hidden is None:
+            m = self.sim.model
+            root = m.body("pelvis").rootid
+            shown = ("hand", "wrist", "elbow")
+            self._hidden = np.array([
+                g for g in range(m.ngeom)
+                if m.body_rootid[m.geom_bodyid[g]] == root and m.geom_group[g] < 3
+                and not any(k in m.body(m.geom_bodyid[g]).name for k in shown)], dtype=int)
+        return self._hidden
 
     def close(self) -> None:
         """Free the render context (the shared OpenGL context stays for the next scene)."""
