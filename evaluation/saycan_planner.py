@@ -117,6 +117,7 @@ class SayCanPlanner:
             "affordance": affordance.source, "affordance_fallback": fallback_reason,
             "retrieved": [{"instruction": r.plan.instruction, "similarity": round(r.similarity, 4),
                            "weight": round(r.weight, 4)} for r in retrieved],
+            "excluded_references": scorer.near_duplicates(ctx.instruction),
             "steps": steps, "ended": None,
         })
         done_steps = 0
