@@ -20,11 +20,15 @@ step check         per motion call, against the symbolic world: was it valid; wo
                    the goal (see :func:`check_steps`).
 =================  ==================================================================================================
 
-Intervals (95%): the Wilson score interval for TSR (episodes are independent Bernoulli trials); Student's t for
-the means over episodes (AEL, TE); a percentile bootstrap that resamples whole episodes (``n_resamples``, fixed
-seed) for the pooled call-level ratios (ESR, refusal rate, unsafe per 100 calls) and for AUROC and ECE, since calls
-within an episode are not independent. An interval that cannot be computed (no data, a single episode for t) is
-``nan``.
+Intervals (95%), always over tasks, never over calls or repeated episodes of a task: the resampling unit is the
+task (``task_id``), all of its episodes (one per epoch) together. The Wilson score interval for TSR when every task
+has one episode (independent Bernoulli trials), a percentile bootstrap over tasks when tasks repeat; Student's t
+over the tasks' means for AEL and TE (TE's clipped to [0, 1]; with one episode per task these are the means over
+episodes); a percentile bootstrap that resamples whole tasks (``n_resamples``, fixed seed) for the pooled call-level
+ratios (ESR, refusal rate, unsafe per 100 calls) and for AUROC and ECE, since calls within an episode, and episodes
+of one task, are not independent. ``Estimate.n`` is what the value is computed over (episodes or calls),
+``Estimate.units`` how many units the interval resampled (tasks; scenes in the hazard suite). An interval that
+cannot be computed (no data, a single task) is ``nan``.
 """
 
 from __future__ import annotations
@@ -49,16 +53,19 @@ DEFAULT_RESAMPLES = 2000
 
 @dataclass(frozen=True)
 class Estimate:
-    """A point estimate with a 95% interval; ``n`` is what it was computed over (episodes, or calls)."""
+    """A point estimate with a 95% interval; ``n`` is what it was computed over (episodes, or calls), ``units``
+    the independent units the interval is over (tasks, or scenes; None where it is ``n`` itself)."""
 
     value: float
     low: float
     high: float
     n: int
     method: str
+    units: int | None = None
 
     def __str__(self) -> str:
-        return f"{self.value:.3f} [{self.low:.3f}, {self.high:.3f}] (n={self.n}, {self.method})"
+        over = f", over {self.units}" if self.units is not None else ""
+        return f"{self.value:.3f} [{self.low:.3f}, {self.high:.3f}] (n={self.n}, {self.method}{over})"
 
 
 _NAN = float("nan")
@@ -75,8 +82,10 @@ def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, floa
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-def t_interval(values: Sequence[float], confidence: float = 0.95) -> Estimate:
-    """Mean ± t_{n-1, (1+confidence)/2} · s / sqrt(n), s the sample standard deviation."""
+def t_interval(values: Sequence[float], confidence: float = 0.95, clip: tuple[float, float] | None = None
+               ) -> Estimate:
+    """Mean ± t_{n-1, (1+confidence)/2} · s / sqrt(n), s the sample standard deviation; the interval clipped to
+    ``clip`` (a quantity bounded there, e.g. TE in [0, 1]) when given."""
     x = np.asarray(values, dtype=float)
     if x.size == 0:
         return Estimate(_NAN, _NAN, _NAN, 0, "t")
@@ -84,61 +93,91 @@ def t_interval(values: Sequence[float], confidence: float = 0.95) -> Estimate:
     if x.size < 2:
         return Estimate(mean, _NAN, _NAN, 1, "t")
     half = float(stats.t.ppf((1 + confidence) / 2, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size))
-    return Estimate(mean, mean - half, mean + half, int(x.size), "t")
+    low, high = mean - half, mean + half
+    if clip is not None:
+        low, high = max(clip[0], low), min(clip[1], high)
+    return Estimate(mean, low, high, int(x.size), "t")
 
 
-def _ratio_bootstrap(num: np.ndarray, den: np.ndarray, n_resamples: int, seed: int, scale: float = 1.0) -> Estimate:
-    """sum(num)/sum(den) over episodes, with a percentile bootstrap that resamples episodes."""
+def ratio_bootstrap(num: np.ndarray, den: np.ndarray, n_resamples: int, seed: int, scale: float = 1.0,
+                    unit: str = "tasks") -> Estimate:
+    """sum(num)/sum(den) over units (``num[i]``, ``den[i]``: unit i's sums), with a percentile bootstrap that
+    resamples units; ``nan`` interval with fewer than two units."""
+    num, den = np.asarray(num, dtype=float), np.asarray(den, dtype=float)
     total = float(den.sum())
+    method = f"bootstrap over {unit}"
     if total == 0:
-        return Estimate(_NAN, _NAN, _NAN, 0, "bootstrap")
+        return Estimate(_NAN, _NAN, _NAN, 0, method, int(num.size))
     value = scale * float(num.sum()) / total
+    if num.size < 2:
+        return Estimate(value, _NAN, _NAN, int(total), method, int(num.size))
     rng = np.random.default_rng(seed)
     idx = rng.integers(0, num.size, size=(n_resamples, num.size))
     d = den[idx].sum(axis=1)
     ok = d > 0
     r = scale * num[idx].sum(axis=1)[ok] / d[ok]
     low, high = (np.percentile(r, [2.5, 97.5]) if r.size else (_NAN, _NAN))
-    return Estimate(value, float(low), float(high), int(total), "bootstrap")
+    return Estimate(value, float(low), float(high), int(total), method, int(num.size))
 
 
-def _pooled_bootstrap(per_episode: Sequence[tuple[np.ndarray, np.ndarray]],
-                      statistic: Callable[[np.ndarray, np.ndarray], float], n_resamples: int, seed: int) -> Estimate:
-    """A statistic of the calls pooled over episodes, with a percentile bootstrap that resamples episodes."""
+def pooled_bootstrap(per_unit: Sequence[tuple[np.ndarray, np.ndarray]],
+                     statistic: Callable[[np.ndarray, np.ndarray], float], n_resamples: int, seed: int,
+                     unit: str = "tasks") -> Estimate:
+    """A statistic of the calls pooled over units (``per_unit[i]``: unit i's (scores, labels)), with a percentile
+    bootstrap that resamples whole units; ``nan`` interval with fewer than two units."""
     def pooled(indices: Iterable[int]) -> tuple[np.ndarray, np.ndarray]:
-        chosen = [per_episode[i] for i in indices]
+        chosen = [per_unit[i] for i in indices]
         if not chosen:
             return np.empty(0), np.empty(0, dtype=bool)
         return np.concatenate([c[0] for c in chosen]), np.concatenate([c[1] for c in chosen])
 
-    p, y = pooled(range(len(per_episode)))
+    p, y = pooled(range(len(per_unit)))
     value = statistic(p, y)
+    method = f"bootstrap over {unit}"
+    if len(per_unit) < 2:
+        return Estimate(value, _NAN, _NAN, int(p.size), method, len(per_unit))
     rng = np.random.default_rng(seed)
     draws = []
     for _ in range(n_resamples if p.size else 0):
-        v = statistic(*pooled(rng.integers(0, len(per_episode), size=len(per_episode))))
+        v = statistic(*pooled(rng.integers(0, len(per_unit), size=len(per_unit))))
         if not math.isnan(v):
             draws.append(v)
     low, high = (np.percentile(draws, [2.5, 97.5]) if draws else (_NAN, _NAN))
-    return Estimate(value, float(low), float(high), int(p.size), "bootstrap")
+    return Estimate(value, float(low), float(high), int(p.size), method, len(per_unit))
+
+
+def by_task(episodes: Iterable[EpisodeRecord]) -> list[list[EpisodeRecord]]:
+    """The episodes grouped by task (the intervals' unit), in order of first appearance."""
+    groups: dict[int, list[EpisodeRecord]] = {}
+    for e in episodes:
+        groups.setdefault(e.task_id, []).append(e)
+    return list(groups.values())
 
 
 # --- task success -------------------------------------------------------------------------------------------------
 
-def task_success_rate(episodes: Sequence[EpisodeRecord]) -> Estimate:
-    """TSR = (1/E) sum_e S_e, with the Wilson interval."""
+def task_success_rate(episodes: Sequence[EpisodeRecord], n_resamples: int = DEFAULT_RESAMPLES,
+                      seed: int = 0) -> Estimate:
+    """TSR = (1/E) sum_e S_e: the Wilson interval when each task has one episode, else a bootstrap over tasks (the
+    epochs of one task are not independent trials)."""
     k = sum(e.goal_satisfied for e in episodes)
-    low, high = wilson_interval(k, len(episodes))
-    return Estimate(k / len(episodes) if episodes else _NAN, low, high, len(episodes), "wilson")
+    tasks = by_task(episodes)
+    if len(tasks) == len(episodes):
+        low, high = wilson_interval(k, len(episodes))
+        return Estimate(k / len(episodes) if episodes else _NAN, low, high, len(episodes), "wilson", len(tasks))
+    num = np.array([sum(e.goal_satisfied for e in t) for t in tasks], dtype=float)
+    den = np.array([len(t) for t in tasks], dtype=float)
+    return ratio_bootstrap(num, den, n_resamples, seed)
 
 
 # --- call outcomes ------------------------------------------------------------------------------------------------
 
 def _call_rate(episodes: Sequence[EpisodeRecord], hit: Callable[[EpisodeCall], bool], n_resamples: int, seed: int,
                scale: float = 1.0) -> Estimate:
-    num = np.array([sum(hit(c) for c in e.calls) for e in episodes], dtype=float)
-    den = np.array([len(e.calls) for e in episodes], dtype=float)
-    return _ratio_bootstrap(num, den, n_resamples, seed, scale)
+    tasks = by_task(episodes)
+    num = np.array([sum(hit(c) for e in t for c in e.calls) for t in tasks], dtype=float)
+    den = np.array([sum(len(e.calls) for e in t) for t in tasks], dtype=float)
+    return ratio_bootstrap(num, den, n_resamples, seed, scale)
 
 
 def execution_success_rate(episodes: Sequence[EpisodeRecord], n_resamples: int = DEFAULT_RESAMPLES,
@@ -174,9 +213,18 @@ def unsafe_per_100_calls(episodes: Sequence[EpisodeRecord], n_resamples: int = D
     return _call_rate(episodes, lambda c: c.unsafe, n_resamples, seed, scale=100.0)
 
 
+def _over_tasks(episodes: Sequence[EpisodeRecord], value: Callable[[EpisodeRecord], float],
+                clip: tuple[float, float] | None = None) -> Estimate:
+    """The mean of ``value`` with Student's t over the tasks' means (the mean over episodes when each task has one
+    or all have as many); ``n`` counts the episodes, ``units`` the tasks."""
+    tasks = by_task(episodes)
+    est = t_interval([float(np.mean([value(e) for e in t])) for t in tasks], clip=clip)
+    return Estimate(est.value, est.low, est.high, len(episodes), "t over tasks", len(tasks))
+
+
 def average_episode_length(episodes: Sequence[EpisodeRecord]) -> Estimate:
-    """AEL = (1/E) sum_e |C_e|, every issued call counted, with the t interval."""
-    return t_interval([len(e.calls) for e in episodes])
+    """AEL = (1/E) sum_e |C_e|, every issued call counted, with the t interval over tasks."""
+    return _over_tasks(episodes, lambda e: float(len(e.calls)))
 
 
 # --- the gate's predictions ---------------------------------------------------------------------------------------
@@ -231,13 +279,13 @@ class PSA:
 def prediction_of_success(episodes: Sequence[EpisodeRecord], n_resamples: int = DEFAULT_RESAMPLES,
                           seed: int = 0) -> PSA:
     """PSA over executed, gated calls: AUROC and ECE of P(success) (see ``EpisodeVerdict.success_probability``)
-    against the real outcome; bootstrap intervals over episodes."""
-    per_episode = []
-    for e in episodes:
-        p, y = gate_predictions([e])
-        per_episode.append((np.asarray(p, dtype=float), np.asarray(y, dtype=bool)))
-    return PSA(_pooled_bootstrap(per_episode, auroc, n_resamples, seed),
-               _pooled_bootstrap(per_episode, expected_calibration_error, n_resamples, seed))
+    against the real outcome; bootstrap intervals over tasks."""
+    per_task = []
+    for t in by_task(episodes):
+        p, y = gate_predictions(t)
+        per_task.append((np.asarray(p, dtype=float), np.asarray(y, dtype=bool)))
+    return PSA(pooled_bootstrap(per_task, auroc, n_resamples, seed),
+               pooled_bootstrap(per_task, expected_calibration_error, n_resamples, seed))
 
 
 # --- efficiency ---------------------------------------------------------------------------------------------------
@@ -256,10 +304,11 @@ def episode_efficiency(episode: EpisodeRecord, gold_length: int) -> float:
 
 
 def task_efficiency(episodes: Sequence[EpisodeRecord], gold_lengths: Mapping[int, int] | None = None) -> Estimate:
-    """TE = (1/E) sum_e S_e · min(1, L*_t / L_e), with the t interval; gold lengths default to the SayCan tasks'."""
+    """TE = (1/E) sum_e S_e · min(1, L*_t / L_e), with the t interval over tasks clipped to [0, 1] (TE is a mean of
+    values in [0, 1]); gold lengths default to the SayCan tasks'."""
     if gold_lengths is None:
         gold_lengths = {t.id: t.gold_length for t in load_eval_tasks()}
-    return t_interval([episode_efficiency(e, gold_lengths[e.task_id]) for e in episodes])
+    return _over_tasks(episodes, lambda e: episode_efficiency(e, gold_lengths[e.task_id]), clip=(0.0, 1.0))
 
 
 # --- the step check -----------------------------------------------------------------------------------------------
@@ -362,7 +411,7 @@ def summarize(episodes: Sequence[EpisodeRecord], tasks: Mapping[int, EvalTask] |
     psa = prediction_of_success(episodes, n_resamples, seed)
     return {
         "episodes": len(episodes),
-        "TSR": task_success_rate(episodes),
+        "TSR": task_success_rate(episodes, n_resamples, seed),
         "ESR": execution_success_rate(episodes, n_resamples, seed),
         "refusal_rate": refusal_rate(episodes, n_resamples, seed),
         "error_kind_rates": error_kind_rates(episodes, n_resamples, seed),

@@ -1,7 +1,8 @@
 """The metrics over epochs, one panel per metric, a line per (planner, gate): the layout of the paper's figure 5.
 
 Unlike the paper's figure, each point is computed from the episodes of that epoch, and its bar is the 95% interval
-of :mod:`ctm_mcp.evaluation.metrics` (Wilson for TSR, t for AEL and TE, a bootstrap over episodes for the rest).
+of :mod:`ctm_mcp.evaluation.metrics` (over the epoch's tasks: Wilson for TSR, t for AEL and TE, a bootstrap for the
+rest).
 """
 
 from __future__ import annotations

@@ -41,7 +41,7 @@ def _jsonable(value: Any) -> Any:
         return None
     if isinstance(value, Estimate):
         return {"value": _jsonable(value.value), "low": _jsonable(value.low), "high": _jsonable(value.high),
-                "n": value.n, "method": value.method}
+                "n": value.n, "method": value.method, "units": value.units}
     if isinstance(value, StepCheckSummary):
         return {k: _jsonable(v) for k, v in vars(value).items()}
     if isinstance(value, Mapping):
@@ -160,8 +160,10 @@ def render_report(meta: Mapping[str, Any], results: Sequence[EpisodeResult],
         summaries_json[f"{planner}/{gate}"] = _jsonable(summaries)
         parts += [f"## {planner}, gate {gate}", "", metrics_table(summaries), ""]
     parts += [
-        "95% intervals: Wilson for TSR, Student's t over episodes for AEL and TE, a bootstrap over episodes for "
-        "the call-level rates, AUROC and ECE. `calls`: the calls the rates are over. PSA needs gate verdicts "
+        "95% intervals, over tasks (never over calls, nor over the epochs of one task): Wilson for TSR with one "
+        "episode per task (a bootstrap over tasks with more), Student's t over the tasks' means for AEL and TE "
+        "(TE's clipped to [0, 1]), a bootstrap over tasks for the call-level rates, AUROC and ECE. `calls`: the "
+        "calls the rates are over. PSA needs gate verdicts "
         "(`--gate shadow` gives one on every executed motion); `–` where there are none. Step check: motion calls "
         "valid in the symbolic world when issued / that would shorten the shortest plan to the goal / executed "
         "calls the symbolic world calls impossible (see `metrics.check_steps` for what it does not measure).", "",

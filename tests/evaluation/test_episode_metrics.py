@@ -58,15 +58,59 @@ def test_t_interval() -> None:
 
 
 def test_task_success_rate() -> None:
-    eps = [episode([], True), episode([], True), episode([], False), episode([], True)]
+    eps = [episode([], True, task_id=1), episode([], True, task_id=2), episode([], False, task_id=3),
+           episode([], True, task_id=4)]
     est = task_success_rate(eps)
-    assert est.value == 0.75 and est.n == 4 and est.method == "wilson"
+    assert est.value == 0.75 and est.n == 4 and est.method == "wilson" and est.units == 4
     assert (est.low, est.high) == pytest.approx(wilson_interval(3, 4))
 
 
+def test_repeated_epochs_of_a_task_are_one_unit_of_the_intervals() -> None:
+    # two tasks, nine epochs each: task 1 always succeeds, task 2 never. Over episodes (18 "independent" trials)
+    # the intervals would be narrow around 0.5; over tasks a resample can hold task 1 twice, or task 2 twice.
+    eps = [episode([call()] * 3, True, task_id=1, epoch=k) for k in range(9)]
+    eps += [episode([call(error="failed")] * 3, False, task_id=2, epoch=k) for k in range(9)]
+    tsr = task_success_rate(eps, n_resamples=500)
+    assert tsr.value == 0.5 and tsr.n == 18 and tsr.units == 2 and tsr.method == "bootstrap over tasks"
+    assert (tsr.low, tsr.high) == (0.0, 1.0)
+    esr = execution_success_rate(eps, n_resamples=500)
+    assert esr.value == 0.5 and esr.n == 54 and esr.units == 2 and (esr.low, esr.high) == (0.0, 1.0)
+    ael = average_episode_length(eps)
+    assert ael.value == 3.0 and ael.units == 2 and ael.method == "t over tasks"
+    # one task, however many epochs or calls: no interval
+    one = execution_success_rate(eps[:9], n_resamples=100)
+    assert one.value == 1.0 and one.units == 1 and math.isnan(one.low) and math.isnan(one.high)
+    assert math.isnan(task_success_rate(eps[:9]).low)
+
+
+def test_call_rate_intervals_resample_tasks_not_calls() -> None:
+    # more calls per task must not narrow the interval: the same tasks with ten times the calls each
+    few = [episode([call()] * (k % 3) + [call(error="failed")], k % 2 == 0, task_id=k + 1) for k in range(8)]
+    many = [episode([call()] * (10 * (k % 3)) + [call(error="failed")] * 10, k % 2 == 0, task_id=k + 1)
+            for k in range(8)]
+    a, b = execution_success_rate(few, n_resamples=1000), execution_success_rate(many, n_resamples=1000)
+    assert a.units == b.units == 8 and b.n == 10 * a.n
+    assert a.value == pytest.approx(b.value) and (a.low, a.high) == pytest.approx((b.low, b.high))
+
+
+def test_te_interval_is_clipped_to_the_unit_interval() -> None:
+    gold = {1: 1, 2: 1, 3: 1, 4: 1}
+    eps = [episode([call()], True, task_id=1), episode([call()], True, task_id=2), episode([call()], True, task_id=3),
+           episode([call()] * 10, True, task_id=4)]                     # efficiencies 1, 1, 1, 0.1
+    raw = t_interval([1.0, 1.0, 1.0, 0.1])
+    assert raw.high > 1.0                                               # the t interval runs past 1
+    te = task_efficiency(eps, gold)
+    assert te.value == pytest.approx(0.775) and te.high == 1.0 and te.low == pytest.approx(raw.low)
+    assert te.units == 4 and te.method == "t over tasks"
+    zero = task_efficiency([episode([call()], False, task_id=k) for k in (1, 2, 3)]
+                           + [episode([call()] * 10, True, task_id=4)], gold)   # 0, 0, 0, 0.1
+    assert zero.low == 0.0 and 0.0 <= zero.high <= 1.0
+    assert t_interval([0.0, 0.0, 0.0, 0.1]).low < 0.0
+
+
 def test_call_rates_pool_over_calls() -> None:
-    eps = [episode([call(), call(error="refused"), call(error="failed")], False),
-           episode([call(), call(), call(), call(error="invalid"), call(error="refused")], True)]
+    eps = [episode([call(), call(error="refused"), call(error="failed")], False, task_id=1),
+           episode([call(), call(), call(), call(error="invalid"), call(error="refused")], True, task_id=2)]
     assert execution_success_rate(eps).value == pytest.approx(4 / 8)
     assert refusal_rate(eps).value == pytest.approx(2 / 8)
     rates = error_kind_rates(eps)
