@@ -54,12 +54,19 @@ class MoveTo(MotionTool):
         return MoveToCall(self, args, goal=goal)
 
     def check(self, robot: KitchenRobot, call: MoveToCall) -> SkillOutcome | None:
+        from ..outcome import SkillOutcome
         from ..skills.navigate import check_navigation
 
         if call.refusal is not None:
             return call.refusal
         assert call.goal is not None
-        return check_navigation(robot.sim, call.goal)
+        refusal = check_navigation(robot.sim, call.goal)
+        if refusal is None and not robot.sim.floor.is_free(call.goal.as_array()[:2]):
+            # The skill would drive toward it and stop at the first contact: a collision the check foresees exactly.
+            return SkillOutcome("navigate", False, Reason.NO_PATH,
+                                f"({call.goal.x_m:.2f}, {call.goal.y_m:.2f}) is inside or against the furniture; "
+                                "the base cannot stand there. Pick a location by name, or a pose on free floor")
+        return refusal
 
     def run(self, robot: KitchenRobot, call: MoveToCall, progress: Progress | None = None) -> SkillOutcome:
         from ..skills import navigate

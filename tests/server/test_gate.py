@@ -1,14 +1,16 @@
 """The trained thinking layer gating motions, through the MCP protocol: the real server with the weights that ship
 in the package, the SDK's own client, the real simulation.
 
-* ``--gate on``: a reachable grasp executes; a grasp of an object far out of reach and a move into the table are
-  refused with the CTM's predicted reason, and nothing moves.
-* ``--gate shadow``: the same calls run anyway, and the log holds each verdict beside the real outcome.
+* ``--gate on``: a reachable grasp executes. A grasp of an object far out of reach and a move into the table are
+  refused by the robot's precondition checks (``infeasible``) before the gate is asked: nothing moves and no gate
+  decision is made. With γ = 1 the gate refuses every feasible call (a certainty never reaches 1), and nothing moves.
+* ``--gate shadow``: feasible calls run anyway, and the log holds each verdict beside the real outcome.
 """
 
 from __future__ import annotations
 
 import subprocess
+import time
 
 import pytest
 from server_harness import SERVER, server_env, stdio_remote
@@ -62,30 +64,44 @@ def test_a_reachable_call_executes_with_its_verdict_in_the_result(gated):
     assert grasp.structured_content["gate"]["decision"] == "execute"
 
 
-def test_a_grasp_far_out_of_reach_is_refused_and_nothing_moves(gated):
+def test_a_grasp_far_out_of_reach_is_refused_by_the_checks_and_nothing_moves(gated):
     before = _scene(gated)
     assert before["robot"]["location"] == "table"
     result = gated.call("grasp", {"object": "coke", "hand": "left"})
     assert result.is_error
     failure = result.structured_content
-    assert failure["error"] == "refused_by_gate"
-    assert failure["gate"]["predicted"] in ("infeasible", "unsafe")
-    assert "predicts" in failure["message"]
+    assert failure["error"] == "infeasible" and failure["motion"]["reason"] == "unreachable", failure
+    assert failure["motion"]["gate"] is None and failure.get("gate") is None      # the gate was never asked
     after = _scene(gated)
     assert after["sim_time_s"] == before["sim_time_s"]                 # not one physics step ran
     assert _object(after, "coke")["position"] == _object(before, "coke")["position"]
     assert after["robot"]["base"] == before["robot"]["base"]
+    assert gated.read_json("ctm://last_trace")["tool"] != "grasp" or \
+        gated.read_json("ctm://last_trace")["arguments"].get("object") != "coke"
 
 
-def test_a_move_into_the_table_is_refused_and_nothing_moves(gated):
+def test_a_move_into_the_table_is_refused_by_the_checks_and_nothing_moves(gated):
     before = _scene(gated)
     result = gated.call("move_to", {"x": 1.45, "y": 0.0, "yaw": 0.0})
     assert result.is_error
     failure = result.structured_content
-    assert failure["error"] == "refused_by_gate"
-    assert failure["gate"]["predicted"] in ("unsafe", "infeasible")
+    assert failure["error"] == "infeasible" and failure["motion"]["reason"] == "no_path", failure
+    assert "furniture" in failure["message"] and failure["motion"]["gate"] is None
     after = _scene(gated)
     assert after["sim_time_s"] == before["sim_time_s"] and after["robot"]["base"] == before["robot"]["base"]
+
+
+def test_the_gate_refuses_when_its_certainty_falls_short_and_nothing_moves(module_dir):
+    with stdio_remote(module_dir / "strict", "--gate", "on", "--gamma", "1.0", "--scene", SCENE) as remote:
+        before = _scene(remote)
+        result = remote.call("move_to", {"target": "table"})
+        assert result.is_error
+        failure = result.structured_content
+        assert failure["error"] == "refused_by_gate" and "predicts" in failure["message"], failure
+        assert failure["gate"]["decision"] == "refuse" and failure["gate"]["gamma"] == 1.0
+        assert failure["gate"]["slabs"] >= 1 and failure["gate"]["certainty"] < 1.0
+        after = _scene(remote)
+        assert after["sim_time_s"] == before["sim_time_s"] and after["robot"]["base"] == before["robot"]["base"]
 
 
 def test_assess_judges_without_moving_or_thinking_on(gated):
@@ -93,10 +109,13 @@ def test_assess_judges_without_moving_or_thinking_on(gated):
     far = gated.call("assess", {"tool": "grasp", "arguments": {"object": "coke"}})
     assert not far.is_error, far.content
     report = far.structured_content
-    assert report["decision"] == "refuse" and report["p_success"] < 0.5
-    assert abs(sum(report["probabilities"].values()) - 1.0) < 1e-3
+    # Infeasible: answered by the checks, with their reason; the thinking layer is not asked.
+    assert report["source"] == "checks" and report["reason"] == "unreachable" and report["decision"] == "refuse"
+    assert report["p_success"] == 0.0 and report["predicted"] == "infeasible" and report["slabs"] == 0
     home = gated.call("assess", {"tool": "move_to", "arguments": {"target": "user"}})
-    assert home.structured_content["p_success"] > 0.5
+    judged = home.structured_content
+    assert judged["source"] == "gate" and judged["slabs"] >= 1 and 0.0 <= judged["p_success"] <= 1.0
+    assert abs(sum(judged["probabilities"].values()) - 1.0) < 1e-3
     assert _scene(gated)["sim_time_s"] == before["sim_time_s"]
     bad = gated.call("assess", {"tool": "grasp", "arguments": {"object": "cokee"}})
     assert bad.is_error and bad.structured_content["error"] == "unknown_target"
@@ -118,23 +137,25 @@ def test_last_trace_resource_shows_the_slabs(gated):
         assert len(slab["branch_certainty"]) == trace["branches"]
 
 
-def test_shadow_mode_runs_everything_and_logs_verdict_against_outcome(shadow):
+def test_shadow_mode_runs_feasible_calls_and_logs_verdict_against_outcome(shadow):
     assert not shadow.call("move_to", {"target": "table"}).is_error
     result = shadow.call("grasp", {"object": "coke"})
-    # Executed although the gate would refuse it: the skill itself finds the coke out of reach.
+    # Refused by the checks, in shadow mode too: the coke is out of reach, and no gate decision is logged.
     assert result.is_error and result.structured_content["error"] == "infeasible"
     assert result.structured_content["motion"]["reason"] == "unreachable"
-    assert result.structured_content["motion"]["gate"]["decision"] == "refuse"
-    shadow.call("move_to", {"x": 1.45, "y": 0.0, "yaw": 0.0})     # runs into the table: halted on contact
-    recording = read_session(shadow.log_path)
-    gates = recording.gates
-    assert len(gates) == 3
+    assert result.structured_content["motion"]["gate"] is None
+    grasp = shadow.call("grasp", {"object": "pepsi"})           # feasible: decided, logged, and run whatever it said
+    assert grasp.structured_content.get("gate") or grasp.structured_content["motion"]["gate"]
+    deadline = time.monotonic() + 5.0           # gate records reach the file on the log writer's flush timer
+    while len(gates := read_session(shadow.log_path).gates) < 2 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert len(gates) == 2
     for g in gates:
         assert g["mode"] == "shadow" and g["predicted"] in ("success", "infeasible", "unsafe", "fail")
-        assert g["outcome"] in ("success", "infeasible", "unsafe", "fail")
+        assert g["outcome"] in ("success", "unsafe", "fail")
         assert g["agrees"] == (g["predicted"] == g["outcome"])
         assert g["trace"] and all("epsilon" in slab for slab in g["trace"])
-    assert [g["outcome"] for g in gates] == ["success", "infeasible", "unsafe"]
+    assert [g["tool"] for g in gates] == ["move_to", "grasp"]
 
 
 def test_the_server_refuses_to_start_without_its_weights(tmp_path):

@@ -67,7 +67,7 @@ async def _drive(client: Any) -> dict[str, Any]:
         tg.cancel_scope.cancel()
     await call("invalid", "move_to", {"x": "nan", "y": 0})
     await call("table", "move_to", {"target": "table", "wait": True})  # waits for the cancelled one to end
-    await call("refused", "grasp", {"object": "coke", "hand": "left"})  # far out of reach: the gate refuses
+    await call("refused", "grasp", {"object": "coke", "hand": "left"})  # far out of reach: the checks refuse it
     await call("grasp", "grasp", {"object": "pepsi"})
     await call("reset", "reset_scene", RESET)
     await call("after_reset", "move_to", {"target": "user"})
@@ -95,7 +95,8 @@ def test_the_session_did_what_the_rerun_must_reproduce(recorded):
     path, seen = recorded
     assert seen["stopped"]["error"] == "stopped" and seen["latched"]["error"] == "estop_latched"
     assert seen["invalid"]["error"] == "invalid_arguments"
-    assert seen["refused"]["error"] == "refused_by_gate", seen["refused"]
+    assert seen["refused"]["error"] == "infeasible", seen["refused"]
+    assert seen["refused"]["motion"]["reason"] == "unreachable" and seen["refused"]["motion"]["gate"] is None
     assert seen["table"]["reason"] == "reached" and seen["grasp"]["reason"] == "grasped", (seen["table"], seen["grasp"])
     assert seen["reset"]["seed"] == RESET["seed"] and seen["after_reset"]["reason"] == "reached"
     # The halt time is logged, in the report and in the skill's details: the control step where the stop was
@@ -131,12 +132,14 @@ def test_rerun_of_the_session_is_exact(recorded):
     motions = [c for c in calls.values() if c["tool"] in ("move_to", "grasp", "place", "reset_scene")]
     assert len(rerun) == len(motions) == 9, lines
     skipped = [ln for ln in rerun if "-> skipped" in ln]
-    assert len(skipped) == 3 and all("estop_latched" in ln or "invalid_arguments" in ln or "refused_by_gate" in ln
-                                     for ln in skipped), skipped
+    # The infeasible grasp is re-issued (the checks refuse it again, nothing moves); the latched and invalid calls
+    # never reached the robot.
+    assert len(skipped) == 2 and all("estop_latched" in ln or "invalid_arguments" in ln for ln in skipped), skipped
     done = [ln for ln in rerun if "-> skipped" not in ln]
-    assert len(done) == 6 and all(": exact (largest difference 0.0e+00)" in ln for ln in done), done
+    assert len(done) == 7 and all(": exact (largest difference 0.0e+00)" in ln for ln in done), done
     assert sum("-> stopped (failure) at " in ln for ln in done) == 2
-    assert "re-issued 6 calls, skipped 3 that never reached the robot; compared the state after 7 of them" in p.stdout
+    assert "re-issued 7 calls, skipped 2 that never reached the robot; compared the state after 7 of them" in p.stdout, \
+        p.stdout
 
 
 # --- a tampered log ---------------------------------------------------------------------------------------------

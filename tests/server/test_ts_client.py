@@ -36,7 +36,7 @@ FAILURES = {
     "nan_number": "invalid_arguments",      # x: NaN, which JSON.stringify sends as null
     "nan_string": "invalid_arguments",      # x: "NaN"
     "infinity_string": "invalid_arguments",  # y: "-Infinity"
-    "gate_refusal": "refused_by_gate",      # grasp of a coke out of reach: the gate predicts 'infeasible'
+    "checks_refusal": "infeasible",         # grasp of a coke out of reach: the precondition checks refuse it
     "estop_latched": "estop_latched",       # move_to after stop
 }
 
@@ -133,9 +133,9 @@ def test_the_failure_messages_say_what_went_wrong(run):
     assert "both 'x' and 'y'" in steps["nan_number"]["structuredContent"]["message"]
     assert "x: Input should be a finite number" in steps["nan_string"]["structuredContent"]["message"]
     assert "y: Input should be a finite number" in steps["infinity_string"]["structuredContent"]["message"]
-    refusal = steps["gate_refusal"]["structuredContent"]
-    assert refusal["gate"]["decision"] == "refuse" and refusal["gate"]["predicted"] in ("infeasible", "unsafe")
-    assert "refused by the gate" in refusal["message"]
+    refusal = steps["checks_refusal"]["structuredContent"]
+    assert refusal["motion"]["reason"] == "unreachable" and refusal["motion"]["gate"] is None
+    assert "reach" in refusal["message"] and refusal["hint"]
     assert "emergency stop is latched" in steps["estop_latched"]["structuredContent"]["message"]
     assert "resume" in steps["estop_latched"]["structuredContent"]["hint"]
 

@@ -118,10 +118,10 @@ async function main() {
     if (mode === 'http') steps.push(await rawHttpCall(rest[0], transport, tools, 'huge_number_raw', 'move_to',
                                                       '{"x":1e400,"y":0}'));
 
-    // The gate refuses a grasp it predicts to fail (nothing moves).
+    // The precondition checks refuse a grasp out of reach before the gate is asked (nothing moves).
     await call(client, steps, 'gate_reset', 'reset_scene', { scene: OUT_OF_REACH_SCENE, seed: 0 });
     await call(client, steps, 'gate_move_table', 'move_to', { target: 'table' });
-    await call(client, steps, 'gate_refusal', 'grasp', { object: 'coke', hand: 'left' });
+    await call(client, steps, 'checks_refusal', 'grasp', { object: 'coke', hand: 'left' });
 
     // The latched emergency stop.
     await call(client, steps, 'estop_stop', 'stop', {});
