@@ -4,6 +4,10 @@
     ctm-mcp-eval --planner saycan --gate shadow --epochs 9 --seed 0 --family "NL Nouns"
     ctm-mcp-eval --planner random --gate on --tasks 2,9,97 --workers 1 --out results/random-on
     ctm-mcp-eval --planner oracle --gate on --epochs 9 --ray-address HEAD:6379  # across a Ray cluster
+    ctm-mcp-eval --suite hazards --scenes 30 --calls 12 --out docs/eval        # the gate on held-out hazard worlds
+
+``--suite saycan`` (the default) runs the 101 SayCan tasks as below; ``--suite hazards`` runs the hazard suite
+instead (:mod:`ctm_mcp.evaluation.hazards`, its own options: ``ctm-mcp-eval --suite hazards --help``).
 
 The episodes run on Ray: locally one worker (one server process) per core, ``--workers N`` at most, or across the
 cluster ``--ray-address`` joins (see the README). The records do not depend on the number of workers.
@@ -32,6 +36,7 @@ from .runner import GATE_MODES, PLANNERS, RunConfig, estimate_wall_time_s, run, 
 from .tasks import load_eval_tasks
 
 PROG = "ctm-mcp-eval"
+SUITES = ("saycan", "hazards")
 PLOT_FILE = "metrics_by_epoch.png"
 SUMMARY_FILE = "summary.json"
 
@@ -40,6 +45,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="Run the 101 SayCan tasks through ctm-mcp-server (MCP over "
                                 "stdio) with a planner, and report TSR, ESR, refusal rate, AEL, PSA, TE, unsafe calls "
                                 "and the step check with 95% intervals.")
+    p.add_argument("--suite", choices=SUITES, default="saycan",
+                   help="saycan: the 101 SayCan tasks (these options); hazards: the gate on held-out hazard worlds "
+                   "(see --suite hazards --help)")
     p.add_argument("--planner", choices=PLANNERS, required=True,
                    help="oracle: the gold plans; saycan: say (language) x can (gate affordance); random: a floor")
     p.add_argument("--gate", choices=GATE_MODES, default="off",
@@ -95,9 +103,23 @@ def _duration(seconds: float) -> str:
     return f"{seconds / 3600:.2f} h"
 
 
+def _suite(argv: Sequence[str]) -> tuple[str, list[str]]:
+    """The ``--suite`` named in ``argv`` and the other arguments."""
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--suite", choices=SUITES, default="saycan")
+    known, rest = pre.parse_known_args(argv)
+    return known.suite, rest
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    given = list(sys.argv[1:] if argv is None else argv)
+    suite, rest = _suite(given)
+    if suite == "hazards":
+        from .hazards import main as hazards_main
+
+        return hazards_main(rest, prog=f"{PROG} --suite hazards")
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(given)
     if args.epochs < 1 or (args.workers is not None and args.workers < 1):
         parser.error("--epochs and --workers must be at least 1")
     try:
