@@ -8,8 +8,12 @@ module              what
 ==================  =================================================================================================
 ``datagen``         ``ctm-mcp-datagen``: labelled calls from the simulation (Ray tasks, one scene each)
 ``dataset``         :class:`GateDataset`: the ``.npz`` of labelled calls, its held-out split by scene
-``train``           ``ctm-mcp-train``: the official CTM loss, class weighting, carried thought states
+``train``           ``ctm-mcp-train``: the official CTM loss + the affect target, carried thought states, epoch
+                    selection on a validation split of whole scenes
 ``evaluate``        ``ctm-mcp-gate-eval``: a weights file on held-out scenes (accuracy, AUROC, calibration)
+``baselines``       the call-only MLP the gate is judged against
+``ablation``        ``ctm-mcp-gate-table``: the gate vs the symbolic checks, the MLP and its own ablations, on the
+                    held-out test file in session mode, with scene-bootstrap intervals; the sensor test's sample
 ``metrics``         the metrics, with bootstrap intervals
 ``robot_inputs``    :func:`robot_gate_config`: the paper's constants with the G1's sensor sizes
 ==================  =================================================================================================
@@ -19,10 +23,11 @@ from .dataset import GateDataset, split_by_scene, write_dataset
 from .evaluate import EvaluationReport, evaluate
 from .metrics import auroc, balanced_accuracy, expected_calibration_error, reliability
 from .robot_inputs import robot_gate_config
-from .train import TrainReport, TrainSettings, ctm_loss, train
+from .train import TrainReport, TrainSettings, affect_loss, ctm_loss, train
 
 __all__ = [
-    "EvaluationReport", "GateDataset", "TrainReport", "TrainSettings", "auroc", "balanced_accuracy", "ctm_loss",
+    "EvaluationReport", "GateDataset", "TrainReport", "TrainSettings", "affect_loss", "auroc", "balanced_accuracy",
+    "ctm_loss",
     "evaluate", "expected_calibration_error", "reliability", "robot_gate_config", "split_by_scene", "train",
     "write_dataset",
 ]

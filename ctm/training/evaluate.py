@@ -101,7 +101,12 @@ class EvaluationReport(BaseModel):
         ])
 
 
-def _verdicts(gate: CTMGate, data: GateDataset, index: np.ndarray, mode: str, batch_size: int) -> list[Verdict]:
+def gate_verdicts(gate: CTMGate, data: GateDataset, index: np.ndarray, mode: str = "session",
+                  batch_size: int = 256) -> list[Verdict]:
+    """The gate's verdict on each example of ``data[index]``, without a deadline. ``"fresh"``: batched dry runs from
+    the learned start state. ``"session"``: in the order of ``index``, one committed decision after another, the
+    thought state carried from call to call and reset whenever the scene id changes (as the server's session does
+    between scenes); ``index`` must then keep each scene's calls together and in order."""
     out: list[Verdict] = []
     if mode == "fresh":
         gate.reset()
@@ -161,7 +166,7 @@ def evaluate(
     """Decide every example of ``data[index]`` with the gate and report; with ``out_dir``, also write
     ``{name}.json`` and the reliability diagram ``{name}_reliability.png``."""
     index = np.arange(len(data)) if index is None else np.asarray(index)
-    verdicts = _verdicts(gate, data, index, mode, batch_size)
+    verdicts = gate_verdicts(gate, data, index, mode, batch_size)
     y = data.label[index].astype(np.int64)
     probs = np.array([[v.probabilities[o] for o in OUTCOMES] for v in verdicts])       # (N, C)
     pred = probs.argmax(1)
@@ -223,7 +228,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="ctm-mcp-gate-eval", description="Evaluate a CTM gate on held-out scenes.")
     p.add_argument("--weights", required=True, type=Path)
     p.add_argument("--data", required=True, type=Path)
-    p.add_argument("--all", action="store_true", help="every example, not just the scenes held out in training")
+    p.add_argument("--all", action="store_true",
+                   help="every example, not just the internal test scenes of training (--test-fraction); a weights "
+                        "file trained without an internal test split is evaluated on every example of --data")
     p.add_argument("--mode", choices=["fresh", "session"], default="fresh")
     p.add_argument("--out-dir", type=Path, default=Path("."))
     p.add_argument("--name", default="evaluation")
@@ -234,7 +241,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     meta = weights_metadata(args.weights)
     gate = CTMGate.from_weights(args.weights)
     data = GateDataset.load(args.data, gate.config)
-    if args.all or "heldout_scene_ids" not in meta:
+    if args.all or not meta.get("heldout_scene_ids"):
         index = np.arange(len(data))
     else:
         index = np.flatnonzero(np.isin(data.scene_id, meta["heldout_scene_ids"]))

@@ -6,7 +6,10 @@
   mean confidence and acc_b the mean of the 0/1 event in bin b.
 * AUROC = P(score of a random positive > score of a random negative) + ½ P(tie), computed from average ranks
   (the Mann–Whitney U statistic), NaN when one class is absent.
-* Bootstrap intervals: percentile intervals over resamples of the examples.
+* Bootstrap intervals: percentile intervals over resamples of the examples (``bootstrap_interval``), or over
+  resamples of whole groups (``group_bootstrap_interval``: scene ids drawn with replacement, each drawn scene
+  contributing all its calls, as often as it was drawn). Calls of one scene share a layout, objects and a carried
+  thought state, so they are not independent; resampling scenes gives the interval of a new *set of scenes*.
 """
 
 from __future__ import annotations
@@ -107,3 +110,40 @@ def bootstrap_interval(
         return (float("nan"), float("nan"))
     lo, hi = np.quantile(values, [(1 - level) / 2, 1 - (1 - level) / 2])
     return (float(lo), float(hi))
+
+
+def group_bootstrap_indices(groups: np.ndarray, n_resamples: int = 1000, seed: int = 0) -> list[np.ndarray]:
+    """``n_resamples`` index arrays, each the concatenation of the rows of G group ids drawn with replacement from
+    the G distinct ids of ``groups`` (a group drawn twice contributes its rows twice)."""
+    groups = np.asarray(groups)
+    ids, inverse = np.unique(groups, return_inverse=True)
+    rows = [np.flatnonzero(inverse == g) for g in range(len(ids))]
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n_resamples):
+        drawn = rng.integers(0, len(ids), len(ids))
+        out.append(np.concatenate([rows[g] for g in drawn]) if len(ids) else np.zeros(0, dtype=np.int64))
+    return out
+
+
+def percentile_interval(values: np.ndarray | list[float], level: float = 0.95) -> tuple[float, float]:
+    """The (1 − level)/2 and 1 − (1 − level)/2 quantiles of the finite values (NaN, NaN when there are none)."""
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if len(v) == 0:
+        return (float("nan"), float("nan"))
+    lo, hi = np.quantile(v, [(1 - level) / 2, 1 - (1 - level) / 2])
+    return (float(lo), float(hi))
+
+
+def group_bootstrap_interval(
+    statistic: Callable[[np.ndarray], float], groups: np.ndarray, n_resamples: int = 1000, level: float = 0.95,
+    seed: int = 0, resamples: list[np.ndarray] | None = None,
+) -> tuple[float, float]:
+    """Percentile interval of ``statistic(indices)`` over resamples of whole groups (scenes) with replacement
+    (``group_bootstrap_indices``; pass ``resamples`` to reuse one draw for several statistics, which makes their
+    intervals paired). NaN resamples are dropped."""
+    if len(groups) == 0:
+        return (float("nan"), float("nan"))
+    draws = resamples if resamples is not None else group_bootstrap_indices(groups, n_resamples, seed)
+    return percentile_interval([statistic(i) for i in draws], level)

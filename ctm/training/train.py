@@ -17,12 +17,35 @@ that training sees such starts, a ``carry_probability`` fraction of the examples
 z = βⁿ z* + (1 − βⁿ) z_merged (and the same for the history), where z_merged is the consensus state left by a
 gradient-free run on *another* example of the batch and n ~ U{1 … max_carry_calls} stands for how many decisions ago
 the session began.
+
+Affect (``ctm/affect.py``): the affect decoder is trained toward a stated target, the risk of the current call,
+
+    ‖e‖* = e_max · 1[y ≠ success],    e_max = (ε_cap/ε0 − 1)/α,
+
+so that ε = min(ε0(1 + α‖e‖), ε_cap) sits at ε0 on a call that succeeds and at the cap on one that ends unsafe or
+fails (ε0, α, ε_cap of the training config). The term is λ · mean over the S = max_slabs slab ends of
+(‖e_s‖ − ‖e‖*)², where e_s = AffectDecoder(S_merged,s) is decoded from the consensus synchrony
+S_merged,s = Σ_k c_k S_k / Σ_k c_k at the end of slab s — exactly the ticks and the vector the runtime reads ε from
+(``runtime.py``). The consensus weights c_k are detached (the affect term does not steer the certainty, which the CTM
+loss governs); its gradient reaches the decoder and, through S, the core and the encoders. The whole loss is
+
+    L = ℓ_CTM + λ · ℓ_affect       (λ = ``TrainSettings.affect_weight``, 0 turns it off)
+
+so a call that looks risky raises ε and keeps the gate thinking, and an easy one may halt after one slab.
+
+Validation and selection: given ``val_index`` (whole scenes of the training files, never the test set), the loss L is
+measured on it after every epoch from the learned start state without noise; the weights of the epoch with the
+lowest validation L are the ones returned and written (``restore_best``), and training stops after ``patience``
+epochs without a new lowest validation L. The held-out test set is a separate file that training never reads.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
+import hashlib
 import json
+import math
 import sys
 import time
 from collections.abc import Sequence
@@ -36,9 +59,10 @@ from pydantic import BaseModel, Field
 from tqdm import tqdm
 
 from ..branches import ThoughtState
+from ..certainty import normalised_certainty
 from ..config import OUTCOMES, CTMConfig
-from ..consensus import consensus_merge
-from ..model import ContinuousThoughtMachine
+from ..consensus import consensus_merge, consensus_weights
+from ..model import ContinuousThoughtMachine, Unroll
 from ..weights import save_weights
 from .dataset import GateDataset, split_by_scene
 
@@ -58,6 +82,13 @@ class TrainSettings(BaseModel):
     max_carry_calls: int = Field(20, ge=1)
     threads: int = Field(2, ge=1, description="torch CPU threads")
     seed: int | None = Field(None, description="seed of shuffling, noise and carry draws; default the config's")
+    affect_weight: float = Field(
+        0.5, ge=0.0, description="λ of the affect term λ·MSE(‖e‖, e_max·1[y ≠ success]); 0 leaves the decoder "
+                                 "untrained")
+    patience: int | None = Field(
+        None, ge=1, description="stop after this many epochs without a lower validation loss (None: run all epochs)")
+    restore_best: bool = Field(
+        True, description="with a validation split, return (and write) the weights of the epoch of lowest val loss")
     progress: bool = True
 
 
@@ -69,10 +100,18 @@ class TrainReport(BaseModel):
     seconds: float
     class_counts: dict[str, int]
     class_weights: list[float]
-    epoch_loss: list[float] = Field(description="mean training loss of each epoch")
+    epoch_loss: list[float] = Field(description="mean training loss L = ℓ_CTM + λ ℓ_affect of each epoch")
+    epoch_affect_loss: list[float] = Field(default_factory=list, description="mean ℓ_affect of each epoch")
     epoch_accuracy: list[float] = Field(description="training accuracy at the most certain tick, each epoch")
-    val_loss: list[float] = Field(default_factory=list)
+    val_loss: list[float] = Field(default_factory=list, description="validation L, each epoch (selects the epoch)")
+    val_ctm_loss: list[float] = Field(default_factory=list)
+    val_affect_loss: list[float] = Field(default_factory=list)
     val_accuracy: list[float] = Field(default_factory=list, description="at the most certain tick, from z*")
+    val_examples: int = 0
+    best_epoch: int | None = Field(None, description="1-based epoch whose weights were kept (lowest val loss)")
+    stopped_early: bool = False
+    affect_weight: float = 0.0
+    affect_target_max: float = Field(0.0, description="e_max = (ε_cap/ε0 − 1)/α, the target ‖e‖ of a non-success")
     weights_path: str | None = None
     sha256: str | None = None
 
@@ -103,6 +142,78 @@ def balanced_class_weights(labels: np.ndarray, n_classes: int) -> torch.Tensor:
     w = np.zeros(n_classes)
     w[present] = len(labels) / (present.sum() * counts[present])
     return torch.as_tensor(w, dtype=torch.float32)
+
+
+SUCCESS = OUTCOMES.index("success")
+
+
+def affect_target_max(config: CTMConfig) -> float:
+    """e_max = (ε_cap/ε0 − 1)/α: the smallest ‖e‖ at which ε = min(ε0(1 + α‖e‖), ε_cap) reaches the cap (0 when
+    α = 0 or ε0 ≥ ε_cap: ε cannot move, and the affect target is then 0)."""
+    if config.epsilon_alpha <= 0.0 or config.epsilon0 >= config.epsilon_cap:
+        return 0.0
+    return (config.epsilon_cap / config.epsilon0 - 1.0) / config.epsilon_alpha
+
+
+def affect_target(labels: torch.Tensor, config: CTMConfig) -> torch.Tensor:
+    """‖e‖* = e_max · 1[y ≠ success], (B,) → (B,)."""
+    return affect_target_max(config) * (labels != SUCCESS).to(torch.float32)
+
+
+def unroll_with_slab_sync(
+    model: ContinuousThoughtMachine, f: torch.Tensor, z: torch.Tensor, history: torch.Tensor
+) -> tuple[Unroll, torch.Tensor]:
+    """``model.unroll`` (every tick's logits and certainty, the same ops in the same order) plus the branches'
+    synchrony vectors at the end of each slab, where the runtime reads certainty and affect: (B, K, S, P) with
+    S = max_slabs."""
+    cfg = model.config
+    length = cfg.ticks_per_slab
+    ctx = model.context(f)
+    sync = model.synchrony.init_state(z.shape[0], z.shape[1])
+    logits, slab_sync = [], []
+    for t in range(cfg.total_ticks):
+        z, history, sync = model.tick(z, history, sync, ctx)
+        s = model.synchrony.read(sync)                           # (B, K, P)
+        logits.append(model.head(s))                             # (B, K, C)
+        if (t + 1) % length == 0:
+            slab_sync.append(s)
+    stacked = torch.stack(logits, dim=2)                         # (B, K, T, C)
+    run = Unroll(logits=stacked, certainty=normalised_certainty(stacked), z=z, history=history)
+    return run, torch.stack(slab_sync, dim=2)                    # (B, K, S, P)
+
+
+def slab_affect_norm(model: ContinuousThoughtMachine, slab_sync: torch.Tensor, run: Unroll) -> torch.Tensor:
+    """‖e‖ at each slab end, as the runtime computes it: e = AffectDecoder(Σ_k w_k S_k) with the consensus weights
+    w_k = c_k / Σ_j c_j of that slab's branch certainties (detached). slab_sync (B, K, S, P) → (B, S)."""
+    length = model.config.ticks_per_slab
+    c = run.certainty[:, :, length - 1 :: length].detach()     # (B, K, S) certainty at the slab ends
+    w = consensus_weights(c.transpose(1, 2)).transpose(1, 2)    # (B, K, S), summing to 1 over K
+    merged = (w.unsqueeze(-1) * slab_sync).sum(dim=1)           # (B, S, P)  S_merged at each slab end
+    return model.affect(merged).norm(dim=-1)                    # (B, S)
+
+
+def affect_loss(norm: torch.Tensor, labels: torch.Tensor, config: CTMConfig,
+                class_weights: torch.Tensor | None = None) -> torch.Tensor:
+    """ℓ_affect = mean over slab ends of (‖e_s‖ − e_max·1[y ≠ success])², then over the batch (weighted by
+    ``class_weights[label]`` when given). norm (B, S), labels (B,) → scalar."""
+    per_example = (norm - affect_target(labels, config)[:, None]).square().mean(dim=1)    # (B,)
+    if class_weights is None:
+        return per_example.mean()
+    w = class_weights[labels]
+    return (w * per_example).sum() / w.sum().clamp_min(1e-12)
+
+
+def gate_loss(model: ContinuousThoughtMachine, f: torch.Tensor, z: torch.Tensor, history: torch.Tensor,
+              labels: torch.Tensor, class_weights: torch.Tensor | None, affect_weight: float
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, Unroll]:
+    """L = ℓ_CTM + λ ℓ_affect for one batch from branch starts z, history. Returns (L, ℓ_CTM, ℓ_affect, run)."""
+    run, slab_sync = unroll_with_slab_sync(model, f, z, history)
+    ctm = ctm_loss(run.logits, run.certainty, labels, class_weights)
+    if affect_weight > 0.0:
+        aff = affect_loss(slab_affect_norm(model, slab_sync, run), labels, model.config, class_weights)
+    else:
+        aff = torch.zeros(())
+    return ctm + affect_weight * aff, ctm, aff, run
 
 
 def carried_starts(
@@ -144,19 +255,21 @@ def _correct_at_most_certain_tick(logits: torch.Tensor, certainty: torch.Tensor,
 
 @torch.no_grad()
 def _validate(model: ContinuousThoughtMachine, data: GateDataset, index: np.ndarray, size: int,
-              class_weights: torch.Tensor | None) -> tuple[float, float]:
-    """Loss and most-certain-tick accuracy from the learned start state, without noise."""
+              class_weights: torch.Tensor | None, affect_weight: float) -> dict[str, float]:
+    """L, ℓ_CTM, ℓ_affect and most-certain-tick accuracy from the learned start state, without noise."""
     model.eval()
-    loss, correct = 0.0, 0.0
+    totals = {"loss": 0.0, "ctm_loss": 0.0, "affect_loss": 0.0, "accuracy": 0.0}
     for batch in _batches(index, size, None):
         y = data.labels(batch)
         f = model.encode(data.inputs(batch))
         z, h = model.starts(model.start_state(len(batch)), noise=False)
-        run = model.unroll(f, z, h)
-        loss += float(ctm_loss(run.logits, run.certainty, y, class_weights)) * len(batch)
-        correct += _correct_at_most_certain_tick(run.logits, run.certainty, y)
+        loss, ctm, aff, run = gate_loss(model, f, z, h, y, class_weights, affect_weight)
+        totals["loss"] += float(loss) * len(batch)
+        totals["ctm_loss"] += float(ctm) * len(batch)
+        totals["affect_loss"] += float(aff) * len(batch)
+        totals["accuracy"] += _correct_at_most_certain_tick(run.logits, run.certainty, y)
     model.train()
-    return loss / len(index), correct / len(index)
+    return {k: v / len(index) for k, v in totals.items()}
 
 
 def train(
@@ -169,8 +282,9 @@ def train(
     out_path: str | Path | None = None,
     metadata: dict[str, Any] | None = None,
 ) -> tuple[ContinuousThoughtMachine, TrainReport]:
-    """Train a CTM on ``data[train_index]`` (default all), optionally report on ``val_index`` each epoch, and write
-    the weights to ``out_path`` when given. Deterministic for a given seed and thread count."""
+    """Train a CTM on ``data[train_index]`` (default all); with ``val_index``, measure the validation loss each
+    epoch, keep the weights of its lowest epoch and stop early after ``settings.patience`` epochs without a new
+    lowest; write the weights to ``out_path`` when given. Deterministic for a given seed and thread count."""
     settings = settings or TrainSettings()
     seed = config.seed if settings.seed is None else settings.seed
     threads_before = torch.get_num_threads()
@@ -180,9 +294,13 @@ def train(
     t0 = time.perf_counter()
 
     index = np.arange(len(data)) if train_index is None else np.asarray(train_index)
+    val = None if val_index is None or not len(val_index) else np.asarray(val_index)
+    if val is not None and np.intersect1d(index, val).size:
+        raise ValueError("the validation examples overlap the training examples")
     labels = data.label[index]
     n_classes = len(OUTCOMES)
     weights = balanced_class_weights(labels, n_classes) if settings.class_weighting == "balanced" else None
+    lam = settings.affect_weight
 
     model = ContinuousThoughtMachine(config)
     model.perception.fit_normalisation(
@@ -194,12 +312,14 @@ def train(
         examples=len(index), epochs=settings.epochs, seconds=0.0,
         class_counts={o: int(c) for o, c in zip(OUTCOMES, np.bincount(labels, minlength=n_classes), strict=True)},
         class_weights=[1.0] * n_classes if weights is None else weights.tolist(),
-        epoch_loss=[], epoch_accuracy=[],
+        epoch_loss=[], epoch_accuracy=[], val_examples=0 if val is None else len(val),
+        affect_weight=lam, affect_target_max=affect_target_max(config),
     )
+    best_loss, best_state, since_best = math.inf, None, 0
     try:
         for epoch in range(settings.epochs):
             batches = _batches(index, settings.batch_size, rng)
-            total, correct, seen = 0.0, 0.0, 0
+            total, total_affect, correct, seen = 0.0, 0.0, 0.0, 0
             bar = tqdm(batches, desc=f"epoch {epoch + 1}/{settings.epochs}", disable=not settings.progress,
                        leave=False)
             for batch in bar:
@@ -207,8 +327,7 @@ def train(
                 f = model.encode(data.inputs(batch))                                    # (B, 256)
                 state = carried_starts(model, f, settings.carry_probability, settings.max_carry_calls)
                 z, h = model.starts(state)                                              # (B, K, D), (B, K, D, M)
-                run = model.unroll(f, z, h)                                             # logits (B, K, T, C)
-                loss = ctm_loss(run.logits, run.certainty, y, weights)
+                loss, _, aff, run = gate_loss(model, f, z, h, y, weights, lam)          # logits (B, K, T, C)
                 optimiser.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(model.parameters(), settings.grad_clip)
@@ -218,21 +337,38 @@ def train(
                 with torch.no_grad():
                     correct += _correct_at_most_certain_tick(run.logits, run.certainty, y)
                 total += loss.item() * len(batch)
+                total_affect += aff.item() * len(batch)
                 seen += len(batch)
                 bar.set_postfix(loss=f"{total / seen:.4f}", acc=f"{correct / seen:.3f}")
             report.epoch_loss.append(total / seen)
+            report.epoch_affect_loss.append(total_affect / seen)
             report.epoch_accuracy.append(correct / seen)
-            if val_index is not None and len(val_index):
-                vl, va = _validate(model, data, np.asarray(val_index), 4 * settings.batch_size, weights)
-                report.val_loss.append(vl)
-                report.val_accuracy.append(va)
+            if val is not None:
+                v = _validate(model, data, val, 4 * settings.batch_size, weights, lam)
+                report.val_loss.append(v["loss"])
+                report.val_ctm_loss.append(v["ctm_loss"])
+                report.val_affect_loss.append(v["affect_loss"])
+                report.val_accuracy.append(v["accuracy"])
+                if v["loss"] < best_loss:
+                    best_loss, since_best, report.best_epoch = v["loss"], 0, epoch + 1
+                    if settings.restore_best:
+                        best_state = copy.deepcopy(model.state_dict())
+                else:
+                    since_best += 1
             if settings.progress:
                 extra = f", val loss {report.val_loss[-1]:.4f} acc {report.val_accuracy[-1]:.3f}" \
                     if report.val_loss else ""
-                tqdm.write(f"epoch {epoch + 1}: loss {report.epoch_loss[-1]:.4f} acc "
-                           f"{report.epoch_accuracy[-1]:.3f}{extra}")
+                tqdm.write(f"epoch {epoch + 1}: loss {report.epoch_loss[-1]:.4f} (affect "
+                           f"{report.epoch_affect_loss[-1]:.4f}) acc {report.epoch_accuracy[-1]:.3f}{extra}")
+            if settings.patience is not None and since_best >= settings.patience:
+                report.stopped_early = True
+                break
     finally:
         torch.set_num_threads(threads_before)
+    if best_state is not None:
+        model.load_state_dict(best_state)
+    elif val is None:
+        report.best_epoch = len(report.epoch_loss)
     model.eval()
     report.seconds = time.perf_counter() - t0
     if out_path is not None:
@@ -243,17 +379,44 @@ def train(
     return model, report
 
 
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 of a file's bytes (what ``GateDataset.load`` records as a dataset's digest)."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def split_train_val_test(scene_id: np.ndarray, val_fraction: float, test_fraction: float = 0.0, seed: int = 0
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(train, val, test) indices, whole scenes each: a seeded ``test_fraction`` of the scenes is held out first
+    (none when 0), then a ``val_fraction`` of the scenes that are left goes to validation (none when 0). No scene
+    is on two sides, and the validation split is drawn only from what is not test."""
+    everything = np.arange(len(scene_id))
+    if test_fraction > 0.0:
+        rest, test = split_by_scene(scene_id, test_fraction, seed)
+    else:
+        rest, test = everything, everything[:0]
+    if val_fraction > 0.0:
+        train_rel, val_rel = split_by_scene(scene_id[rest], val_fraction, seed + 1)
+        train_idx, val_idx = rest[train_rel], rest[val_rel]
+    else:
+        train_idx, val_idx = rest, everything[:0]
+    return train_idx, val_idx, test
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """``ctm-mcp-train``: train on a dataset, hold out whole scenes, evaluate on them, write weights and report."""
-    from .evaluate import evaluate
+    """``ctm-mcp-train``: train on the training files' scenes, select the epoch on a validation split of them, write
+    weights and report. The held-out test file is never read here (``ctm-mcp-gate-table`` reads it)."""
     from ..runtime import CTMGate
+    from .evaluate import evaluate
 
     p = argparse.ArgumentParser(
         prog="ctm-mcp-train",
         description="Generate labelled gate examples in the simulation (unless --data is given), train the CTM with "
-                    "the official loss, hold out whole scenes and evaluate on them.")
-    p.add_argument("--data", type=Path,
-                   help="an existing dataset .npz (see ctm.training.dataset); generated when absent")
+                    "the official loss plus the affect term, choose the epoch on a validation split of whole "
+                    "scenes of the training data, and write the weights. The held-out test set is a separate file "
+                    "this command never reads.")
+    p.add_argument("--data", type=Path, nargs="+",
+                   help="one or more dataset .npz files (parts of one generation, see ctm.training.dataset) read "
+                        "as one; generated when absent")
     p.add_argument("--data-out", type=Path, help="where a generated dataset goes (default: beside --out)")
     p.add_argument("--scenes", type=int, default=200, help="scenes to generate")
     p.add_argument("--calls", type=int, default=20, help="calls tried per generated scene")
@@ -267,12 +430,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--preset", default="paper", help="config preset when no --config: paper | paper_experiment")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                    help="override one config field (repeatable)")
-    p.add_argument("--epochs", type=int, default=TrainSettings().epochs)
-    p.add_argument("--batch-size", type=int, default=TrainSettings().batch_size)
-    p.add_argument("--lr", type=float, default=TrainSettings().lr)
-    p.add_argument("--class-weighting", choices=["balanced", "none"], default=TrainSettings().class_weighting)
+    defaults = TrainSettings()
+    p.add_argument("--epochs", type=int, default=defaults.epochs)
+    p.add_argument("--batch-size", type=int, default=defaults.batch_size)
+    p.add_argument("--lr", type=float, default=defaults.lr)
+    p.add_argument("--class-weighting", choices=["balanced", "none"], default=defaults.class_weighting)
+    p.add_argument("--affect-weight", type=float, default=defaults.affect_weight,
+                   help="λ of the affect term (0: the affect decoder stays untrained)")
+    p.add_argument("--patience", type=int, default=None,
+                   help="stop after this many epochs without a lower validation loss (default: run all epochs; "
+                        "the best epoch's weights are kept either way)")
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--test-fraction", type=float, default=0.2, help="fraction of scenes held out")
+    p.add_argument("--val-fraction", type=float, default=0.15,
+                   help="fraction of the training scenes held out for validation (epoch selection, early stopping)")
+    p.add_argument("--test-fraction", type=float, default=0.0,
+                   help="fraction of the scenes of --data held out as an internal test split, evaluated after "
+                        "training (default 0: the held-out test set is a separate file, see ctm-mcp-gate-table)")
     p.add_argument("--split-seed", type=int, default=0)
     p.add_argument("--report-dir", type=Path, help="where the evaluation JSON and PNG go (default: beside --out)")
     p.add_argument("--no-progress", action="store_true")
@@ -282,8 +455,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     config = CTMConfig.from_file(args.config) if args.config else robot_gate_config(args.preset)
     config = config.with_overrides(CTMConfig.parse_overrides(args.overrides))
-    data_path = args.data
-    if data_path is None:
+    data_paths: list[Path] = list(args.data or [])
+    if not data_paths:
         from .datagen import generate
 
         data_path = args.data_out or args.out.with_name(args.out.stem + "_data.npz")
@@ -294,20 +467,40 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"ctm-mcp-train: error: data generation failed: {exc}", file=sys.stderr)
             return 1
         print(json.dumps(summary, indent=2))
-    data = GateDataset.load(data_path, config)
-    train_idx, test_idx = split_by_scene(data.scene_id, args.test_fraction, args.split_seed)
-    held_out = sorted(int(s) for s in np.unique(data.scene_id[test_idx]))
+        data_paths = [data_path]
+    data = GateDataset.load_many(data_paths, config)
+    train_idx, val_idx, test_idx = split_train_val_test(data.scene_id, args.val_fraction, args.test_fraction,
+                                                        args.split_seed)
+
+    def scenes(idx: np.ndarray) -> list[int]:
+        return sorted(int(s) for s in np.unique(data.scene_id[idx]))
+
     settings = TrainSettings(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                              class_weighting=args.class_weighting, threads=args.threads,
+                             affect_weight=args.affect_weight, patience=args.patience,
                              progress=not args.no_progress)
-    model, report = train(data, config, settings, train_index=train_idx, val_index=test_idx, out_path=args.out,
-                          metadata={"heldout_scene_ids": held_out, "split_seed": args.split_seed,
-                                    "test_fraction": args.test_fraction})
-    print(json.dumps(report.model_dump(mode="json"), indent=2))
+    metadata = {"data_files": [str(p) for p in data_paths],
+                "data_file_sha256": [file_sha256(p) for p in data_paths],
+                "val_scene_ids": scenes(val_idx), "val_fraction": args.val_fraction,
+                "split_seed": args.split_seed, "test_fraction": args.test_fraction}
     if len(test_idx):
-        torch.set_num_threads(args.threads)
-        result = evaluate(CTMGate(model), data, test_idx, out_dir=args.report_dir or args.out.parent,
-                          name=args.out.stem + "_heldout", weights_sha256=report.sha256)
+        metadata["heldout_scene_ids"] = scenes(test_idx)
+    print(f"scenes: {len(scenes(train_idx))} train ({len(train_idx)} calls), {len(scenes(val_idx))} validation "
+          f"({len(val_idx)}), {len(scenes(test_idx))} internal test ({len(test_idx)})", file=sys.stderr)
+    model, report = train(data, config, settings, train_index=train_idx, val_index=val_idx, out_path=args.out,
+                          metadata=metadata)
+    print(json.dumps(report.model_dump(mode="json"), indent=2))
+    torch.set_num_threads(args.threads)
+    out_dir = args.report_dir or args.out.parent
+    if len(val_idx):
+        result = evaluate(CTMGate(model), data, val_idx, mode="session", out_dir=out_dir,
+                          name=args.out.stem + "_val", weights_sha256=report.sha256)
+        print("validation scenes (they chose the epoch, so this is optimistic):")
+        print(result.summary())
+    if len(test_idx):
+        result = evaluate(CTMGate(model), data, test_idx, out_dir=out_dir, name=args.out.stem + "_heldout",
+                          weights_sha256=report.sha256)
+        print("internal test scenes:")
         print(result.summary())
     return 0
 

@@ -112,5 +112,30 @@ def test_train_cli(config, make_dataset, tmp_path, capsys) -> None:
     (tmp_path / "c.json").write_text(config.model_dump_json())
     rc = train_main(["--data", str(tmp_path / "d.npz"), "--out", str(tmp_path / "w.pt"), "--config",
                      str(tmp_path / "c.json"), "--epochs", "1", "--no-progress", "--set", "gamma=0.5"])
-    assert rc == 0 and (tmp_path / "w.pt").is_file() and (tmp_path / "w_heldout.json").is_file()
+    # by default a validation split (session-mode report on it), no internal test split
+    assert rc == 0 and (tmp_path / "w.pt").is_file() and (tmp_path / "w_val.json").is_file()
+    assert not (tmp_path / "w_heldout.json").exists()
     assert "balanced accuracy" in capsys.readouterr().out
+    rc = train_main(["--data", str(tmp_path / "d.npz"), "--out", str(tmp_path / "w2.pt"), "--config",
+                     str(tmp_path / "c.json"), "--epochs", "1", "--no-progress", "--test-fraction", "0.2"])
+    assert rc == 0 and (tmp_path / "w2_heldout.json").is_file()
+
+
+def test_the_best_validation_epoch_is_kept(config, make_dataset) -> None:
+    from ctm_mcp.ctm.training.train import _validate
+
+    data = make_dataset(config, 192)
+    train_idx, val_idx = split_by_scene(data.scene_id, 0.25, seed=0)
+    settings = TrainSettings(epochs=6, batch_size=32, lr=2e-2, patience=2, progress=False, threads=1)
+    model, report = train(data, config, settings, train_index=train_idx, val_index=val_idx)
+    best = report.best_epoch
+    assert best is not None and report.val_loss[best - 1] == min(report.val_loss)
+    assert report.val_examples == len(val_idx)
+    if report.stopped_early:
+        assert len(report.val_loss) - best == settings.patience
+    else:
+        assert len(report.val_loss) == settings.epochs
+    again = _validate(model, data, val_idx, 256, None, settings.affect_weight)
+    assert again["loss"] == pytest.approx(report.val_loss[best - 1], rel=1e-5)
+    with pytest.raises(ValueError, match="overlap"):
+        train(data, config, settings, train_index=train_idx, val_index=train_idx[:5])
