@@ -8,10 +8,11 @@ coke can, 5. done"). An embedder has no notion of order, so the order comes from
 
 1. **Retrieve.** Embed the instruction and every distinct reference instruction; keep the ``k`` nearest by cosine
    similarity, weighted ``w_r = softmax(sim_r / tau_retrieval)``. A reference that is a near-duplicate of the
-   query (:func:`near_duplicate`: the same words once lower-cased, stripped of punctuation and of articles and
-   possessives, or a token-set Jaccard similarity of at least 0.8; 9 of the 101 tasks have one, e.g. "Put the coke
-   can in the your gripper" and "Put the coke can in your gripper.") is left out, so the prior is borrowed from
-   *other* instructions and never a stored answer.
+   query (:func:`near_duplicate`: the same words once lower-cased, stripped of punctuation, of a leading "how would
+   you" and of articles and possessives, or a token-set Jaccard similarity of at least 0.8; 10 of the 101 tasks
+   have one or two, e.g. "Put the coke can in the your gripper" has "Put the coke can in your gripper." and "How
+   would you put the coke can in your gripper?") is left out, so the prior is borrowed from *other* instructions
+   and never a stored answer.
 2. **Prior for step j.** ``j`` is the number of motion steps that have succeeded so far. Reference ``r``'s prior
    text is its step ``j`` (its last step, "done", once ``j`` runs past its end).
 3. **Score.** For a candidate with text ``c`` (:func:`skill_text`, "pick up the coke"), content ``a``
@@ -190,11 +191,18 @@ INSTRUCTION_STOPWORDS: frozenset[str] = frozenset({"a", "an", "the", "your", "my
 NEAR_DUPLICATE_JACCARD = 0.8
 
 
+#: A leading question frame: "How would you pick up the coke can?" asks what "Pick up the coke can" asks (the
+#: reference plans hold many instructions in both forms).
+QUESTION_FRAME = re.compile(r"^(?:how (?:would|do|can|could|will) you|(?:can|could|would|will) you)\s+")
+
+
 def normalise_instruction(text: str) -> str:
-    """Lower-cased, punctuation to spaces, :data:`INSTRUCTION_STOPWORDS` dropped, whitespace collapsed:
-    "Put the coke can in the your gripper" and "Put the coke can in your gripper." are both
+    """Lower-cased, punctuation to spaces, a leading question frame ("how would you", "can you", ...) and
+    :data:`INSTRUCTION_STOPWORDS` dropped, whitespace collapsed: "Put the coke can in the your gripper", "Put the
+    coke can in your gripper." and "How would you put the coke can in your gripper?" are all
     "put coke can in gripper"."""
     words = re.sub(r"[^a-z0-9 ]+", " ", text.lower()).split()
+    words = QUESTION_FRAME.sub("", " ".join(words)).split()
     return " ".join(w for w in words if w not in INSTRUCTION_STOPWORDS)
 
 
@@ -276,7 +284,8 @@ class SayScorer:
         them)."""
         if not self.config.exclude_near:
             return []
-        return [p.instruction for p in self.plans if near_duplicate(p.instruction, instruction, self.config.near_jaccard)]
+        return list(dict.fromkeys(p.instruction for p in self.plans
+                                  if near_duplicate(p.instruction, instruction, self.config.near_jaccard)))
 
     def score(self, instruction: str, retrieved: Sequence[Retrieved], steps_done: int,
               candidates: Sequence[str], contents: Sequence[str] | None = None,
@@ -314,4 +323,5 @@ def _clean_step(step: str) -> str:
 
 __all__ = ["SentenceEncoder", "shared_encoder", "LanguageModelUnavailable", "SayScorer", "SayConfig", "SayScores",
            "Retrieved", "skill_text", "skill_content", "step_type", "GO_TO_TEXT", "LOCATION_NOUN", "DONE_TEXT",
-           "normalise_instruction", "jaccard", "near_duplicate", "INSTRUCTION_STOPWORDS", "NEAR_DUPLICATE_JACCARD"]
+           "normalise_instruction", "jaccard", "near_duplicate", "INSTRUCTION_STOPWORDS", "NEAR_DUPLICATE_JACCARD",
+           "QUESTION_FRAME"]

@@ -27,6 +27,7 @@ class BagOfWords:
 
 
 PLANS = [SayCanPlan(REFERENCE, ("pick up the coke can", "done")),
+         SayCanPlan("How would you put the coke can in your gripper?", ("pick up the coke can", "done")),
          SayCanPlan("Put the coke can in the gripper please", ("pick up the coke can", "done")),
          SayCanPlan("Bring me the coke can", ("find a coke can", "pick up the coke can", "bring it to you",
                                               "put down the coke can", "done")),
@@ -39,6 +40,9 @@ PLANS = [SayCanPlan(REFERENCE, ("pick up the coke can", "done")),
 def test_normalisation_drops_case_punctuation_articles_and_possessives() -> None:
     assert normalise_instruction(TASK_88) == normalise_instruction(REFERENCE) == "put coke can in gripper"
     assert normalise_instruction("  Bring   ME the Coke!  ") == "bring me coke"
+    assert normalise_instruction("How would you put the coke can in your gripper?") == "put coke can in gripper"
+    assert normalise_instruction("I spilled my coke, can you bring me one?") == "i spilled coke can you bring me one"
+    assert near_duplicate(TASK_88, "How would you put the coke can in your gripper?")
     assert jaccard(TASK_88, REFERENCE) == 1.0
     assert near_duplicate(TASK_88, REFERENCE)
 
@@ -56,12 +60,13 @@ def test_jaccard_threshold() -> None:
 def test_retrieval_leaves_out_near_duplicates_of_the_instruction() -> None:
     scorer = SayScorer(BagOfWords(), plans=PLANS)                  # type: ignore[arg-type]
     retrieved = [r.plan.instruction for r in scorer.retrieve(TASK_88)]
-    assert REFERENCE not in retrieved and "Put the coke can in the gripper please" not in retrieved
-    assert len(retrieved) == 3
-    assert scorer.near_duplicates(TASK_88) == [REFERENCE, "Put the coke can in the gripper please"]
+    duplicates = [REFERENCE, "How would you put the coke can in your gripper?",
+                  "Put the coke can in the gripper please"]
+    assert not set(duplicates) & set(retrieved) and len(retrieved) == 3
+    assert scorer.near_duplicates(TASK_88) == duplicates
     # without the exclusion the reference is the nearest
     keep = SayScorer(BagOfWords(), plans=PLANS, config=SayConfig(exclude_near=False))   # type: ignore[arg-type]
-    assert keep.retrieve(TASK_88)[0].plan.instruction in (REFERENCE, "Put the coke can in the gripper please")
+    assert keep.retrieve(TASK_88)[0].plan.instruction in duplicates
     assert keep.near_duplicates(TASK_88) == []
 
 
@@ -75,7 +80,7 @@ def test_no_task_retrieves_a_near_duplicate_of_itself_from_the_reference_plans()
         assert len(retrieved) == scorer.config.k
         assert not any(near_duplicate(r.plan.instruction, instruction) for r in retrieved)
         with_duplicates += bool(scorer.near_duplicates(instruction))
-    assert with_duplicates == 9
+    assert with_duplicates == 10     # most have both forms: "Go to the table." and "How would you go to the table?"
 
 
 def test_task_88_with_the_real_embedder() -> None:
@@ -85,4 +90,4 @@ def test_task_88_with_the_real_embedder() -> None:
     scorer = SayScorer(shared_encoder())
     retrieved = scorer.retrieve(TASK_88)
     assert all(normalise_instruction(r.plan.instruction) != normalise_instruction(TASK_88) for r in retrieved)
-    assert REFERENCE not in [r.plan.instruction for r in retrieved]
+    assert not {REFERENCE, "How would you put the coke can in your gripper?"} & {r.plan.instruction for r in retrieved}
