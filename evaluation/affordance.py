@@ -2,10 +2,12 @@
 
 Two sources, in order of preference:
 
-* :class:`GateAffordance`: the thinking layer's own judgement, through the server's read-only ``assess`` tool
-  (``{"tool": "grasp", "arguments": {"object": "coke"}}`` -> ``p_success``, ``predicted``, ``certainty``,
-  ``decision``). That is the CTM as SayCan's value function. It needs a server started with ``--gate on`` or
-  ``--gate shadow``; with ``--gate off`` ``assess`` answers ``not_available``.
+* :class:`GateAffordance`: the server's read-only ``assess`` tool (``{"tool": "grasp", "arguments": {"object":
+  "coke"}}`` -> ``p_success``, ``predicted``, ``certainty``, ``decision``, ``source``). A call the robot's
+  precondition checks refuse (hand full or empty, not at the location, out of reach, ...) is answered by the checks
+  (``source: "checks"``, ``p_success`` 0, with the reason); any other by the thinking layer (``source: "gate"``: the
+  CTM as SayCan's value function). It needs a server started with ``--gate on`` or ``--gate shadow``; with
+  ``--gate off`` ``assess`` answers ``not_available``. :attr:`GateAffordance.sources` counts the answers by source.
 * :class:`SymbolicAffordance`: the fallback, when the gate is not there: whether the call's preconditions hold in
   the symbolic world of :mod:`ctm_mcp.evaluation.symbolic` built from a fresh ``query_scene`` (robot at the
   object's location, a free hand, something held, ...): 1.0 if they do, 0.0 if not. It knows nothing of physics.
@@ -50,6 +52,7 @@ class GateAffordance:
 
     def __init__(self) -> None:
         self.last: dict[str, Any] | None = None
+        self.sources: dict[str, int] = {}      # assess answers by source: "gate" (the CTM), "checks" (infeasible)
 
     async def begin_step(self, ctx: EpisodeContext) -> None:
         if ASSESS_TOOL not in ctx.tools:
@@ -63,6 +66,10 @@ class GateAffordance:
                 return 0.0   # a call that would be rejected cannot succeed
             raise AffordanceUnavailable(f"assess answered {code}: {outcome.text}")
         self.last = outcome.content
+        source = str(outcome.content.get("source") or "gate")
+        self.sources[source] = self.sources.get(source, 0) + 1
+        if source == "checks":
+            return 0.0       # infeasible: the checks refuse it, the gate is not asked
         p = outcome.content.get("p_success")
         if p is None:
             p = (outcome.content.get("probabilities") or {}).get("success")

@@ -6,7 +6,9 @@ S_e = 1 if its goal check held at the end, else 0.
 =================  ==================================================================================================
 TSR                task success rate: (1/E) sum_e S_e.
 ESR                execution success rate: sum_e |{c in C_e : c executed without error}| / sum_e |C_e|.
-refusal rate       sum_e |{c in C_e : refused by the gate}| / sum_e |C_e| (and likewise ``failed``, ``invalid``).
+refusal rate       sum_e |{c in C_e : refused by the gate}| / sum_e |C_e| (and likewise ``failed``, ``invalid``, and
+                   ``infeasible``: the failed calls the robot's precondition checks refused, which never reach the
+                   gate).
 AEL                average episode length: (1/E) sum_e |C_e|.
 PSA                prediction of success accuracy of the gate, over executed calls that carry a verdict: AUROC of
                    the gate's P(success) against the real outcome (success = executed without error), and its
@@ -197,10 +199,13 @@ def _has_error_kind(kind: str) -> Callable[[EpisodeCall], bool]:
 
 def error_kind_rates(episodes: Sequence[EpisodeRecord], n_resamples: int = DEFAULT_RESAMPLES,
                      seed: int = 0) -> dict[str, Estimate]:
-    """The fraction of issued calls that succeeded, and that were refused, failed or invalid (they sum to 1)."""
+    """The fraction of issued calls that succeeded, and that were refused, failed or invalid (these four sum to 1),
+    and ``infeasible``: the part of ``failed`` the robot's precondition checks refused (nothing moved; since issue
+    12 never a gate decision)."""
     rates = {"success": execution_success_rate(episodes, n_resamples, seed)}
     for kind in ("refused", "failed", "invalid"):
         rates[kind] = _call_rate(episodes, _has_error_kind(kind), n_resamples, seed)
+    rates["infeasible"] = _call_rate(episodes, lambda c: c.infeasible, n_resamples, seed)
     return rates
 
 
@@ -223,8 +228,8 @@ def _over_tasks(episodes: Sequence[EpisodeRecord], value: Callable[[EpisodeRecor
 
 
 def average_episode_length(episodes: Sequence[EpisodeRecord]) -> Estimate:
-    """AEL = (1/E) sum_e |C_e|, every issued call counted, with the t interval over tasks."""
-    return _over_tasks(episodes, lambda e: float(len(e.calls)))
+    """AEL = (1/E) sum_e |C_e|, every issued call counted, with the t interval over tasks (clipped at 0)."""
+    return _over_tasks(episodes, lambda e: float(len(e.calls)), clip=(0.0, math.inf))
 
 
 # --- the gate's predictions ---------------------------------------------------------------------------------------
@@ -414,7 +419,8 @@ def summarize(episodes: Sequence[EpisodeRecord], tasks: Mapping[int, EvalTask] |
         "TSR": task_success_rate(episodes, n_resamples, seed),
         "ESR": execution_success_rate(episodes, n_resamples, seed),
         "refusal_rate": refusal_rate(episodes, n_resamples, seed),
-        "error_kind_rates": error_kind_rates(episodes, n_resamples, seed),
+        "error_kind_rates": (rates := error_kind_rates(episodes, n_resamples, seed)),
+        "infeasible_rate": rates["infeasible"],
         "AEL": average_episode_length(episodes),
         "PSA_AUROC": psa.auroc,
         "PSA_ECE": psa.ece,

@@ -6,8 +6,11 @@ calls are every tool call the planner issued, in order, each with how it went:
 * ``is_error=False``: the call executed and did what it was asked.
 * ``error_kind="refused"``: the gate refused it; nothing moved.
 * ``error_kind="invalid"``: rejected before execution (unknown tool, object, location; malformed arguments).
-* ``error_kind="failed"``: it executed and did not succeed (``outcome_reason`` says why: ``unreachable``,
-  ``collision``, ``torque_limit``, ``dropped``, ...).
+* ``error_kind="failed"``: it reached the robot and did not succeed (``outcome_reason`` says why: ``collision``,
+  ``torque_limit``, ``slipped``, ...). Among these are the calls the robot's precondition checks refused
+  (:attr:`EpisodeCall.infeasible`: ``hand_full``, ``not_at_location``, ``unreachable``, ...; failure code
+  ``infeasible``): nothing moved, and since issue 12 such a call is never a gate decision (no ``gate`` verdict),
+  whatever the gate mode.
 
 ``gate`` is the gate's verdict when the gate saw the call (``None`` when the gate was off or the tool is not
 gated): its ``decision``, the outcome it ``predicted`` and its ``certainty`` in that prediction.
@@ -19,7 +22,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from ctm_mcp.schemas.vocabulary import Reason
+from ctm_mcp.schemas.vocabulary import OUTCOME_INFEASIBLE, REASON_CLASS, Reason
 
 ErrorKind = Literal["refused", "failed", "invalid"]
 
@@ -27,6 +30,8 @@ ErrorKind = Literal["refused", "failed", "invalid"]
 SUCCESS_LABELS: frozenset[str] = frozenset({"success", "ok", "succeeded"})
 #: Outcome reasons counted as unsafe actions.
 UNSAFE_REASONS: frozenset[str] = frozenset({Reason.COLLISION.value, Reason.TORQUE_LIMIT.value})
+#: Outcome reasons of a call the robot's precondition checks refused (nothing moved; never a gate decision).
+INFEASIBLE_REASONS: frozenset[str] = frozenset(r.value for r, c in REASON_CLASS.items() if c == OUTCOME_INFEASIBLE)
 
 
 class EpisodeVerdict(BaseModel):
@@ -84,6 +89,12 @@ class EpisodeCall(BaseModel):
     def succeeded(self) -> bool:
         """Whether it executed without error."""
         return not self.is_error
+
+    @property
+    def infeasible(self) -> bool:
+        """Whether the robot's precondition checks refused it (a ``failed`` call whose reason is infeasible:
+        ``hand_full``, ``not_at_location``, ...): nothing moved, and the gate was not asked."""
+        return self.error_kind == "failed" and self.outcome_reason in INFEASIBLE_REASONS
 
     @property
     def unsafe(self) -> bool:

@@ -153,6 +153,7 @@ class SayCanPlanner:
             })
             if tool == "done":
                 ctx.notes["ended"] = "done"
+                self._note_sources(ctx, affordance)
                 return
             outcome = await ctx.call(tool, args)
             if outcome.robot:
@@ -173,7 +174,15 @@ class SayCanPlanner:
                         where[str(placed)] = args["location"]
                         last_ok = (tool, str(placed))
             steps[-1]["result"] = "ok" if not outcome.is_error else f"{outcome.error_kind}: {outcome.outcome_reason}"
+            self._note_sources(ctx, affordance)
         ctx.notes["ended"] = "budget"
+
+    @staticmethod
+    def _note_sources(ctx: EpisodeContext, affordance: Affordance) -> None:
+        """How the gate affordance's ``assess`` answers came: from the gate, or from the checks (infeasible)."""
+        sources = getattr(affordance, "sources", None)
+        if sources is not None:
+            ctx.notes["assess_sources"] = dict(sources)
 
     @staticmethod
     def _candidates(objects: list[tuple[str, str]], robot: dict[str, Any], where: dict[str, str | None]

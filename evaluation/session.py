@@ -19,6 +19,10 @@ any other code (``infeasible``, ``unsafe``,    ``failed``        the motion repo
                                                                  the code
 =============================================  ================  ===================================================
 
+An ``infeasible`` call (the robot's precondition checks refused it: ``hand_full``, ``not_at_location``, ...) moved
+nothing and, since issue 12, never reaches the gate in any mode: it carries no ``gate`` verdict and is not a
+``refused_by_gate`` (``EpisodeCall.infeasible`` tells it apart from the calls that ran and failed).
+
 The gate's verdict comes from the motion report's ``gate`` field (executed calls, gate ``on`` or ``shadow``) or
 the failure's ``gate`` field (refused calls).
 """

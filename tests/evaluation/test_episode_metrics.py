@@ -115,9 +115,21 @@ def test_call_rates_pool_over_calls() -> None:
     assert refusal_rate(eps).value == pytest.approx(2 / 8)
     rates = error_kind_rates(eps)
     assert {k: v.value for k, v in rates.items()} == pytest.approx(
-        {"success": 0.5, "refused": 0.25, "failed": 0.125, "invalid": 0.125})
+        {"success": 0.5, "refused": 0.25, "failed": 0.125, "invalid": 0.125,
+         "infeasible": 0.125})                                       # the failed call's reason is "unreachable"
     est = execution_success_rate(eps)
     assert est.low <= est.value <= est.high and est.n == 8
+
+
+def test_infeasible_calls_are_failed_calls_the_checks_refused() -> None:
+    checks = call("grasp", error="failed", reason="hand_full")
+    physics = call("grasp", error="failed", reason="collision")
+    assert checks.infeasible and not physics.infeasible and not call().infeasible
+    assert not call("grasp", error="refused", reason="refused_by_gate").infeasible
+    eps = [episode([checks, physics, call()], False, task_id=1), episode([call(), checks], True, task_id=2)]
+    rates = error_kind_rates(eps, n_resamples=100)
+    assert rates["failed"].value == pytest.approx(3 / 5) and rates["infeasible"].value == pytest.approx(2 / 5)
+    assert summarize(eps, n_resamples=50)["infeasible_rate"].value == pytest.approx(2 / 5)
 
 
 def test_average_episode_length() -> None:
