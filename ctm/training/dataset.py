@@ -161,7 +161,7 @@ def write_dataset(
             raise DatasetError(f"extra array {name!r} clashes with a required one or has the wrong length")
         arrays[name] = np.asarray(value)
     if config is not None:
-        GateDataset(**{k: v for k, v in arrays.items() if k != "audio"}, audio=arrays.get("audio")).check(config)
+        GateDataset(**{k: arrays[k] for k in REQUIRED}, audio=arrays.get("audio")).check(config)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     (np.savez_compressed if compress else np.savez)(path, **arrays)
