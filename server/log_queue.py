@@ -2,9 +2,12 @@
 
 A ``log_*`` call (from the robot thread inside the control step, or from the event loop) only stamps the message
 with its log time and appends it to a bounded queue: no encoding, no I/O, no lock held for longer than a
-``deque.append``. One writer thread (``mcap-log-writer``) takes the queue in batches, decides what to keep (idle
+``deque.append``, and no wake-up of the writer. One writer thread (``mcap-log-writer``) takes the queue in
+batches on its own tick (a fifth of ``flush_interval_s``: 0.1 s by default), decides what to keep (idle
 decimation, the total cap), encodes, writes, flushes and rotates. It is the only thread that touches the MCAP
-writer and the file, so nothing there needs a lock.
+writer and the file, so nothing there needs a lock. Only a queue a quarter full, :meth:`LogQueue.sync` (and so
+``flush`` and ``counts``) and ``close`` wake it before its tick: a wake-up per joint state cost a thread switch
+per item, a fifth of the control loop's time on a single CPU.
 
 The queue is bounded in approximate bytes (``queue_max_mb``; an image counts its size, any other message a nominal
 8 KB). When it is full, telemetry (joint states, object poses, camera frames) is dropped at once and counted in
@@ -48,9 +51,10 @@ class LogQueue:
 
     def _init_queue(self, *, queue_max_mb: float, block_timeout_s: float) -> None:
         self._qmax = max(megabytes(queue_max_mb), NOMINAL_ITEM_BYTES)
+        self._wake_cost = self._qmax // 4  # a queue past this wakes the writer before its tick
         self._block_timeout_s = max(float(block_timeout_s), 0.0)
         # --- shared with the producers, under self._cv
-        lock = threading.Lock()
+        self._lock = lock = threading.Lock()
         self._cv = threading.Condition(lock)  # the writer waits on it for work
         self._room = threading.Condition(lock)  # producers wait on it for room, sync() for progress
         self._q: deque[tuple] = deque()
@@ -95,6 +99,9 @@ class LogQueue:
         with self._guard():
             with self._cv:
                 target = self._enqueued
+                if self._processed < target and self._writer_waiting:  # do not wait for its tick
+                    self._writer_waiting = False
+                    self._cv.notify()
                 deadline = time.monotonic() + max(timeout_s, 0.0)
                 while self._processed < target:
                     left = deadline - time.monotonic()
@@ -152,10 +159,13 @@ class LogQueue:
         try:
             yield
         finally:
-            tls.depth -= 1
-            if tls.depth == 0 and self._deferred is not None and threading.current_thread() is threading.main_thread():
-                deferred, self._deferred = self._deferred, None
-                deferred()
+            self._unguard(tls)
+
+    def _unguard(self, tls: threading.local) -> None:
+        tls.depth -= 1
+        if tls.depth == 0 and self._deferred is not None and threading.current_thread() is threading.main_thread():
+            deferred, self._deferred = self._deferred, None
+            deferred()
 
     @contextmanager
     def _locked(self) -> Iterator[None]:
@@ -165,9 +175,11 @@ class LogQueue:
 
     def _put(self, kind: int, a: Any, b: Any, flags: int, cost: int = NOMINAL_ITEM_BYTES) -> bool:
         """Stamp and enqueue one item; False if it was dropped (counted). Never raises, never waits for I/O."""
-        with self._guard():
+        tls = self._tls  # _guard, inlined: this runs for every joint state, inside the control step
+        tls.depth = getattr(tls, "depth", 0) + 1
+        try:
             try:
-                with self._cv:
+                with self._lock:  # the Condition's own lock: entered in C, not through Condition.__enter__
                     if self._closed:
                         self._dropped += 1
                         return False
@@ -187,12 +199,18 @@ class LogQueue:
                     self._q.append((kind, a, b, self._start_ns + (mono - self._mono0), mono, flags, cost))
                     self._qcost += cost
                     self._enqueued += 1
-                    if self._writer_waiting:
+                    # No wake-up per item: the writer drains the queue on its tick. Waking it for each joint state
+                    # cost a thread switch per item (a fifth of the control loop's time on one CPU). Only a queue
+                    # filling up (a quarter of its bound) wakes it early.
+                    if self._writer_waiting and self._qcost > self._wake_cost:
+                        self._writer_waiting = False
                         self._cv.notify()
                     return True
             except Exception as exc:  # pragma: no cover - nothing above raises
                 self._count_error(exc)
                 return False
+        finally:
+            self._unguard(tls)
 
     # ------------------------------------------------------------------------------------------------ writer thread
 
@@ -210,6 +228,10 @@ class LogQueue:
                     self._qcost = 0
                     self._room.notify_all()
                 closing = False
+                try:
+                    batch = self._prepare(batch)
+                except Exception as exc:  # pragma: no cover - _prepare leaves what it cannot read as it was
+                    self._count_error(exc)
                 for item in batch:
                     if item[0] == _K_CLOSE:
                         closing = True
@@ -241,6 +263,11 @@ class LogQueue:
             self._finished.set()
             with cv:
                 self._room.notify_all()
+
+    def _prepare(self, batch: deque[tuple]) -> Any:
+        """Read a whole batch before its items are processed one by one (the session log reads its joint states
+        together); the items in the same order. Here: the batch as it is."""
+        return batch
 
     def _count_error(self, exc: BaseException) -> None:
         self._errors += 1
