@@ -9,7 +9,7 @@ from typing import Any
 
 from ctm_mcp.robot.state import RobotState, SceneState
 from ctm_mcp.schemas import tools as T
-from ctm_mcp.server.jobs import _float, _joint_state
+from ctm_mcp.server.jobs import _float
 
 _log = logging.getLogger("ctm_mcp.server.dispatch")
 
@@ -33,7 +33,8 @@ class DispatcherViews:
             sample = robot.joint_state_sample()
             self._sim_time_s = _float(sample.get("sim_time_s"), self._sim_time_s)
             if self.log is not None:
-                self.log.log_joint_state(_joint_state(sample), force=force)
+                # the sample as it is: the log validates and encodes it on its writer thread, not in the control loop
+                self.log.log_joint_state(sample, force=force)
         except Exception:
             self._telemetry_failed("joint state")
 
@@ -56,9 +57,12 @@ class DispatcherViews:
         self._robot_state_cache = robot.robot_state()
         self._scene_epoch = self._robot_state_epoch = self._jobs_started
         if log and self.log is not None:
+            # Only what must be read now, on this thread: the poses. Each object's kind, location and holder are
+            # the scene state's just read (robot.object_info() would work them out a second time); the log turns
+            # it all into messages on its writer thread.
+            info = {o.name: o for o in self._scene_cache.objects}
             base_pose = [_float(v) for v in robot.pelvis_pose()]
-            self.log.log_objects(robot.object_poses(), self._sim_time_s, base_pose=base_pose,
-                                 info=robot.object_info(), force=force)
+            self.log.log_objects(robot.object_poses(), self._sim_time_s, base_pose=base_pose, info=info, force=force)
             self._scene3d.on_snapshot(robot, self.log, force)  # a new world (start, reset): its scene first
 
     def _end_of_job_sample(self) -> None:

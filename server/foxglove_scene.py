@@ -30,8 +30,10 @@ topics (:data:`ctm_mcp.schemas.log.SCENE_TOPIC_MODELS`).
   before the next change.
 
 Everything here runs on the robot thread inside the dispatcher's scene snapshot and never raises: a failure is
-logged once and the motion carries on. The meshes cost their thinning once per process (under a second); a
-link-frame message is a handful of numpy operations (0.2 ms) on the robot thread and its JSON on the writer's.
+logged once and the motion carries on. The meshes cost their thinning once per process (under a second). For the
+link frames the robot thread only copies the bodies' poses (three small arrays, :class:`LinkSample`); the log's
+writer thread turns them into the transforms, decides what to keep (:class:`LinkStream`) and writes the JSON from
+a per-scene template (:class:`LinkTemplate`).
 """
 
 from __future__ import annotations
@@ -42,12 +44,13 @@ import math
 import struct
 import weakref
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pydantic_core
 
 from ctm_mcp.schemas import log as S
 
@@ -341,6 +344,17 @@ def build_robot_update(stamp: S.Time, meshes: tuple[LinkMesh, ...] | None = None
 # ---------------------------------------------------------------------------------------------------------------------
 
 
+def _hamilton_conj_xyzw() -> np.ndarray:
+    """The quaternion product ``conj(a) * b`` as a bilinear form, ``(4, 16)``: ``((a @ H).reshape(4, 4) @ b)`` is
+    the product in x, y, z, w order, ``a`` and ``b`` in MuJoCo's w, x, y, z."""
+    eye = np.eye(4)
+    h = np.stack([_quat_mul(eye[j] * np.array([1.0, -1.0, -1.0, -1.0]), eye) for j in range(4)])  # [j, k, i]
+    return np.ascontiguousarray(h.transpose(0, 2, 1)[:, [1, 2, 3, 0], :]).reshape(4, 16)
+
+
+_CONJ_MUL_XYZW = _hamilton_conj_xyzw()
+
+
 class LinkFrames:
     """Which MuJoCo bodies are the robot's links (every body under the root body ``pelvis`` but the root itself),
     their parents, and the head camera's optical frame; :meth:`relative` reads their poses in their parents."""
@@ -363,22 +377,38 @@ class LinkFrames:
                            q)
         except (KeyError, ValueError):
             pass
+        # what relative() writes the camera's row from: its pose in its body, x, y, z and the quaternion x, y, z, w
+        # with w >= 0, normalised and rounded as the links' are
+        self._camera_row: np.ndarray | None = None
+        if self.camera is not None:
+            cq = self.camera[2] / np.linalg.norm(self.camera[2])
+            cq = -cq if cq[0] < 0 else cq
+            self._camera_row = np.round(np.concatenate([self.camera[1], cq[[1, 2, 3, 0]]]), LINK_DECIMALS) + 0.0
+        self.frames_tuple: tuple[tuple[str, str], ...] = tuple(self.frames)
+        self.template = LinkTemplate(self.frames_tuple)
 
     def relative(self, data: Any) -> tuple[np.ndarray, np.ndarray]:
         """Translations ``(n, 3)`` and quaternions ``(n, 4)`` (x, y, z, w, w >= 0) of each link in its parent,
-        rounded to :data:`LINK_DECIMALS`; the head camera's frame last when there is one."""
+        rounded to :data:`LINK_DECIMALS`; the head camera's frame last when there is one. ``data``: MuJoCo's
+        ``MjData``, or anything with its ``xpos``, ``xquat`` and ``xmat`` (a :class:`LinkSample`: the log's writer
+        thread runs this, about 30 µs)."""
         ids, par = self.ids, self.parents
-        rot = np.asarray(data.xmat[par], float).reshape(-1, 3, 3)
-        t = np.einsum("nji,nj->ni", rot, np.asarray(data.xpos[ids], float) - np.asarray(data.xpos[par], float))
-        pq = np.asarray(data.xquat[par], float) * np.array([1.0, -1.0, -1.0, -1.0])
-        q = _quat_mul(pq, np.asarray(data.xquat[ids], float))
-        if self.camera is not None:
-            t = np.vstack([t, self.camera[1]])
-            q = np.vstack([q, self.camera[2]])
-        q = q / np.linalg.norm(q, axis=1, keepdims=True)
-        q = np.where(q[:, :1] < 0, -q, q)
-        xyzw = q[:, [1, 2, 3, 0]]
-        return np.round(t, LINK_DECIMALS) + 0.0, np.round(xyzw, LINK_DECIMALS) + 0.0  # + 0.0: no -0.0
+        n = len(ids)
+        out = np.empty((n + (self._camera_row is not None), 7))
+        xpos, xquat = data.xpos, data.xquat
+        # the child's origin in the parent's frame: R_parent^T (p_child - p_parent)
+        np.matmul(np.asarray(data.xmat[par], float).reshape(-1, 3, 3).transpose(0, 2, 1),
+                  (xpos[ids] - xpos[par])[:, :, None], out=out[:n, :3, None])
+        # its rotation: conj(q_parent) * q_child, in x, y, z, w order
+        np.matmul((xquat[par] @ _CONJ_MUL_XYZW).reshape(-1, 4, 4), xquat[ids][:, :, None], out=out[:n, 3:, None])
+        q = out[:n, 3:]
+        q /= np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
+        q[q[:, 3] < 0] *= -1.0
+        if self._camera_row is not None:
+            out[n] = self._camera_row
+        out = np.round(out, LINK_DECIMALS, out=out)
+        out += 0.0  # no -0.0
+        return out[:, :3], out[:, 3:]
 
     @property
     def frames(self) -> list[tuple[str, str]]:
@@ -387,6 +417,39 @@ class LinkFrames:
         if self.camera is not None:
             out.append((self.camera[0], S.HEAD_CAMERA_FRAME))
         return out
+
+
+class LinkTemplate:
+    """The constant text of a ``/robot/links`` message for one list of frames: a message is its numbers (one
+    ``pydantic_core.to_json`` of a flat list, split) and its timestamp spliced in, a tenth of the cost of building
+    and serialising 53 transform dicts. The JSON is the one :meth:`LinkTransforms.as_dict` describes."""
+
+    def __init__(self, frames: tuple[tuple[str, str], ...]) -> None:
+        self.frames = frames
+        keys = (b',"translation":{"x":', b',"y":', b',"z":', b'},"rotation":{"x":', b',"y":', b',"z":', b',"w":')
+        parts: list[bytes] = []
+        for i, (p, c) in enumerate(frames):
+            parts.append((b'{"transforms":[' if i == 0 else b'}},') + b'{"timestamp":')
+            parts.append(b',"parent_frame_id":' + pydantic_core.to_json(p) + b',"child_frame_id":'
+                         + pydantic_core.to_json(c) + keys[0])
+            parts.extend(keys[1:])
+        # parts: per frame 8 fragments, each followed by a value (timestamp, then the 7 numbers)
+        self._parts = parts
+        self._tail = b"}}]}" if frames else b'{"transforms":[]}'
+
+    def encode(self, values: np.ndarray, stamp_ns: int) -> bytes:
+        """``values``: ``(n, 7)`` finite numbers (x, y, z, qx, qy, qz, qw of each frame)."""
+        m = len(self.frames)
+        if m == 0:
+            return self._tail
+        nums = pydantic_core.to_json(values.ravel().tolist())[1:-1].split(b",")
+        vals = [b'{"sec":%d,"nsec":%d}' % divmod(stamp_ns, 1_000_000_000)] * (8 * m)
+        for k in range(7):
+            vals[k + 1::8] = nums[k::7]
+        out = [b""] * (16 * m + 1)
+        out[0::2] = self._parts + [self._tail]
+        out[1::2] = vals
+        return b"".join(out)
 
 
 @dataclass(frozen=True)
@@ -399,6 +462,7 @@ class LinkTransforms:
     translations: np.ndarray  # (n, 3)
     rotations: np.ndarray  # (n, 4), x, y, z, w
     stamp_ns: int
+    template: LinkTemplate | None = field(default=None, compare=False, repr=False)  # the frames' constant text
 
     def as_dict(self) -> dict[str, Any]:
         """The message as JSON values; a transform with a non-finite number is left out (as the log does for
@@ -412,15 +476,26 @@ class LinkTransforms:
             if ok]}
 
     def encode_json(self) -> bytes:
-        return json.dumps(self.as_dict(), separators=(",", ":"), allow_nan=False).encode("utf-8")
+        template = self.template
+        if template is not None and template.frames is self.frames:
+            values = np.concatenate([self.translations, self.rotations], axis=1)
+            if values.shape == (len(self.frames), 7) and np.isfinite(values).all():
+                return template.encode(values, self.stamp_ns)
+        # pydantic-core's serializer: the same JSON as json.dumps (shortest round-trip floats), ten times faster
+        return pydantic_core.to_json(self.as_dict())
 
     def to_model(self) -> S.FrameTransforms:
         return S.FrameTransforms.model_validate(self.as_dict())
 
 
-def link_transforms(frames: list[tuple[str, str]], t: np.ndarray, q: np.ndarray, stamp_ns: int) -> LinkTransforms:
-    """The transforms of (parent, child) frames with translations ``t`` and quaternions ``q`` (x, y, z, w)."""
-    return LinkTransforms(tuple(frames), np.array(t, dtype=float), np.array(q, dtype=float), int(stamp_ns))
+def link_transforms(frames: list[tuple[str, str]] | tuple[tuple[str, str], ...], t: np.ndarray, q: np.ndarray,
+                    stamp_ns: int, template: LinkTemplate | None = None) -> LinkTransforms:
+    """The transforms of (parent, child) frames with translations ``t`` and quaternions ``q`` (x, y, z, w);
+    ``template``: the frames' :class:`LinkTemplate` (``frames`` must then be its ``frames``)."""
+    if template is not None and template.frames is not frames:
+        template = None
+    return LinkTransforms(frames if type(frames) is tuple else tuple(frames), np.array(t, dtype=float),
+                          np.array(q, dtype=float), int(stamp_ns), template)
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -428,29 +503,81 @@ def link_transforms(frames: list[tuple[str, str]], t: np.ndarray, q: np.ndarray,
 # ---------------------------------------------------------------------------------------------------------------------
 
 
+class LinkStream:
+    """The ``/robot/links`` messages of one scene, decided on the log's writer thread: each :class:`LinkSample`
+    the robot thread hands over is turned into its link frames there, and written, held or skipped (while no link
+    moved, one message per ``keepalive_s`` of sim time is kept, and every forced one; the latest skipped one is
+    written before the next change). Only the writer thread touches its state, in log order."""
+
+    def __init__(self, frames: LinkFrames, keepalive_s: float) -> None:
+        self.frames = frames
+        self.keepalive_s = keepalive_s
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
+        self._last_t = -math.inf
+        self._held: LinkTransforms | None = None
+
+    def messages(self, sample: LinkSample, log_ns: int) -> list[bytes]:
+        frames = self.frames
+        t, q = frames.relative(sample)
+        msg = LinkTransforms(frames.frames_tuple, t, q, int(log_ns), frames.template)
+        now = sample.sim_time_s
+        last = self._last
+        unchanged = last is not None and np.array_equal(t, last[0]) and np.array_equal(q, last[1])
+        if unchanged and not sample.force and 0.0 <= now - self._last_t < self.keepalive_s:
+            self._held = msg  # the latest skipped one: written before the next change
+            return []
+        out = []
+        if self._held is not None and not unchanged:
+            out.append(self._held.encode_json())
+        self._held = None
+        out.append(msg.encode_json())
+        self._last, self._last_t = (t, q), now
+        return out
+
+
+class LinkSample:
+    """What the robot thread copies for one ``/robot/links`` snapshot (three small arrays, a microsecond): the
+    bodies' world poses, MuJoCo's ``xpos``, ``xquat``, ``xmat``. The log's writer thread asks it for its messages
+    (:meth:`encode_messages`, zero, one or two of them: see :class:`LinkStream`), stamped with its log time.
+    Not to be changed once logged."""
+
+    __slots__ = ("stream", "xpos", "xquat", "xmat", "sim_time_s", "force")
+
+    def __init__(self, stream: LinkStream, xpos: np.ndarray, xquat: np.ndarray, xmat: np.ndarray, sim_time_s: float,
+                 force: bool) -> None:
+        self.stream, self.xpos, self.xquat, self.xmat = stream, xpos, xquat, xmat
+        self.sim_time_s, self.force = sim_time_s, force
+
+    def encode_messages(self, log_ns: int) -> list[bytes]:
+        return self.stream.messages(self, log_ns)
+
+
 class FoxgloveScene:
     """Logs the 3D scene from the dispatcher's scene snapshots (robot thread): :meth:`on_snapshot` sends the
     robot's meshes once, the static scene whenever the robot's ``Simulation`` is new (start, ``reset_scene``), and
-    the link frames each time."""
+    a copy of the bodies' poses each time, which the log's writer thread turns into link frames
+    (:class:`LinkStream`)."""
 
     def __init__(self, keepalive_s: float = LINK_KEEPALIVE_S) -> None:
         self.keepalive_s = float(keepalive_s)
         self._sim: weakref.ref[Any] | None = None
-        self._frames: LinkFrames | None = None
-        self._last: tuple[np.ndarray, np.ndarray] | None = None
-        self._last_t = -math.inf
-        self._held: LinkTransforms | None = None
+        self._stream: LinkStream | None = None
         self._failed = False
         self._meshes_sent = False
+        self._log_ref: weakref.ref[Any] | None = None  # the log last seen to have the 3D scene's topics
         self.scenes_sent = 0
 
     def on_snapshot(self, robot: Any, log: Any, force: bool = False) -> None:
-        """Log what changed: the static scene of a new simulation, then the link frames (skipped while no link
-        moved, except one per ``keepalive_s`` of sim time and every forced snapshot). Never raises."""
+        """Log what changed: the static scene of a new simulation, then the bodies' poses for the link frames.
+        Never raises."""
         try:
             sim = getattr(robot, "sim", None)
-            if sim is None or log is None or S.TOPIC_LINKS not in getattr(log, "topics", ()):
+            if sim is None or log is None:
                 return
+            if self._log_ref is None or self._log_ref() is not log:
+                if S.TOPIC_LINKS not in getattr(log, "topics", ()):
+                    return
+                self._log_ref = weakref.ref(log)
             if not self._meshes_sent:
                 self._meshes_sent = True
                 update = build_robot_update(S.Time.from_ns(log.log_time_ns()))
@@ -458,7 +585,9 @@ class FoxgloveScene:
                 log.log_message(S.TOPIC_ROBOT_MESHES, update, keep=True, cost=size * 4 // 3 + 65536)
             if self._sim is None or self._sim() is not sim:
                 self._new_scene(sim, log)
-            self._log_links(sim, log, force)
+            data = sim.data
+            log.log_message(S.TOPIC_LINKS, LinkSample(self._stream, data.xpos.copy(), data.xquat.copy(),
+                                                      data.xmat.copy(), float(data.time), bool(force)))
         except Exception:
             if not self._failed:
                 self._failed = True
@@ -466,28 +595,12 @@ class FoxgloveScene:
 
     def _new_scene(self, sim: Any, log: Any) -> None:
         self._sim = weakref.ref(sim)
-        self._frames = LinkFrames(sim.model)
-        self._last, self._held, self._last_t = None, None, -math.inf
+        self._stream = LinkStream(LinkFrames(sim.model), self.keepalive_s)  # a new one: the writer may still be
+        # busy with the old one's samples
         log.log_message(S.TOPIC_SCENE_ENTITIES, build_scene_update(sim, S.Time.from_ns(log.log_time_ns())), keep=True)
         self.scenes_sent += 1
 
-    def _log_links(self, sim: Any, log: Any, force: bool) -> None:
-        frames = self._frames
-        t, q = frames.relative(sim.data)
-        msg = link_transforms(frames.frames, t, q, log.log_time_ns())
-        now = float(sim.data.time)
-        last = self._last
-        unchanged = last is not None and np.array_equal(t, last[0]) and np.array_equal(q, last[1])
-        if unchanged and not force and 0.0 <= now - self._last_t < self.keepalive_s:
-            self._held = msg  # the latest skipped one: written before the next change
-            return
-        if self._held is not None and not unchanged:
-            log.log_message(S.TOPIC_LINKS, self._held)
-        self._held = None
-        log.log_message(S.TOPIC_LINKS, msg)
-        self._last, self._last_t = (t, q), now
 
-
-__all__ = ["FoxgloveScene", "LinkFrames", "LinkMesh", "LinkTransforms", "build_robot_update", "build_scene_update",
-           "cluster_mesh", "geom_primitives", "link_transforms", "read_stl", "robot_meshes", "to_glb",
-           "GLTF_Z_UP_ROTATION", "MEDIA_TYPE_GLB"]
+__all__ = ["FoxgloveScene", "LinkFrames", "LinkMesh", "LinkSample", "LinkStream", "LinkTemplate", "LinkTransforms",
+           "build_robot_update", "build_scene_update", "cluster_mesh", "geom_primitives", "link_transforms", "read_stl",
+           "robot_meshes", "to_glb", "GLTF_Z_UP_ROTATION", "MEDIA_TYPE_GLB"]

@@ -20,8 +20,10 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
+
 from ctm_mcp.schemas import log as S
-from ctm_mcp.server.log_encoding import encode, rounded_joint_state
+from ctm_mcp.server.log_encoding import JointSample, ObjectSnapshot, encode, rounded_joint_state
 from ctm_mcp.server.log_queue import _F_FORCE
 
 #: Joint velocities (rad/s, and m/s for the base) under this, all of them, mean the robot is still (the same
@@ -46,24 +48,51 @@ class Decimation:
         self._decimated = 0
         self._robot_still = False
         self._last_js: tuple | None = None  # (sim time, positions + base, still) of the last logged joint state
-        self._last_obj: tuple[float, dict[str, tuple[float, ...]], list[tuple]] | None = None
+        self._last_obj: tuple[float, dict[str, tuple[float, ...]], list[tuple]] | None = None  # of the last written
         self._held_js: tuple | None = None  # the latest skipped joint state: (msg, log_ns, mono)
-        self._held_obj: tuple | None = None  # the latest skipped snapshot: (tfs, info, log_ns, mono)
+        self._held_obj: tuple | None = None  # the latest skipped snapshot: (ObjectSnapshot, log_ns, mono)
 
     def _still(self, msg: Any) -> bool:
+        eps = self._idle_velocity
+        if type(msg) is JointSample:
+            if msg.still is not None:  # JointSample.prepare tested it with this log's idle velocity
+                return msg.still
+            v = msg.row("velocity")
+            return v is not None and v.size > 0 and bool((np.abs(v) < eps).all())  # NaN compares False: moving
         v = getattr(msg, "velocity", None)
         if not v:
             return False
-        eps = self._idle_velocity
         for x in v:
             if x is None or not -eps < x < eps:  # NaN compares False: moving
                 return False
         return True
 
     @staticmethod
-    def _pose_of(msg: Any) -> tuple[float | None, ...]:
+    def _pose_of(msg: Any) -> Any:
+        """What :meth:`_same_pose` compares: the positions and the base pose. A :class:`JointSample`'s as its
+        arrays (compared vectorised), a model's as a tuple."""
+        if type(msg) is JointSample:
+            pos = msg.row("position")
+            return (pos if pos is not None else _NO_POSITIONS, msg.base)
         return (*(getattr(msg, "position", None) or ()), getattr(msg, "base_x", None), getattr(msg, "base_y", None),
                 getattr(msg, "base_yaw", None))
+
+    @staticmethod
+    def _same_pose(pose: Any, last: Any) -> bool:
+        """No position (base included) moved by more than IDLE_POSITION_TOLERANCE; a None only equals a None."""
+        tol = IDLE_POSITION_TOLERANCE
+        if type(pose) is not tuple or type(last) is not tuple:
+            return False
+        if len(pose) == 2 and len(last) == 2 and type(pose[0]) is np.ndarray and type(last[0]) is np.ndarray:
+            a, b = pose[0], last[0]
+            if a.shape != b.shape or not bool((np.abs(a - b) <= tol).all()):  # NaN: moved
+                return False
+            pose, last = pose[1], last[1]
+        else:
+            pose, last = _flat_pose(pose), _flat_pose(last)
+        return len(pose) == len(last) and all(
+            (p is None and q is None) or (p is not None and q is not None and abs(p - q) <= tol)
+            for p, q in zip(pose, last))
 
     def _joint_state(self, msg: Any, log_ns: int, mono: int, flags: int) -> None:
         force = bool(flags & _F_FORCE)
@@ -72,11 +101,7 @@ class Decimation:
         last = self._last_js
         unchanged = False
         if still and not force and self._idle_period_s > 0 and last is not None and last[2]:
-            pose = self._pose_of(msg)
-            tol = IDLE_POSITION_TOLERANCE
-            unchanged = len(pose) == len(last[1]) and all(
-                (p is None and q is None) or (p is not None and q is not None and abs(p - q) <= tol)
-                for p, q in zip(pose, last[1]))
+            unchanged = self._same_pose(self._pose_of(msg), last[1])
         if unchanged:
             t = getattr(msg, "sim_time_s", None)
             if isinstance(t, float) and 0.0 <= t - last[0] < self._idle_period_s - 1e-6:
@@ -97,9 +122,15 @@ class Decimation:
             self._last_js = (t, self._pose_of(msg), self._still(msg) if still is None else still)
         else:
             self._last_js = None
-        if not force:
-            msg = rounded_joint_state(msg)
-        self._write(S.TOPIC_JOINT_STATES, encode(msg, log_ns, self._count_error), log_ns, mono, False)
+        if type(msg) is JointSample:
+            try:
+                data = msg.encode(log_ns, rounded=not force)
+            except Exception:  # pragma: no cover - JointSample.of admits only what encodes
+                data = encode(msg.to_model() if force else rounded_joint_state(msg.to_model()), log_ns,
+                              self._count_error)
+        else:
+            data = encode(msg if force else rounded_joint_state(msg), log_ns, self._count_error)
+        self._write(S.TOPIC_JOINT_STATES, data, log_ns, mono, False)
 
     def _release_held(self, *, joints: bool = True, objects: bool = True) -> None:
         """Write the held (skipped) samples after all: the stillness they belonged to has ended."""
@@ -109,60 +140,60 @@ class Decimation:
             self._decimated -= 1
             self._emit_joint_state(msg, log_ns, mono, False, True)
         if objects and self._held_obj is not None:
-            tfs, info, log_ns, mono = self._held_obj
+            snap, log_ns, mono = self._held_obj
             self._held_obj = None
             self._decimated -= 2
-            self._emit_objects(tfs, info, log_ns, mono, False)
+            self._emit_objects(snap, log_ns, mono, False)
 
-    def _objects_verdict(self, tfs: S.FrameTransforms, info: Any, flags: int) -> str:
+    def _objects_verdict(self, snap: ObjectSnapshot, flags: int) -> str:
         """"skip", "periodic" (kept: the idle rate's sample) or "keep" (moving, changed, forced, first)."""
         if flags & _F_FORCE or not self._robot_still or self._idle_period_s <= 0:
             return "keep"
         last = self._last_obj
         if last is None:
             return "keep"
-        frames = _frames(tfs)
-        objects = _objects(info)
-        if (objects != last[2] or frames.keys() != last[1].keys()
+        frames = snap.frames
+        if (snap.objects != last[2] or frames.keys() != last[1].keys()
                 or any(abs(p - q) > IDLE_POSE_TOLERANCE for k, v in frames.items() for p, q in zip(v, last[1][k]))):
             return "keep"
-        t = getattr(info, "sim_time_s", None)
+        t = snap.sim_time_s
         if isinstance(t, float) and 0.0 <= t - last[0] < self._idle_period_s - 1e-6:
             return "skip"
         return "periodic"
 
-    def _emit_objects(self, tfs: S.FrameTransforms, info: Any, log_ns: int, mono: int, force: bool) -> None:
+    def _emit_objects(self, snap: ObjectSnapshot, log_ns: int, mono: int, force: bool) -> None:
         if self._telemetry_stopped and not force:
             self._suppressed += 2
             return
-        t = getattr(info, "sim_time_s", None)
-        self._last_obj = (t, _frames(tfs), _objects(info)) if isinstance(t, float) and math.isfinite(t) else None
-        self._write(S.TOPIC_OBJECTS, encode(tfs, log_ns, self._count_error), log_ns, mono, False, pair=True)
-        self._write(S.TOPIC_OBJECTS_INFO, encode(info, log_ns, self._count_error), log_ns, mono, False)
+        t = snap.sim_time_s
+        self._last_obj = (t, snap.frames, snap.objects) if isinstance(t, float) and math.isfinite(t) else None
+        tfs, info = snap.encode(log_ns, self._count_error)
+        self._write(S.TOPIC_OBJECTS, tfs, log_ns, mono, False, pair=True)
+        self._write(S.TOPIC_OBJECTS_INFO, info, log_ns, mono, False)
 
-    def _object_snapshot(self, tfs: S.FrameTransforms, info_msg: S.ObjectsInfo, log_ns: int, mono: int,
-                         flags: int) -> None:
+    def _object_snapshot(self, snap: ObjectSnapshot, log_ns: int, mono: int, flags: int) -> None:
         """Write one object snapshot (``/scene/objects`` and its ``/scene/objects_info``), hold it, or skip it."""
         force = bool(flags & _F_FORCE)
-        verdict = self._objects_verdict(tfs, info_msg, flags)
+        verdict = self._objects_verdict(snap, flags)
         if verdict == "skip":
             self._decimated += 2  # both messages
-            self._held_obj = (tfs, info_msg, log_ns, mono)
+            self._held_obj = (snap, log_ns, mono)
             return
         if verdict == "periodic":
             self._held_obj = None  # the idle rate's periodic snapshot: the held one stays skipped
         else:
             self._release_held(joints=False)  # something changed (or forced): first the last snapshot before it
-        self._emit_objects(tfs, info_msg, log_ns, mono, force)
+        self._emit_objects(snap, log_ns, mono, force)
 
 
-def _frames(tfs: S.FrameTransforms) -> dict[str, tuple[float, ...]]:
-    return {t.child_frame_id: (t.translation.x, t.translation.y, t.translation.z, t.rotation.x, t.rotation.y,
-                               t.rotation.z, t.rotation.w) for t in tfs.transforms}
+_NO_POSITIONS = np.zeros(0)
 
 
-def _objects(info: Any) -> list[tuple]:
-    return [(o.name, o.kind, o.location, o.held_by) for o in getattr(info, "objects", None) or ()]
+def _flat_pose(pose: Any) -> tuple:
+    """A pose of either form as one tuple (positions, then base x, y, yaw)."""
+    if len(pose) == 2 and type(pose[0]) is np.ndarray:
+        return (*pose[0].tolist(), *pose[1])
+    return pose
 
 
 __all__ = ["Decimation", "IDLE_VELOCITY", "IDLE_POSITION_TOLERANCE", "IDLE_POSE_TOLERANCE"]

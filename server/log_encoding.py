@@ -11,6 +11,7 @@ import math
 from collections.abc import Callable, Mapping
 from typing import Any
 
+import numpy as np
 import pydantic_core
 
 from ctm_mcp.schemas import log as S
@@ -24,6 +25,171 @@ OnError = Callable[[BaseException], None]
 #: 1e-6) keep full double precision.
 PERIODIC_DECIMALS = 6
 _ROUNDED_ARRAYS = ("position", "velocity", "torque_command", "torque_filtered", "pwm")
+
+
+class JointSample:
+    """A joint state as the robot handed it over (``KitchenRobot.joint_state_sample()``: a dict of float lists),
+    read on the writer thread into a ``(k, n)`` float array: what :meth:`SessionLog.log_joint_state` turns a
+    mapping into, so the robot thread builds no pydantic model. Encodes to the same JSON as the
+    :class:`~ctm_mcp.schemas.log.JointStateMsg` it stands for (same keys in the same order; periodic samples
+    rounded exactly as :func:`round` rounds to :data:`PERIODIC_DECIMALS`, NaN/inf as null).
+
+    :meth:`of` gives None for what does not fit the fast path (a missing name list, a value that is not a number,
+    ragged arrays, an unknown key): such a sample goes the general way, through ``JointStateMsg``. (A None in an
+    array reads as NaN: null in the JSON either way.) :meth:`prepare`
+    rounds a whole batch at once and tests its stillness.
+    """
+
+    __slots__ = ("sim_time_s", "names", "fields", "values", "base", "rounded", "still")
+
+    def __init__(self, sim_time_s: float | None, names: list[str], fields: tuple[str, ...], values: np.ndarray,
+                 base: tuple[float | None, float | None, float | None]) -> None:
+        self.sim_time_s = sim_time_s
+        self.names = names
+        self.fields = fields  # which of _ROUNDED_ARRAYS are given, in that order (the others encode as [])
+        self.values = values  # (len(fields), n) float64
+        self.base = base  # base_x, base_y, base_yaw
+        self.rounded: np.ndarray | None = None  # values rounded to PERIODIC_DECIMALS, once asked for
+        self.still: bool | None = None  # every velocity under the log's idle velocity (set by prepare)
+
+    @classmethod
+    def of(cls, sample: Mapping[str, Any], names_cache: list | None = None) -> JointSample | None:
+        """The fast form of one sample, or None where it does not fit. ``names_cache``: a one-item list holding
+        the last validated name list (reused while equal). Costs one array conversion (a few µs): the robot
+        thread calls it, so that the sample's float lists are freed at once, while still in its cache, and the
+        writer thread reads one contiguous array instead of 230 scattered float objects."""
+        head = _sample_head(sample, names_cache)
+        if head is None:
+            return None
+        fields, t, names, base = head
+        try:
+            values = np.array([sample[k] for k in fields], dtype=np.float64)  # None, a string, ragged: an error
+        except (TypeError, ValueError):
+            return None
+        if values.ndim != 2:
+            if values.size or values.ndim != 1:
+                return None
+            values = values.reshape(len(fields), 0)
+        return cls(t, names, fields, values, base)
+
+    @staticmethod
+    def prepare(samples: list[JointSample], idle_velocity: float | None = None) -> None:
+        """Round a batch of samples, and say whether each is still (every velocity under ``idle_velocity``), in
+        one go for all those of the same shape (the writer thread does this per batch)."""
+        groups: dict[tuple, list[JointSample]] = {}
+        for js in samples:
+            if js.rounded is None:
+                groups.setdefault((js.fields, js.values.shape), []).append(js)
+        for (fields, _shape), group in groups.items():
+            values = np.stack([js.values for js in group]) if len(group) > 1 else group[0].values[None]
+            rounded = _round_exact(values)
+            still = None
+            if idle_velocity is not None:
+                if "velocity" in fields and values.shape[2] > 0:
+                    v = values[:, fields.index("velocity"), :]
+                    still = (np.abs(v) < idle_velocity).all(axis=1).tolist()  # NaN compares False: moving
+                else:
+                    still = [False] * len(group)
+            for j, js in enumerate(group):
+                js.rounded = rounded[j]
+                if still is not None:
+                    js.still = still[j]
+
+    def row(self, field: str) -> np.ndarray | None:
+        try:
+            return self.values[self.fields.index(field)]
+        except ValueError:
+            return None
+
+    def to_model(self) -> Any:
+        """The equivalent :class:`~ctm_mcp.schemas.log.JointStateMsg` (for what wants a model)."""
+        return S.JointStateMsg(sim_time_s=self.sim_time_s, names=self.names,
+                               **{k: v.tolist() for k, v in zip(self.fields, self.values)},
+                               base_x=self.base[0], base_y=self.base[1], base_yaw=self.base[2])
+
+    def encode(self, now: int, rounded: bool) -> bytes:
+        """The message's JSON, stamped ``now`` (ns); ``rounded``: a periodic sample (arrays and base pose to
+        :data:`PERIODIC_DECIMALS`, exactly as ``round``), else full precision."""
+        base = self.base
+        if rounded:
+            if self.rounded is None:
+                self.rounded = _round_exact(self.values)
+            values = self.rounded.tolist()
+            base = (_round_scalar(base[0]), _round_scalar(base[1]), _round_scalar(base[2]))
+        else:
+            values = self.values.tolist()
+        if self.fields is _ROUNDED_ARRAYS:
+            p, v, tc, tf, pwm = values
+        else:
+            rows = dict(zip(self.fields, values))
+            p, v, tc, tf, pwm = (rows.get(k, _EMPTY) for k in _ROUNDED_ARRAYS)
+        return pydantic_core.to_json({
+            "timestamp": {"sec": now // 1_000_000_000, "nsec": now % 1_000_000_000}, "sim_time_s": self.sim_time_s,
+            "names": self.names, "position": p, "velocity": v, "torque_command": tc, "torque_filtered": tf,
+            "pwm": pwm, "base_x": base[0], "base_y": base[1], "base_yaw": base[2]}, inf_nan_mode="null")
+
+
+_SAMPLE_KEYS = frozenset({"sim_time_s", "names", *_ROUNDED_ARRAYS, "base_x", "base_y", "base_yaw"})
+_EMPTY: list = []
+_SCALE = 10.0 ** PERIODIC_DECIMALS
+
+
+def _sample_head(sample: Any, names_cache: list | None) -> tuple | None:
+    """(fields, sim time, names, base) of a sample that fits :class:`JointSample`'s fast path, else None. The
+    numbers themselves are checked by the array conversion."""
+    if type(sample) is not dict:
+        return None
+    keys = sample.keys()
+    if keys == _SAMPLE_KEYS:
+        fields = _ROUNDED_ARRAYS
+    elif _SAMPLE_KEYS.issuperset(keys) and "names" in keys and "sim_time_s" in keys:  # JointStateMsg's required
+        fields = tuple(k for k in _ROUNDED_ARRAYS if k in keys)
+    else:
+        return None
+    names = sample["names"]
+    if type(names) is not list:
+        return None
+    cached = names_cache[0] if names_cache else None
+    if cached is not None and (names is cached or names == cached):
+        names = cached
+    else:
+        for n in names:
+            if type(n) is not str:
+                return None
+        if names_cache is not None:
+            names_cache[:] = [names]
+    for k in fields:
+        if type(sample[k]) is not list:
+            return None
+    get = sample.get
+    t, bx, by, byaw = get("sim_time_s"), get("base_x"), get("base_y"), get("base_yaw")
+    for v in (t, bx, by, byaw):
+        if v is not None and type(v) is not float:
+            return None
+    return fields, t, names, (bx, by, byaw)
+
+
+def _round_scalar(v: Any) -> Any:
+    return round(v, PERIODIC_DECIMALS) if isinstance(v, float) and math.isfinite(v) else v
+
+
+def _round_exact(a: np.ndarray) -> np.ndarray:
+    """``round(v, PERIODIC_DECIMALS)`` of every element, vectorised. NumPy rounds ``v * 1e6`` to an integer and
+    divides back, which is Python's correctly rounded result unless ``v * 1e6`` lies within its own rounding error
+    of a half, or is too large for that error to be far below 1e-6 (``|v| >= 2**31 / 1e6``): those few elements
+    are rounded by Python itself. NaN and inf stay what they are (null in the JSON)."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        y = a * _SCALE
+        r = np.rint(y)
+        near = np.abs(y - r) > 0.5 - 1e-6  # NaN, inf: False
+        near |= np.abs(y) >= 2.0 ** 31  # inf: True (left alone below)
+        r /= _SCALE
+    if near.any():
+        for idx in zip(*np.nonzero(near)):
+            v = float(a[idx])
+            if math.isfinite(v):
+                r[idx] = round(v, PERIODIC_DECIMALS)
+    return r
 
 
 def rounded_joint_state(msg: Any) -> Any:
@@ -191,6 +357,101 @@ def encode(msg: Any, now: int, on_error: OnError) -> bytes:
                         "_log_error": f"{type(exc).__name__}: {exc}", "_repr": _safe_repr(msg)}).encode()
 
 
+class ObjectSnapshot:
+    """One ``log_objects`` call as the writer thread reads it: what the idle decimation compares (each frame's
+    numbers, each object's name, kind, location and holder, the sim time) and the two messages' JSON.
+
+    :meth:`of` reads the common case without building pydantic models (poses as 7 or 3 floats, info as mappings or
+    objects with ``kind`` / ``location`` / ``held_by``), and gives None for anything else, which
+    :meth:`from_models` takes through :func:`object_messages`; both encode to the same JSON."""
+
+    __slots__ = ("frames", "objects", "sim_time_s", "non_finite", "_tfs", "_info")
+
+    def __init__(self, frames: dict[str, tuple[float, ...]], objects: list[tuple], sim_time_s: Any,
+                 non_finite: list[str], tfs: S.FrameTransforms | None = None, info: S.ObjectsInfo | None = None
+                 ) -> None:
+        self.frames = frames  # child frame -> (x, y, z, qx, qy, qz, qw), the finite ones, in order
+        self.objects = objects  # (name, kind, location, held_by) of each object
+        self.sim_time_s = sim_time_s
+        self.non_finite = non_finite
+        self._tfs, self._info = tfs, info  # the models, when read the general way
+
+    @classmethod
+    def of(cls, args: tuple) -> ObjectSnapshot | None:
+        try:
+            return cls._read(*args)
+        except Exception:  # anything odd: the general way
+            return None
+
+    @classmethod
+    def _read(cls, poses: Any, sim_time_s: Any, base_pose: Any, info: Any, base_frame: Any) -> ObjectSnapshot | None:
+        if type(poses) is not dict or (info is not None and type(info) is not dict) or not (
+                sim_time_s is None or type(sim_time_s) is float) or type(base_frame) is not str:
+            return None
+        frames: dict[str, tuple[float, ...]] = {}
+        bad: list[str] = []
+        names = []
+        items = list(poses.items())
+        if base_pose is not None:
+            items.append((base_frame, base_pose))
+        for i, (name, pose) in enumerate(items):
+            if type(name) is not str or type(pose) not in (list, tuple):
+                return None
+            if len(pose) == 7:
+                x, y, z, qw, qx, qy, qz = pose
+            elif len(pose) == 3:
+                (x, y, z), qw, qx, qy, qz = pose, 1.0, 0.0, 0.0, 0.0
+            else:
+                return None
+            v = (x, y, z, qx, qy, qz, qw)
+            for c in v:
+                if type(c) is not float:
+                    return None
+            if i < len(poses):
+                names.append(name)
+            if name in frames or name in bad:  # a name twice (the base frame among the objects): the slow way
+                return None
+            if math.isfinite(x + y + z + qx + qy + qz + qw) or all(math.isfinite(c) for c in v):
+                frames[name] = v
+            else:
+                bad.append(name)
+        objects = []
+        for n in names:
+            extra = (info or {}).get(n) or {}
+            if isinstance(extra, S.ObjectInfo):
+                return None
+            if isinstance(extra, Mapping):
+                vals = [extra.get(k) for k in ("kind", "location", "held_by")]
+            else:
+                vals = [getattr(extra, k, None) for k in ("kind", "location", "held_by")]
+            objects.append((n, *(None if v is None else str(v) for v in vals)))
+        return cls(frames, objects, sim_time_s, bad)
+
+    @classmethod
+    def from_models(cls, args: tuple, log_ns: int, on_error: OnError) -> ObjectSnapshot:
+        tfs, info = object_messages(args, log_ns, on_error)
+        frames = {t.child_frame_id: (t.translation.x, t.translation.y, t.translation.z, t.rotation.x, t.rotation.y,
+                                     t.rotation.z, t.rotation.w) for t in tfs.transforms}
+        objects = [(o.name, o.kind, o.location, o.held_by) for o in info.objects]
+        return cls(frames, objects, info.sim_time_s, list(info.non_finite_frames), tfs, info)
+
+    def encode(self, log_ns: int, on_error: OnError) -> tuple[bytes, bytes]:
+        """The ``/scene/objects`` and ``/scene/objects_info`` messages' JSON, stamped ``log_ns``."""
+        if self._tfs is not None:
+            return encode(self._tfs, log_ns, on_error), encode(self._info, log_ns, on_error)
+        ts = {"sec": log_ns // 1_000_000_000, "nsec": log_ns % 1_000_000_000}
+        world = S.WORLD_FRAME
+        tfs = pydantic_core.to_json({"transforms": [
+            {"timestamp": ts, "parent_frame_id": world, "child_frame_id": n,
+             "translation": {"x": v[0], "y": v[1], "z": v[2]}, "rotation": {"x": v[3], "y": v[4], "z": v[5], "w": v[6]}}
+            for n, v in self.frames.items()]})
+        info = pydantic_core.to_json({
+            "timestamp": ts, "sim_time_s": self.sim_time_s,
+            "objects": [{"name": n, "kind": k, "location": loc, "held_by": h} for n, k, loc, h in self.objects],
+            "non_finite_frames": self.non_finite, "log_error": None}, inf_nan_mode="null")
+        return tfs, info
+
+
 def object_messages(args: tuple, log_ns: int, on_error: OnError) -> tuple[S.FrameTransforms, S.ObjectsInfo]:
     """The ``/scene/objects`` and ``/scene/objects_info`` messages of one ``log_objects`` call (``args``: poses,
     sim time, base pose, info, base frame), stamped ``log_ns``."""
@@ -251,4 +512,5 @@ def image_messages(args: tuple, log_ns: int, on_error: OnError) -> tuple[S.Compr
     return img, meta
 
 
-__all__ = ["PERIODIC_DECIMALS", "pose_transform", "encode", "object_messages", "image_messages"]
+__all__ = ["PERIODIC_DECIMALS", "JointSample", "ObjectSnapshot", "pose_transform", "encode", "object_messages",
+           "image_messages"]

@@ -33,7 +33,14 @@ from mcap.writer import CompressionType
 from ctm_mcp.schemas import log as S
 from ctm_mcp.server.log_common import compression_type, iso_utc, package_version
 from ctm_mcp.server.log_decimation import IDLE_POSE_TOLERANCE, IDLE_POSITION_TOLERANCE, IDLE_VELOCITY, Decimation
-from ctm_mcp.server.log_encoding import PERIODIC_DECIMALS, encode, image_messages, object_messages, pose_transform
+from ctm_mcp.server.log_encoding import (
+    PERIODIC_DECIMALS,
+    JointSample,
+    ObjectSnapshot,
+    encode,
+    image_messages,
+    pose_transform,
+)
 from ctm_mcp.server.log_parts import PartWriter, _open_unique
 from ctm_mcp.server.log_queue import (
     _F_FLUSH,
@@ -49,6 +56,7 @@ from ctm_mcp.server.log_queue import (
 )
 from ctm_mcp.server.log_signals import install_signal_handlers
 
+_JOINT_FIELDS = frozenset(S.JointStateMsg.model_fields) - {"timestamp"}
 _TELEMETRY_TOPICS = frozenset({S.TOPIC_JOINT_STATES, S.TOPIC_OBJECTS, S.TOPIC_OBJECTS_INFO, S.TOPIC_CAMERA,
                                S.TOPIC_CAMERA_INFO, S.TOPIC_LINKS})
 
@@ -79,6 +87,8 @@ class SessionLog(LogQueue, PartWriter, Decimation):
                          flush_interval_s=flush_interval_s, flush_every=flush_every, max_file_mb=max_file_mb,
                          max_total_mb=max_total_mb, extra_topics=extra_topics)
         self._init_decimation(idle_hz, idle_velocity)
+        self._names_cache: list = []  # the last joint name list JointSample.of validated on the writer thread
+        self._producer_names: list = []  # ... and in log_joint_state (a list swapped whole: no lock needed)
 
     # ------------------------------------------------------------------------------------------------ creation
 
@@ -234,14 +244,26 @@ class SessionLog(LogQueue, PartWriter, Decimation):
         """One gate decision on ``/ctm/gate`` (never decimated or stopped; flushed like a call record)."""
         self._put(_K_MSG, S.TOPIC_GATE, msg, _F_KEEP)
 
-    def log_joint_state(self, msg: S.JointStateMsg, *, force: bool = False) -> None:
+    def log_joint_state(self, msg: S.JointStateMsg | Mapping[str, Any], *, force: bool = False) -> None:
         """One joint state on ``/robot/joint_states``. The caller picks the rate (>= 50 Hz of sim time in motion).
+
+        ``msg``: a :class:`~ctm_mcp.schemas.log.JointStateMsg`, or the mapping of its fields as
+        ``KitchenRobot.joint_state_sample()`` returns it (float lists; keys that are not fields are ignored): the
+        cheap way from inside the control loop. Such a sample is copied into one array here (a few µs, no pydantic
+        model; :class:`~ctm_mcp.server.log_encoding.JointSample`) and rounded and encoded on the writer thread
+        into the same message; one that does not fit (a None, a string, ragged arrays) is validated there as a
+        ``JointStateMsg``.
 
         While the robot is still (every velocity under ``idle_velocity``) the log keeps one every ``1 / idle_hz``
         of sim time. ``force=True``: a full-fidelity sample (the first state and the end of every job) that is
         always written: never decimated, never stopped by the total cap, kept when the queue is full.
         The message is encoded later, on the writer thread: do not change it after the call.
         """
+        if type(msg) is dict:  # read into one array now (see JointSample.of); what does not fit: on the writer
+            try:
+                msg = JointSample.of(msg, self._producer_names) or msg
+            except Exception:  # pragma: no cover - JointSample.of raises nothing; a log call never raises
+                pass
         self._put(_K_MSG, S.TOPIC_JOINT_STATES, msg, (_F_KEEP | _F_FORCE) if force else 0)
 
     def log_objects(
@@ -308,7 +330,11 @@ class SessionLog(LogQueue, PartWriter, Decimation):
         """One message on a registered topic that has no method of its own (the 3D scene's topics), encoded on the
         writer thread like the others (do not change it after the call). ``keep``: not telemetry (never dropped
         for a full queue unless past the second allowance, nor stopped by the total cap); ``cost``: its
-        approximate size in the queue."""
+        approximate size in the queue.
+
+        A ``msg`` with an ``encode_messages(log_time_ns)`` method decides on the writer thread what it becomes: the
+        encoded messages it returns (zero or more) are written on ``topic`` with its log time (what the robot
+        thread hands over for ``/robot/links``: the bodies' poses, turned into link frames there)."""
         if topic not in self._topic_models:
             self._count_error(KeyError(f"{topic}: not a topic of this log"))
             return
@@ -316,7 +342,8 @@ class SessionLog(LogQueue, PartWriter, Decimation):
 
     def add_sink(self, sink: Callable[[str, bytes, int], None]) -> None:
         """Also hand every message written to ``sink(topic, data, log_time_ns)``: the exact bytes that go into the
-        file, once written (after decimation and the total cap), on the writer thread, in log-time order. The live
+        file, once written (after decimation and the total cap), on the writer thread, in log-time order, in
+        batches a writer tick apart (a fifth of ``flush_interval_s``, 0.1 s by default). The live
         Foxglove bridge (:mod:`ctm_mcp.server.foxglove_live`) is one. A sink must not block; what it raises is
         logged (once) and does not stop the log or the sink."""
         self._sinks = [*self._sinks, sink]
@@ -349,6 +376,10 @@ class SessionLog(LogQueue, PartWriter, Decimation):
         kind, a, b, log_ns, mono, flags, _cost = item
         if kind == _K_MSG:
             if a == S.TOPIC_JOINT_STATES:
+                if isinstance(b, Mapping):
+                    b = self._joint_sample(b, log_ns, mono)
+                    if b is None:
+                        return
                 self._joint_state(b, log_ns, mono, flags)
                 return
             if flags & _F_KEEP:
@@ -356,10 +387,15 @@ class SessionLog(LogQueue, PartWriter, Decimation):
             if a in _TELEMETRY_TOPICS and self._telemetry_stopped and not flags & _F_FORCE:
                 self._suppressed += 1
                 return
+            expand = getattr(b, "encode_messages", None)
+            if callable(expand):  # decides on this thread what it becomes: zero or more messages on the topic
+                for data in expand(log_ns):
+                    self._write(a, data, log_ns, mono, flags & _F_FLUSH)
+                return
             self._write(a, encode(b, log_ns, self._count_error), log_ns, mono, flags & _F_FLUSH)
         elif kind == _K_OBJECTS:
-            tfs, info = object_messages(a, log_ns, self._count_error)
-            self._object_snapshot(tfs, info, log_ns, mono, flags)
+            snap = ObjectSnapshot.of(a) or ObjectSnapshot.from_models(a, log_ns, self._count_error)
+            self._object_snapshot(snap, log_ns, mono, flags)
         elif kind == _K_IMAGE:
             if self._telemetry_stopped:
                 self._suppressed += 2
@@ -372,6 +408,26 @@ class SessionLog(LogQueue, PartWriter, Decimation):
         elif kind == _K_FLUSH:
             self._release_held()
             self._flush_part()
+
+    def _prepare(self, batch: Any) -> Any:
+        """The batch's joint states rounded and tested for stillness together (:meth:`JointSample.prepare`)."""
+        samples = [it[2] for it in batch if type(it[2]) is JointSample]
+        if samples:
+            JointSample.prepare(samples, self._idle_velocity)
+        return batch
+
+    def _joint_sample(self, sample: Mapping[str, Any], log_ns: int, mono: int) -> Any:
+        """A joint state logged as a mapping: a :class:`JointSample` (the fast path), else the ``JointStateMsg`` of
+        its fields; if it is not one, its error record is written here (never decimated) and None returned."""
+        fast = JointSample.of(sample, self._names_cache)
+        if fast is not None:
+            return fast
+        try:
+            return S.JointStateMsg(**{k: v for k, v in sample.items() if k in _JOINT_FIELDS})
+        except Exception as exc:
+            self._count_error(exc)
+            self._write(S.TOPIC_JOINT_STATES, encode(sample, log_ns, self._count_error), log_ns, mono, False)
+            return None
 
     def _write_image(self, args: tuple, log_ns: int, mono: int) -> None:
         img, meta = image_messages(args, log_ns, self._count_error)

@@ -17,8 +17,11 @@ The message models and topics are the contract in :mod:`ctm_mcp.schemas.log`. Th
 Off the control step
 --------------------
 The ``log_*`` methods are called from the robot thread inside the control loop. They only stamp the message with
-its log time and append it to a bounded queue (microseconds; never any I/O, encoding or wait for the disk). One
-writer thread encodes, writes, flushes and rotates. If the queue ever fills (a stalled disk), telemetry is dropped
+its log time and append it to a bounded queue (microseconds; never any I/O, encoding or wait for the disk, and
+no wake-up of the writer: it drains the queue on its own tick, a fifth of ``flush_interval_s``). A joint state
+given as the robot's sample (a dict of float lists) is copied into one array first; the 3D scene's link frames
+are handed over as a copy of the bodies' poses. One writer thread builds the messages, encodes, writes, flushes
+and rotates. If the queue ever fills (a stalled disk), telemetry is dropped
 and counted in :attr:`SessionLog.dropped`; calls, gate decisions and forced samples get a second allowance and then
 wait at most ``block_timeout_s`` (1 s) before being dropped and counted too. :meth:`SessionLog.close` writes
 everything queued before finalising, so nothing logged before it is lost.
