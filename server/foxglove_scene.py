@@ -390,25 +390,34 @@ class LinkFrames:
     def relative(self, data: Any) -> tuple[np.ndarray, np.ndarray]:
         """Translations ``(n, 3)`` and quaternions ``(n, 4)`` (x, y, z, w, w >= 0) of each link in its parent,
         rounded to :data:`LINK_DECIMALS`; the head camera's frame last when there is one. ``data``: MuJoCo's
-        ``MjData``, or anything with its ``xpos``, ``xquat`` and ``xmat`` (a :class:`LinkSample`: the log's writer
-        thread runs this, about 30 µs)."""
+        ``MjData``, or anything with its ``xpos``, ``xquat`` and ``xmat`` (a :class:`LinkSample`)."""
+        out = self.relative_many(np.asarray(data.xpos, float), np.asarray(data.xquat, float),
+                                 np.asarray(data.xmat, float))
+        return out[:, :3], out[:, 3:]
+
+    def relative_many(self, xpos: np.ndarray, xquat: np.ndarray, xmat: np.ndarray) -> np.ndarray:
+        """:meth:`relative` of a stack of samples at once (the log's writer thread does a batch in one go: a dozen
+        NumPy calls, 30 µs, whatever the batch): ``xpos`` ``(..., nbody, 3)``, ``xquat`` ``(..., nbody, 4)``,
+        ``xmat`` ``(..., nbody, 9)``; returns ``(..., n, 7)``, each row x, y, z, qx, qy, qz, qw."""
         ids, par = self.ids, self.parents
         n = len(ids)
-        out = np.empty((n + (self._camera_row is not None), 7))
-        xpos, xquat = data.xpos, data.xquat
+        lead = xpos.shape[:-2]
+        out = np.empty((*lead, n + (self._camera_row is not None), 7))
         # the child's origin in the parent's frame: R_parent^T (p_child - p_parent)
-        np.matmul(np.asarray(data.xmat[par], float).reshape(-1, 3, 3).transpose(0, 2, 1),
-                  (xpos[ids] - xpos[par])[:, :, None], out=out[:n, :3, None])
+        rot = xmat[..., par, :].reshape(*lead, n, 3, 3)
+        np.matmul(np.swapaxes(rot, -1, -2), (xpos[..., ids, :] - xpos[..., par, :])[..., None],
+                  out=out[..., :n, :3, None])
         # its rotation: conj(q_parent) * q_child, in x, y, z, w order
-        np.matmul((xquat[par] @ _CONJ_MUL_XYZW).reshape(-1, 4, 4), xquat[ids][:, :, None], out=out[:n, 3:, None])
-        q = out[:n, 3:]
-        q /= np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
-        q[q[:, 3] < 0] *= -1.0
+        np.matmul((xquat[..., par, :] @ _CONJ_MUL_XYZW).reshape(*lead, n, 4, 4), xquat[..., ids, :][..., None],
+                  out=out[..., :n, 3:, None])
+        q = out[..., :n, 3:]
+        q /= np.sqrt(np.einsum("...i,...i->...", q, q))[..., None]
+        q[q[..., 3] < 0] *= -1.0
         if self._camera_row is not None:
-            out[n] = self._camera_row
+            out[..., n, :] = self._camera_row
         out = np.round(out, LINK_DECIMALS, out=out)
         out += 0.0  # no -0.0
-        return out[:, :3], out[:, 3:]
+        return out
 
     @property
     def frames(self) -> list[tuple[str, str]]:
@@ -518,7 +527,8 @@ class LinkStream:
 
     def messages(self, sample: LinkSample, log_ns: int) -> list[bytes]:
         frames = self.frames
-        t, q = frames.relative(sample)
+        rel = sample.rel if sample.rel is not None else frames.relative_many(sample.xpos, sample.xquat, sample.xmat)
+        t, q = rel[:, :3], rel[:, 3:]
         msg = LinkTransforms(frames.frames_tuple, t, q, int(log_ns), frames.template)
         now = sample.sim_time_s
         last = self._last
@@ -541,12 +551,31 @@ class LinkSample:
     (:meth:`encode_messages`, zero, one or two of them: see :class:`LinkStream`), stamped with its log time.
     Not to be changed once logged."""
 
-    __slots__ = ("stream", "xpos", "xquat", "xmat", "sim_time_s", "force")
+    __slots__ = ("stream", "xpos", "xquat", "xmat", "sim_time_s", "force", "rel")
 
     def __init__(self, stream: LinkStream, xpos: np.ndarray, xquat: np.ndarray, xmat: np.ndarray, sim_time_s: float,
                  force: bool) -> None:
         self.stream, self.xpos, self.xquat, self.xmat = stream, xpos, xquat, xmat
         self.sim_time_s, self.force = sim_time_s, force
+        self.rel: np.ndarray | None = None  # the link frames, (n, 7), once worked out (prepare_batch)
+
+    @staticmethod
+    def prepare_batch(samples: list[LinkSample]) -> None:
+        """Work out the link frames of a whole batch at once, per scene (the log's writer thread calls this
+        before it asks each sample for its messages)."""
+        groups: dict[int, list[LinkSample]] = {}
+        for smp in samples:
+            if smp.rel is None:
+                groups.setdefault(id(smp.stream), []).append(smp)
+        for group in groups.values():
+            shapes = {(g.xpos.shape, g.xquat.shape, g.xmat.shape) for g in group}
+            if len(shapes) != 1:
+                continue  # one at a time, in messages()
+            rel = group[0].stream.frames.relative_many(np.stack([g.xpos for g in group]),
+                                                       np.stack([g.xquat for g in group]),
+                                                       np.stack([g.xmat for g in group]))
+            for g, r in zip(group, rel):
+                g.rel = r
 
     def encode_messages(self, log_ns: int) -> list[bytes]:
         return self.stream.messages(self, log_ns)

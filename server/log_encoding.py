@@ -275,8 +275,9 @@ def finite_or_none(v: Any) -> float | None:
 
 
 # Models whose fields are all typed (no dict[str, Any]), so model_dump_json() already follows the encoding rules.
+# The 3D scene's SceneUpdate (the robot's meshes: 1.4 MB of base64) is one: 2 ms instead of 9.
 _TYPED_MODELS: frozenset[type] = frozenset({S.JointStateMsg, S.ObjectsInfo, S.ImageInfo, S.FrameTransforms,
-                                            S.CompressedImage})
+                                            S.CompressedImage, S.SceneUpdate})
 
 
 # Models with free-form (``dict[str, Any]``) fields whose values are JSON values in practice: a call's arguments

@@ -410,10 +410,25 @@ class SessionLog(LogQueue, PartWriter, Decimation):
             self._flush_part()
 
     def _prepare(self, batch: Any) -> Any:
-        """The batch's joint states rounded and tested for stillness together (:meth:`JointSample.prepare`)."""
-        samples = [it[2] for it in batch if type(it[2]) is JointSample]
+        """Read the batch's samples together: its joint states rounded and tested for stillness
+        (:meth:`JointSample.prepare`), and any message whose type has a ``prepare_batch`` (the link frames'
+        :class:`~ctm_mcp.server.foxglove_scene.LinkSample`) handed all of its kind at once."""
+        samples: list[JointSample] = []
+        others: dict[type, list[Any]] = {}
+        for it in batch:
+            b = it[2]
+            t = type(b)
+            if t is JointSample:
+                samples.append(b)
+            elif it[0] == _K_MSG and hasattr(t, "prepare_batch"):
+                others.setdefault(t, []).append(b)
         if samples:
             JointSample.prepare(samples, self._idle_velocity)
+        for t, group in others.items():
+            try:
+                t.prepare_batch(group)
+            except Exception as exc:  # each is then read on its own
+                self._count_error(exc)
         return batch
 
     def _joint_sample(self, sample: Mapping[str, Any], log_ns: int, mono: int) -> Any:
