@@ -13,7 +13,8 @@ the 3D scene at 20 Hz) with ``log_dir=None``, and one writing a real ``SessionLo
 scene's topics) to a temporary directory. The process is pinned to one CPU for this part (unless
 ``--log-all-cpus``), so that the log's writer thread (encoding, compression, file writes) competes with the control
 loop for the same core, as it does on a loaded machine. Prints both real-time factors and the log's share of the
-motion wall time, (wall_on − wall_off) / wall_on, best of the repeats each.
+motion wall time, (wall_on − wall_off) / wall_on, best of the repeats each, and the same share of the process's CPU
+time (steadier than the wall time on a machine that other jobs load).
 """
 
 from __future__ import annotations
@@ -70,23 +71,26 @@ def run_session(log_dir: Path | None) -> dict:
     try:
         robot = session.robot
         sim0 = session.thread.call(lambda: robot.sim_time_s)
-        wall0 = time.perf_counter()
+        wall0, cpu0 = time.perf_counter(), time.process_time()
         for name, kwargs in SEQUENCE:
             outcome = session.thread.call(functools.partial(getattr(robot, name), **kwargs))
             if not outcome.success:
                 raise RuntimeError(f"{name} {kwargs}: {outcome.reason.value} (the figure needs the whole sequence)")
-        wall = time.perf_counter() - wall0
+        wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
         sim = session.thread.call(lambda: robot.sim_time_s) - sim0
     finally:
         session.close()
     log = session.log
     size = sum(p.stat().st_size for p in log.paths) if log is not None else 0
-    return {"wall_s": wall, "sim_s": sim, "log_bytes": size, "dropped": log.dropped if log is not None else 0}
+    return {"wall_s": wall, "cpu_s": cpu, "sim_s": sim, "log_bytes": size,
+            "dropped": log.dropped if log is not None else 0}
 
 
 def log_on_off(repeats: int, one_cpu: bool = True) -> tuple[dict, dict]:
     """Best of ``repeats`` each, the log off and on interleaved (so that a slow stretch of the machine hits
-    both); pinned to one CPU unless ``one_cpu`` is false."""
+    both); pinned to one CPU unless ``one_cpu`` is false. Each result also carries ``best_cpu_s``, the least process
+    CPU time of its repeats (the robot thread and the log's writer thread together: what the log costs on one CPU,
+    much less disturbed by other processes than the wall time)."""
     cpus = os.sched_getaffinity(0)
     if one_cpu:
         os.sched_setaffinity(0, {min(cpus)})
@@ -98,7 +102,12 @@ def log_on_off(repeats: int, one_cpu: bool = True) -> tuple[dict, dict]:
                 on.append(run_session(Path(tmp) / f"run{i}"))
     finally:
         os.sched_setaffinity(0, cpus)
-    return min(off, key=lambda r: r["wall_s"]), min(on, key=lambda r: r["wall_s"])
+    best = []
+    for runs in (off, on):
+        r = dict(min(runs, key=lambda r: r["wall_s"]))
+        r["best_cpu_s"] = min(x["cpu_s"] for x in runs)
+        best.append(r)
+    return best[0], best[1]
 
 
 def qp_wrapper_cost(repeats: int = 3000) -> dict[str, float]:
@@ -160,6 +169,9 @@ def main() -> None:
               f"{r['log_bytes'] / 1e6:7.2f}")
     share = (on["wall_s"] - off["wall_s"]) / on["wall_s"]
     print(f"  MCAP logging share of the motion wall time: {share * 100:.1f} % (dropped items: {on['dropped']})")
+    cpu_share = (on["best_cpu_s"] - off["best_cpu_s"]) / on["best_cpu_s"]
+    print(f"  MCAP logging share of the motion CPU time:  {cpu_share * 100:.1f} % (process CPU s, best: off "
+          f"{off['best_cpu_s']:.2f}, on {on['best_cpu_s']:.2f})")
 
 
 if __name__ == "__main__":

@@ -58,6 +58,22 @@ class JointSample:
         the last validated name list (reused while equal). Costs one array conversion (a few µs): the robot
         thread calls it, so that the sample's float lists are freed at once, while still in its cache, and the
         writer thread reads one contiguous array instead of 230 scattered float objects."""
+        if type(sample) is dict and names_cache and sample.keys() == _SAMPLE_KEYS and (
+                sample["names"] is names_cache[0] or sample["names"] == names_cache[0]):
+            # the robot's own sample, its names seen before: the same checks as _sample_head, inline (the robot
+            # thread calls this at the joint-state rate)
+            get = sample.__getitem__
+            rows = [get("position"), get("velocity"), get("torque_command"), get("torque_filtered"), get("pwm")]
+            t, bx, by, byaw = get("sim_time_s"), get("base_x"), get("base_y"), get("base_yaw")
+            if ([type(r) for r in rows] == _FIVE_LISTS and (type(t) is float or t is None)
+                    and (type(bx) is float or bx is None) and (type(by) is float or by is None)
+                    and (type(byaw) is float or byaw is None)):
+                try:
+                    values = np.array(rows, dtype=np.float64)
+                except (TypeError, ValueError):
+                    return None
+                if values.ndim == 2:
+                    return cls(t, names_cache[0], _ROUNDED_ARRAYS, values, (bx, by, byaw))
         head = _sample_head(sample, names_cache)
         if head is None:
             return None
@@ -130,6 +146,7 @@ class JointSample:
 
 
 _SAMPLE_KEYS = frozenset({"sim_time_s", "names", *_ROUNDED_ARRAYS, "base_x", "base_y", "base_yaw"})
+_FIVE_LISTS = [list] * len(_ROUNDED_ARRAYS)
 _EMPTY: list = []
 _SCALE = 10.0 ** PERIODIC_DECIMALS
 

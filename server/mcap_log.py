@@ -59,10 +59,11 @@ anything that is not already encoded bytes.
 Durability
 ----------
 Messages are written into MCAP *chunks* (zstd at level 1, else lz4, when available: level 1 is faster than
-mcap's default 3 and compresses this JSON as well). A chunk is closed and handed to the OS when it reaches ``chunk_size`` bytes, every ``flush_every`` messages, within ``flush_interval_s`` (0.5 s) of
-wall time after the oldest unflushed message was logged (the writer thread sees to this even when nothing else is
-logged), ``/mcp/calls`` and ``/ctm/gate`` messages included (no flush per call: it cost more than the rest of an
-idle query's round trip), and at ``flush()``, ``close()`` and in the signal handlers. Data handed to the OS survives
+mcap's default 3 and compresses this JSON as well). A chunk is closed and handed to the OS when it reaches
+``chunk_size`` bytes, every ``flush_every`` messages, within ``flush_interval_s`` (0.5 s) of wall time after the
+oldest unflushed message was logged (the writer thread sees to this even when nothing else is logged),
+``/mcp/calls`` and ``/ctm/gate`` messages included (no flush per call: it cost more than the rest of an idle
+query's round trip), and at ``flush()``, ``close()`` and in the signal handlers. Data handed to the OS survives
 the process being killed (SIGKILL), so a kill loses at most the last ~0.5 s, calls included. Nothing is fsync'ed: a
 power cut can lose more.
 
