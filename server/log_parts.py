@@ -9,13 +9,18 @@ the durability is :mod:`ctm_mcp.server.mcap_log`.
 from __future__ import annotations
 
 import datetime as _dt
+import functools
+import io
 import logging
 import os
+import struct
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, BinaryIO
 
+from mcap.opcode import Opcode
+from mcap.records import MessageIndex
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from ctm_mcp.schemas import log as S
@@ -84,6 +89,87 @@ def _open_part(first: Path, n: int) -> tuple[Path, BinaryIO]:
     raise FileExistsError(f"could not find a free name for part {n} of {first}")
 
 
+def _fast_add(writer: Writer) -> Callable[[int, int, bytes, int], None] | None:
+    """``writer.add_message(channel_id, log_time, data, sequence)`` (publish time = log time) without the
+    ``Message`` object and the half-dozen small writes mcap's Python writer makes per message (7 µs of the
+    writer thread's 40 a joint state): the same record bytes, message index entries and statistics, written
+    straight into the chunk in progress. It reaches into mcap's private state, so it is used only if
+    :func:`_fast_add_is_exact` found it writes byte for byte what ``add_message`` writes; None otherwise."""
+    if not _fast_add_is_exact():
+        return None
+    return _make_fast_add(writer)
+
+
+def _make_fast_add(writer: Writer) -> Callable[[int, int, bytes, int], None] | None:
+    try:
+        cb = writer._Writer__chunk_builder  # type: ignore[attr-defined]
+        st = writer._Writer__statistics  # type: ignore[attr-defined]
+        rw = cb.record_writer
+        counts = st.channel_message_counts
+        if not (isinstance(rw._buffer, io.BytesIO) and isinstance(cb.message_indices, dict)
+                and isinstance(counts, dict) and isinstance(st.message_count, int)):
+            return None
+    except AttributeError:
+        return None
+    pack = struct.Struct("<BQHIQQ").pack
+    opcode = int(Opcode.MESSAGE)
+    indices = cb.message_indices
+
+    def add(channel_id: int, log_time: int, data: bytes, sequence: int) -> None:
+        if st.message_count == 0 or log_time < st.message_start_time:
+            st.message_start_time = log_time
+        if log_time > st.message_end_time:
+            st.message_end_time = log_time
+        counts[channel_id] += 1
+        st.message_count += 1
+        if cb.num_messages == 0 or log_time < cb.message_start_time:
+            cb.message_start_time = log_time
+        if log_time > cb.message_end_time:
+            cb.message_end_time = log_time
+        index = indices.get(channel_id)
+        if not index:
+            index = indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        buf = rw._buffer  # a new one after each chunk
+        index.records.append((log_time, buf.tell()))
+        cb.num_messages += 1
+        buf.write(pack(opcode, 22 + len(data), channel_id, sequence, log_time, log_time))
+        buf.write(data)
+
+    return add
+
+
+@functools.cache
+def _fast_add_is_exact() -> bool:
+    """Write a small file both ways (two channels, a log time out of order, a chunk flushed in between, metadata)
+    and compare the bytes: True only if they are identical (once per process)."""
+    def build(fast: bool) -> bytes:
+        out = io.BytesIO()
+        w = Writer(out, chunk_size=_NO_AUTO_CHUNK, compression=CompressionType.NONE)
+        w.start(profile="", library="probe")
+        sid = w.register_schema(name="s", encoding="jsonschema", data=b"{}")
+        chans = [w.register_channel(topic=f"/t{i}", message_encoding="json", schema_id=sid) for i in range(2)]
+        add = _make_fast_add(w) if fast else None
+        if fast and add is None:
+            raise RuntimeError("no fast path")
+        msgs = [(chans[0], 50, b'{"a":1}', 1), (chans[1], 40, b'{"b":2}', 1), (chans[0], 60, b"{}", 2),
+                (chans[1], 70, b'{"c":[1,2]}', 2), (chans[0], 65, b'{"d":null}', 3)]
+        for i, (c, t, d, seq) in enumerate(msgs):
+            if add is not None:
+                add(c, t, d, seq)
+            else:
+                w.add_message(channel_id=c, log_time=t, publish_time=t, data=d, sequence=seq)
+            if i == 2:
+                w.flush()
+        w.add_metadata("m", {"k": "v"})
+        w.finish()
+        return out.getvalue()
+
+    try:
+        return build(True) == build(False)
+    except Exception:
+        return False
+
+
 class _TrackedStream:
     """A binary stream that knows its own position (bytes written), so the size of a part costs no syscall and a
     pipe works too. What the MCAP writer writes to."""
@@ -119,6 +205,7 @@ class PartWriter:
         self._chunk_size = int(chunk_size)
         self._compression = compression
         self._writer = Writer(self._stream, chunk_size=_NO_AUTO_CHUNK, compression=compression)
+        self._add = _fast_add(self._writer)
         self._flush_interval_ns = int(max(flush_interval_s, 0.0) * 1e9)
         self._flush_every = max(int(flush_every), 1)
         self._max_file = megabytes(max_file_mb)
@@ -166,8 +253,11 @@ class PartWriter:
         """Write one message. ``pair``: the first of two that go together (objects + info, image + info): the
         size is checked after the second, so both land in the same part."""
         seq = self._sequence[topic] = self._sequence.get(topic, 0) + 1  # continues across parts
-        self._writer.add_message(channel_id=self._channels[topic], log_time=log_ns, publish_time=log_ns, data=data,
-                                 sequence=seq)
+        if self._add is not None:
+            self._add(self._channels[topic], log_ns, data, seq)
+        else:
+            self._writer.add_message(channel_id=self._channels[topic], log_time=log_ns, publish_time=log_ns,
+                                     data=data, sequence=seq)
         self._counts[topic] = self._counts.get(topic, 0) + 1
         self._part_counts[topic] = self._part_counts.get(topic, 0) + 1
         for sink in self._sinks:
@@ -240,6 +330,7 @@ class PartWriter:
         self._paths.append(path)
         self._stream = _TrackedStream(raw)
         self._writer = Writer(self._stream, chunk_size=_NO_AUTO_CHUNK, compression=self._compression)
+        self._add = _fast_add(self._writer)
         self._ratio = 1.0
         self._start_part({"part": str(self._part), "first_part": first.name, "previous_part": old_path.name})
         self._last_flush_mono = time.monotonic_ns()

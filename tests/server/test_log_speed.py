@@ -203,3 +203,47 @@ def test_a_log_call_does_not_wake_the_writer_but_sync_does(tmp_path: Path):
         assert lg.counts()[S.TOPIC_JOINT_STATES] == 50
     finally:
         lg.close()
+
+
+def test_the_fast_message_path_writes_what_mcaps_add_message_writes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    """Messages, statistics, chunk and message indexes of a log that rotates, with and without the fast path (which
+    turns itself off, leaving mcap's add_message, if a future mcap writes other bytes)."""
+    import ctm_mcp.server.log_parts as parts
+
+    def write(out: Path, fast: bool) -> list:
+        if not fast:
+            monkeypatch.setattr(parts, "_fast_add", lambda writer: None)
+        rng = np.random.default_rng(6)
+        lg = SessionLog.open(out, {}, idle_hz=5.0, max_file_mb=0.05, register_atexit=False)
+        assert (lg._add is not None) == (fast and parts._fast_add_is_exact())
+        for i in range(300):
+            lg.log_joint_state(_sample(rng, 0.01 * i))
+            if i % 20 == 0:
+                lg.log_objects({"coke": [1.0, 0.01 * i, 0.8, 1.0, 0.0, 0.0, 0.0]}, 0.01 * i)
+        lg.close()
+        monkeypatch.undo()
+        got = []
+        for p in lg.paths:
+            with open(p, "rb") as f:
+                reader = make_reader(f)
+                summary = reader.get_summary()
+                st = summary.statistics
+                got.append((st.message_count, st.message_start_time, st.message_end_time,
+                            dict(st.channel_message_counts), st.chunk_count,
+                            [(c.message_start_time, c.message_end_time, sorted(c.message_index_offsets))
+                             for c in summary.chunk_indexes],
+                            [(c.topic, m.sequence, m.data) for _, c, m in reader.iter_messages(log_time_order=True)]))
+        return got
+
+    def untimed(v):  # log times differ between the two runs: compare everything else
+        if isinstance(v, dict):
+            return {k: untimed(x) for k, x in v.items() if k != "timestamp"}
+        return [untimed(x) for x in v] if isinstance(v, list) else v
+
+    def strip(parts_: list) -> list:
+        return [(n, counts, chunks, [(t, s, untimed(json.loads(d))) for t, s, d in msgs])
+                for n, _, _, counts, chunks, _, msgs in parts_]
+
+    fast, slow = write(tmp_path / "fast", True), write(tmp_path / "slow", False)
+    assert len(fast) > 1  # it rotated
+    assert strip(fast) == strip(slow)
