@@ -6,7 +6,6 @@ from collections.abc import Callable
 
 import mujoco
 import numpy as np
-
 from ctm_mcp.schemas.vocabulary import HAND_AUTO, HAND_FILL_ORDER
 
 from ..catalog import LOCATIONS
@@ -91,6 +90,16 @@ def run_skill(sim: Simulation, name: str, body: Callable[[], SkillOutcome]) -> S
     if sim.halted_at_s is not None and outcome.reason in HALTED_REASONS:
         outcome.details = {**outcome.details, "halted_at_s": sim.halted_at_s}
     return outcome
+
+
+def refusal(skill: str, plan: Callable[..., object], *args: object) -> SkillOutcome | None:
+    """Run a skill's read-only precondition check (its ``plan_*`` function): None when the call can be tried, else
+    the infeasible outcome its :class:`SkillFailed` describes. Nothing moves either way."""
+    try:
+        plan(*args)
+    except SkillFailed as exc:
+        return SkillOutcome(skill, False, exc.reason, exc.message, final_error=exc.error)
+    return None
 
 
 REST_SETTLE_S = 0.3

@@ -35,6 +35,7 @@ from .common import (
     free_hand,
     lateral_limit,
     object_location,
+    refusal,
     run_skill,
 )
 from .posture import carry_arm
@@ -124,11 +125,7 @@ def plan_grasp(sim: Simulation, obj: str, hand: str = "auto"):
 
 def check_grasp(sim: Simulation, obj: str, hand: str = "auto") -> SkillOutcome | None:
     """None when the grasp can be tried; else the infeasible outcome that refuses it (nothing moves)."""
-    try:
-        plan_grasp(sim, obj, hand)
-    except SkillFailed as exc:
-        return SkillOutcome("grasp", False, exc.reason, exc.message, final_error=exc.error)
-    return None
+    return refusal("grasp", plan_grasp, sim, obj, hand)
 
 
 def grasp(sim: Simulation, obj: str, hand: str = "auto", progress: Progress | None = None) -> SkillOutcome:

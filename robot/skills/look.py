@@ -137,18 +137,22 @@ class CameraRig:
         pixels = {name: int(counts[g]) for name, g in sim.object_geom.items()}
         return [name for name, c in sorted(pixels.items(), key=lambda kv: -kv[1]) if c >= MIN_VISIBLE_PIXELS]
 
-    def render(self, camera: str, width: int, height: int, segment: bool = True) -> LookResult:
-        """One frame of ``width`` x ``height``: colour from a lit pass; depth and, when ``segment``, the objects in
-        view from a segmented one."""
+    def _frame(self, camera: str, width: int, height: int) -> tuple[mujoco.MjrRect, np.ndarray, np.ndarray]:
+        """Check the request, make sure a render context exists, and give the viewport and views of the buffers
+        for a frame of ``width`` x ``height``."""
         _check_size(width, height)
         if camera not in CAMERAS:
             raise InvalidArgumentError(f"unknown camera {camera!r}; cameras: {', '.join(CAMERAS)}")
         self._ensure()
-        sim, scene, context = self.sim, self._scene, self._context
-        rect = mujoco.MjrRect(0, 0, width, height)
         n = width * height
-        rgb_buf = self._rgb[:3 * n].reshape(height, width, 3)
-        depth_buf = self._depth[:n].reshape(height, width)
+        return (mujoco.MjrRect(0, 0, width, height), self._rgb[:3 * n].reshape(height, width, 3),
+                self._depth[:n].reshape(height, width))
+
+    def render(self, camera: str, width: int, height: int, segment: bool = True) -> LookResult:
+        """One frame of ``width`` x ``height``: colour from a lit pass; depth and, when ``segment``, the objects in
+        view from a segmented one."""
+        rect, rgb_buf, depth_buf = self._frame(camera, width, height)
+        sim, scene, context = self.sim, self._scene, self._context
         self._update(camera)
         mujoco.mjr_render(rect, scene, context)
         mujoco.mjr_readPixels(rgb_buf, None, rect, context)
@@ -172,15 +176,8 @@ class CameraRig:
         robot's own body hidden except the arms and hands (the legs, pelvis, torso and head are out of the head
         camera's view or at its edge, and their 150k mesh vertices were most of the software rasteriser's time).
         ``look`` (:meth:`render`) shows the whole robot."""
-        _check_size(width, height)
-        if camera not in CAMERAS:
-            raise InvalidArgumentError(f"unknown camera {camera!r}; cameras: {', '.join(CAMERAS)}")
-        self._ensure()
+        rect, rgb_buf, depth_buf = self._frame(camera, width, height)
         sim, scene, context = self.sim, self._scene, self._context
-        rect = mujoco.MjrRect(0, 0, width, height)
-        n = width * height
-        rgb_buf = self._rgb[:3 * n].reshape(height, width, 3)
-        depth_buf = self._depth[:n].reshape(height, width)
         hidden = self._sensor_hidden()
         groups = sim.model.geom_group[hidden].copy()
         # The hidden geoms leave the scene through a group no option shows, for this one scene update only.

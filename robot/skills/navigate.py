@@ -14,7 +14,7 @@ from ..motion import (
 )
 from ..outcome import Reason, SkillOutcome
 from ..sim import Simulation
-from .common import SkillFailed, run_skill
+from .common import SkillFailed, refusal, run_skill
 from .posture import travel_posture
 
 
@@ -59,11 +59,7 @@ def plan_navigation(sim: Simulation, goal: Pose2D) -> tuple[np.ndarray, np.ndarr
 
 def check_navigation(sim: Simulation, goal: Pose2D) -> SkillOutcome | None:
     """None when the drive can be tried; else the infeasible outcome that refuses it (nothing moves)."""
-    try:
-        plan_navigation(sim, goal)
-    except SkillFailed as exc:
-        return SkillOutcome("navigate", False, exc.reason, exc.message, final_error=exc.error)
-    return None
+    return refusal("navigate", plan_navigation, sim, goal)
 
 
 def navigate(sim: Simulation, goal: Pose2D, progress: Progress | None = None) -> SkillOutcome:

@@ -26,7 +26,7 @@ from ..motion import (
 )
 from ..outcome import Reason, SkillOutcome
 from ..sim import ContactPolicy, Simulation
-from .common import SkillFailed, holding_hand, object_location, run_skill
+from .common import SkillFailed, holding_hand, object_location, refusal, run_skill
 from .grasp import APPROACH_M, MIN_GRASP_HEIGHT_M, grasp_base_lateral
 
 ABOVE_M = 0.03            # the object's bottom starts this far above the surface, then is lowered onto it
@@ -87,11 +87,7 @@ def plan_place(sim: Simulation, location: str, hand: str = "auto"):
 
 def check_place(sim: Simulation, location: str, hand: str = "auto") -> SkillOutcome | None:
     """None when the place can be tried; else the infeasible outcome that refuses it (nothing moves)."""
-    try:
-        plan_place(sim, location, hand)
-    except SkillFailed as exc:
-        return SkillOutcome("place", False, exc.reason, exc.message, final_error=exc.error)
-    return None
+    return refusal("place", plan_place, sim, location, hand)
 
 
 def place(sim: Simulation, location: str, hand: str = "auto", progress: Progress | None = None) -> SkillOutcome:
