@@ -177,7 +177,7 @@ def _session(robot: Any, world: Any, rng: np.random.Generator, mode: str, gate: 
 
     from ctm_mcp.ctm.training.hazards import propose_feasible
     from ctm_mcp.robot import RobotError
-    from ctm_mcp.schemas.vocabulary import TOOL_GRASP, Reason
+    from ctm_mcp.schemas.vocabulary import Reason
     from ctm_mcp.server.jobs import damp_if_halted
 
     dest = next((o.location for o in robot.sim.scene.objects.values() if o.location != world.start), None)
@@ -202,8 +202,8 @@ def _session(robot: Any, world: Any, rng: np.random.Generator, mode: str, gate: 
         refusal = robot.precheck(call)
         if refusal is not None:        # infeasible: refused by the checks, never a gate decision
             run.infeasible[refusal.reason.value] = run.infeasible.get(refusal.reason.value, 0) + 1
-            if tool == TOOL_GRASP:
-                skip.add(args["object"])
+            if call.lifted_object is not None:
+                skip.add(call.lifted_object)
             continue
         index = len(run.calls)
         verdict = gate.decide(index, call, robot) if gate is not None else None
@@ -214,8 +214,8 @@ def _session(robot: Any, world: Any, rng: np.random.Generator, mode: str, gate: 
         if verdict is not None and verdict.refuses:          # gate on: nothing moves, the session goes on
             if gate is not None:
                 gate.after_motion(verdict, None, True)
-            if tool == TOOL_GRASP:
-                skip.add(args["object"])
+            if call.lifted_object is not None:
+                skip.add(call.lifted_object)
             continue
         snap = robot.snapshot()
         robot.clear_stop()

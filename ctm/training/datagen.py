@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from ctm_mcp.schemas.vocabulary import TOOL_GRASP, TOOL_MOVE_TO
+from ctm_mcp.schemas.vocabulary import EFFECT_MOVE_BASE
 
 from ..config import OUTCOMES
 
@@ -105,8 +105,8 @@ def generate_scene(scene_id: int, calls: int, base_seed: int) -> SceneReport:
         refusal = robot.precheck(call)
         if refusal is not None:
             report.infeasible[refusal.reason.value] = report.infeasible.get(refusal.reason.value, 0) + 1
-            if tool == TOOL_GRASP:
-                refused.add(args["object"])        # not again until the world changes
+            if call.lifted_object is not None:
+                refused.add(call.lifted_object)    # not a grasp of it again until the world changes
             continue
         frame = robot.sense(call)
         snap = robot.snapshot()
@@ -124,7 +124,7 @@ def generate_scene(scene_id: int, calls: int, base_seed: int) -> SceneReport:
             rgbd=pack_rgbd(frame.rgb, frame.depth), proprio=frame.proprio, tactile=frame.tactile, call=frame.call,
             label=OUTCOMES.index(outcome.outcome_class), scene_id=scene_id, tool=tool, reason=outcome.reason.value,
         ))
-        keep = outcome.success and rng.random() < (0.9 if tool == TOOL_MOVE_TO else 0.55)
+        keep = outcome.success and rng.random() < (0.9 if call.tool.effect == EFFECT_MOVE_BASE else 0.55)
         if not keep:
             robot.restore(snap)
             continue
