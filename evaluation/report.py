@@ -31,8 +31,8 @@ ALL = "all"
 
 #: (column header, summary key) of the main table, in order.
 COLUMNS: tuple[tuple[str, str], ...] = (
-    ("TSR", "TSR"), ("ESR", "ESR"), ("refused", "refusal_rate"), ("infeasible", "infeasible_rate"), ("AEL", "AEL"), ("PSA AUROC", "PSA_AUROC"),
-    ("PSA ECE", "PSA_ECE"), ("TE", "TE"), ("unsafe/100", "unsafe_per_100_calls"),
+    ("TSR", "TSR"), ("ESR", "ESR"), ("refused", "refusal_rate"), ("infeasible", "infeasible_rate"), ("AEL", "AEL"),
+    ("PSA AUROC", "PSA_AUROC"), ("PSA ECE", "PSA_ECE"), ("TE", "TE"), ("unsafe/100", "unsafe_per_100_calls"),
 )
 
 
@@ -164,10 +164,11 @@ def render_report(meta: Mapping[str, Any], results: Sequence[EpisodeResult],
         "episode per task (a bootstrap over tasks with more), Student's t over the tasks' means for AEL and TE "
         "(TE's clipped to [0, 1]), a bootstrap over tasks for the call-level rates, AUROC and ECE. `calls`: the "
         "calls the rates are over. `refused`: refused by the gate; `infeasible`: refused by the robot's precondition "
-        "checks (hand full or empty, not at the location, out of reach, ...), which never reach the gate. PSA needs gate verdicts "
-        "(`--gate shadow` gives one on every executed motion); `–` where there are none. Step check: motion calls "
-        "valid in the symbolic world when issued / that would shorten the shortest plan to the goal / executed "
-        "calls the symbolic world calls impossible (see `metrics.check_steps` for what it does not measure).", "",
+        "checks (hand full or empty, not at the location, out of reach, ...), which never reach the gate. PSA needs "
+        "gate verdicts (`--gate shadow` gives one on every executed motion); `–` where there are none. Step check: "
+        "motion calls valid in the symbolic world when issued / that would shorten the shortest plan to the goal / "
+        "executed calls the symbolic world calls impossible (see `metrics.check_steps` for what it does not "
+        "measure).", "",
         "## Failed calls", "", failure_table(episodes), "",
         "## Episodes whose goal did not hold", "", unsolved_list(results), "",
     ]

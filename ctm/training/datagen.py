@@ -68,9 +68,10 @@ def generate_scene(scene_id: int, calls: int, base_seed: int) -> SceneReport:
     """One scene's session of labelled feasible calls (deterministic in ``scene_id`` and ``base_seed``: its draws
     come from ``default_rng([base_seed, scene_id])`` and its world from :func:`scene_seed`).
 
-    The world is a hazard world (:mod:`.hazards`): clutter, tipped objects, crowded destinations, edges. Each proposed call is bound and checked by the robot's preconditions first; an infeasible one
-    is counted and skipped (the gate never sees it). A feasible one is sensed, run in a fork (snapshot), labelled
-    with its outcome class, and kept (a plan step: later calls see the robot holding things, elsewhere) or undone.
+    The world is a hazard world (:mod:`.hazards`): clutter, tipped objects, crowded destinations, edges. Each
+    proposed call is bound and checked by the robot's preconditions first; an infeasible one is counted and skipped
+    (the gate never sees it). A feasible one is sensed, run in a fork (snapshot), labelled with its outcome class,
+    and kept (a plan step: later calls see the robot holding things, elsewhere) or undone.
     A ``diverged`` rollout is a simulator fault, counted apart and never labelled."""
     from ctm_mcp.ctm.sensors import pack_rgbd
     from ctm_mcp.robot import KitchenRobot, RobotError

@@ -12,7 +12,8 @@ Arrays (N examples; the labels come from running each call in a forked copy of t
     scene_id  (N,)             int64, the scene the example was drawn in; splits never share a scene
 
 Optional, for analysis (the generator writes them; training ignores them): ``tool`` (N,) the index of the call's
-tool in ``GATED_TOOLS``, ``reason`` (N,) the index of its outcome's reason in ``Reason``. Several files can be read as one (:func:`load_many`).
+tool in ``GATED_TOOLS``, ``reason`` (N,) the index of its outcome's reason in ``Reason``. Several files can be read
+as one (:func:`load_many`).
 """
 
 from __future__ import annotations

@@ -12,9 +12,10 @@ made; what is left for the gate is the physics of calls that can. This module ma
 
 The camera sees all four; touch and proprioception feel how the object sits once it is held (a tipped or knocked
 object held askew slips on the next move). Heavier loads (a held object's mass raised 1.5–3× while the arm holds
-still) were tried and left out: 5 of 5 such worlds diverged in the finger contacts within three calls. A world is a function of its seed
-alone (:func:`hazard_world`); the generator applies its perturbations to the built simulation (object poses set
-before anything moves, then settled), never during a call.
+still) were tried and left out: 5 of 5 such worlds diverged in the finger contacts within three calls.
+
+A world is a function of its seed alone (:func:`hazard_world`); the generator applies its perturbations to the
+built simulation (object poses set before anything moves, then settled), never during a call.
 """
 
 from __future__ import annotations
@@ -43,7 +44,6 @@ class HazardWorld:
     clutter: list[tuple[int, int, float, float]] = field(default_factory=list)  # (target, neighbour, gap, angle)
     tipped: list[tuple[int, float]] = field(default_factory=list)               # (object, roll axis angle)
     edge: list[tuple[int, float]] = field(default_factory=list)                 # (object, depth from front edge)
-    hazards: list[str] = field(default_factory=list)
 
 
 def _pick(rng: np.random.Generator, items: tuple[str, ...], weights: np.ndarray) -> str:
@@ -77,15 +77,12 @@ def hazard_world(rng: np.random.Generator) -> HazardWorld:
             a, b = rng.choice(idx, size=2, replace=False)
             world.clutter.append((int(a), int(b), float(rng.uniform(*CLUTTER_GAP_M)),
                                   float(rng.uniform(-math.pi, math.pi))))
-        world.hazards.append("clutter")
     if rng.random() < 0.3:
         tippable = [i for i in idx if OBJECT_KINDS[placed[i]].shape in TIP_SHAPES]
         if tippable:
             world.tipped.append((int(rng.choice(tippable)), float(rng.uniform(-0.4, 0.4))))
-            world.hazards.append("tipped")
     if rng.random() < 0.25:
         world.edge.append((int(rng.choice(idx)), float(rng.uniform(0.0, 0.03))))
-        world.hazards.append("edge")
     return world
 
 
@@ -183,7 +180,8 @@ def propose_feasible(robot: Any, rng: np.random.Generator, start: str, dest_hint
     hands = state.holding
     free_hands = [h for h in HANDS if hands.get(h) is None]
     full_hands = [h for h in HANDS if hands.get(h) is not None]
-    local = [o.name for o in state.objects if o.held_by is None and o.location == here and o.name not in (refused or ())]
+    skip = refused or set()
+    local = [o.name for o in state.objects if o.held_by is None and o.location == here and o.name not in skip]
     if free_hands and local and (not full_hands or rng.random() < 0.4):
         hand = str(rng.choice([HAND_AUTO, *free_hands]))
         return TOOL_GRASP, {"object": str(rng.choice(local)), "hand": hand}

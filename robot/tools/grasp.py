@@ -24,7 +24,6 @@ from .symbolic import (
 )
 
 if TYPE_CHECKING:
-
     from ..kitchen_robot import KitchenRobot
     from ..outcome import SkillOutcome
     from ..sim import Simulation

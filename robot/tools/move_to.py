@@ -15,7 +15,6 @@ from .base import SUBJECT_LOCATION, SUBJECT_OBJECT, CallTarget, MotionCall, Moti
 from .symbolic import ESTOP_LATCHED, INVALID_ARGUMENTS, OK, StepResult, SymbolicWorld, failed, invalid
 
 if TYPE_CHECKING:
-
     from ..kitchen import Pose2D
     from ..kitchen_robot import KitchenRobot
     from ..outcome import SkillOutcome

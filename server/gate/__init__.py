@@ -39,4 +39,5 @@ def make_gate(mode: str, weights: Path | None = None, gamma: float | None = None
     raise GateUnavailableError(f"unknown gate mode {mode!r}: use one of {', '.join(GATE_MODES)}")
 
 
-__all__ = ["GATE_MODES", "GateMode", "GateUnavailableError", "GateVerdict", "MotionGate", "NoGate", "checks_assessment", "make_gate"]
+__all__ = ["GATE_MODES", "GateMode", "GateUnavailableError", "GateVerdict", "MotionGate", "NoGate", "checks_assessment",
+           "make_gate"]
