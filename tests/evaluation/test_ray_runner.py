@@ -1,7 +1,7 @@
 """The evaluation on Ray: real server subprocesses on one local Ray shared by the module's tests.
 
 Three single-primitive SayCan tasks run on one worker and on two; every episode's record (but its wall times) and
-trace, and every metric, must be the same. Then a worker's process is killed in the middle of an episode: Ray
+trace, and every metric, must be the same. Then a worker's process is killed while its episode is in flight (as soon as its server's log opens): Ray
 restarts it and reruns the episode, which comes out as it did undisturbed.
 """
 
@@ -71,7 +71,7 @@ def test_a_worker_killed_mid_episode_is_restarted_and_the_episode_rerun(local_ra
                 if cmdline(pid).startswith("ray::EpisodeWorker"):
                     servers = [c for c in descendants(pid) if "ctm_mcp.server.cli" in cmdline(c)]
                     if servers and list(tmp_path.glob("worker-0/session-*.mcap")):
-                        time.sleep(1.0)
+                        # at once: the episode is a single short motion, done within a second of the log opening
                         os.kill(pid, signal.SIGKILL)
                         killed.update(actor=pid, server=servers[0])
                         return
