@@ -77,6 +77,13 @@ class TorqueLimitExceeded(Exception):
     """An arm needed more torque than its motors are rated for, for longer than a transient."""
 
 
+# MuJoCo's sleep state is not part of any mjtState: ``tree_asleep`` and the awake lists derived from it. Restored
+# from the state vector alone, an object that was asleep at the snapshot stays awake (mj_forward keeps the stale
+# lists and wakes it), and the same grasp from the same snapshot ended 0.07 apart in the state vector.
+_SLEEP_ARRAYS = ("tree_asleep", "tree_awake", "body_awake", "body_awake_ind", "dof_awake_ind", "parent_awake_ind")
+_SLEEP_COUNTS = ("ntree_awake", "nbody_awake", "nparent_awake", "nv_awake")
+
+
 @dataclass
 class Snapshot:
     """Everything needed to put the simulation back exactly where it was."""
@@ -86,6 +93,7 @@ class Snapshot:
     held: dict[str, str | None]
     time_s: float
     step_count: int
+    sleep: tuple[tuple[np.ndarray, ...], tuple[int, ...]] = ((), ())
 
 
 @dataclass
@@ -498,13 +506,24 @@ class Simulation:
         size = mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_INTEGRATION)
         state = np.empty(size)
         mujoco.mj_getState(self.model, self.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
-        return Snapshot(state, self.controller.state(), dict(self.held), self.time_s, self._step_count)
+        sleep = (tuple(getattr(self.data, a).copy() for a in _SLEEP_ARRAYS),
+                 tuple(int(getattr(self.data, c)) for c in _SLEEP_COUNTS))
+        return Snapshot(state, self.controller.state(), dict(self.held), self.time_s, self._step_count, sleep)
 
     def restore(self, snap: Snapshot) -> None:
         mujoco.mj_setState(self.model, self.data, snap.physics, mujoco.mjtState.mjSTATE_INTEGRATION)
         for w in range(len(self.data.warning)):
             self.data.warning[w].number = 0
         mujoco.mj_forward(self.model, self.data)
+        arrays, counts = snap.sleep
+        if arrays:
+            # After that pass the bodies' poses match the restored qpos; only then may the sleep state go back (a
+            # sleeping body whose pose is stale is woken by mj_forward).
+            for name, saved in zip(_SLEEP_ARRAYS, arrays, strict=True):
+                getattr(self.data, name)[:] = saved
+            for name, count in zip(_SLEEP_COUNTS, counts, strict=True):
+                setattr(self.data, name, count)
+            mujoco.mj_forward(self.model, self.data)
         self.controller.set_state(snap.controller)
         self.controller.dyn.update(self.data.qpos, self.data.qvel)
         self.held = dict(snap.held)

@@ -39,3 +39,21 @@ def test_snapshot_and_restore_roll_back_a_motion():
     # And running again from the restored state repeats the motion exactly.
     robot.navigate(target="table")
     assert np.array_equal(robot.snapshot().physics, moved.physics)
+
+
+def test_restore_puts_back_which_objects_sleep():
+    # The sponge and the coke are asleep on the table when the snapshot is taken; grasping the coke wakes it. The
+    # same grasp from the restored snapshot must end exactly where the first did.
+    robot = KitchenRobot("coke on table, sponge on table", seed=5)
+    robot.navigate(target="table")
+    data = robot.sim.data
+    asleep = data.tree_asleep.copy()
+    assert (asleep[1:] >= 0).all()
+    snap = robot.snapshot()
+    robot.grasp("coke")
+    first = robot.snapshot().physics
+    assert data.tree_asleep[1] < 0                                     # the grasp woke the coke
+    robot.restore(snap)
+    assert np.array_equal(data.tree_asleep, asleep)
+    robot.grasp("coke")
+    assert np.array_equal(robot.snapshot().physics, first)
