@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from .. import mesh_detail
 from ..exceptions import InvalidArgumentError, RenderError
 from ..sim import Simulation
 
@@ -78,6 +79,9 @@ class CameraRig:
         # Flat buffers of the largest frame; a frame of w x h uses their first w*h pixels, contiguous.
         self._rgb = np.empty(MAX_WIDTH * MAX_HEIGHT * 3, dtype=np.uint8)
         self._hidden: np.ndarray | None = None
+        self._shown: np.ndarray | None = None
+        self._sensor_context: mujoco.MjrContext | None = None
+        self._low_detail: list[mesh_detail.LowDetailMesh] | None = None
         self._depth = np.empty(MAX_WIDTH * MAX_HEIGHT, dtype=np.float32)
         self._closed = False
 
@@ -92,18 +96,26 @@ class CameraRig:
         # The framebuffer is sized by the model's offscreen size when the render context is made.
         model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), MAX_WIDTH)
         model.vis.global_.offheight = max(int(model.vis.global_.offheight), MAX_HEIGHT)
-        try:
-            context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
-            mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, context)
-        except Exception as exc:  # no EGL, no framebuffer: the caller reports not_available
-            raise RenderError(f"offscreen rendering is not available: {exc}") from exc
-        context.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+        self._free_contexts()
+        context = _render_context(model)
         scene = mujoco.MjvScene(model, maxgeom=_MAX_GEOM)
         # Software rendering (Mesa llvmpipe here) pays for every effect: no shadows, reflections or skybox.
         for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
                      mujoco.mjtRndFlag.mjRND_SKYBOX):
             scene.flags[flag] = False
         self._context, self._scene, self._gl = context, scene, gl
+
+    def _ensure_sensor_context(self) -> mujoco.MjrContext:
+        """The render context of :meth:`sensor_frame`: the shown arms' and hands' meshes at low detail (made on the
+        first sensor frame in this GL context; the low-detail meshes are computed once per rig)."""
+        if self._sensor_context is None:
+            if self._low_detail is None:
+                m = self.sim.model
+                meshes = sorted({int(m.geom_dataid[g]) for g in self._sensor_shown()
+                                 if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH})
+                self._low_detail = [mesh_detail.cluster(m, mesh) for mesh in meshes]
+            self._sensor_context = _render_context(mesh_detail.render_model(self.sim.model, self._low_detail))
+        return self._sensor_context
 
     def _update(self, camera: str) -> None:
         cam_id = mujoco.mj_name2id(self.sim.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
@@ -177,7 +189,7 @@ class CameraRig:
         camera's view or at its edge, and their 150k mesh vertices were most of the software rasteriser's time).
         ``look`` (:meth:`render`) shows the whole robot."""
         rect, rgb_buf, depth_buf = self._frame(camera, width, height)
-        sim, scene, context = self.sim, self._scene, self._context
+        sim, scene, context = self.sim, self._scene, self._ensure_sensor_context()
         hidden = self._sensor_hidden()
         groups = sim.model.geom_group[hidden].copy()
         # The hidden geoms leave the scene through a group no option shows, for this one scene update only.
@@ -192,24 +204,51 @@ class CameraRig:
 
     def _sensor_hidden(self) -> np.ndarray:
         if self._hidden is None:
-            m = self.sim.model
-            root = m.body("pelvis").rootid
-            shown = ("hand", "wrist", "elbow")
-            self._hidden = np.array([
-                g for g in range(m.ngeom)
-                if m.body_rootid[m.geom_bodyid[g]] == root and m.geom_group[g] < 3
-                and not any(k in m.body(m.geom_bodyid[g]).name for k in shown)], dtype=int)
+            self._hidden, self._shown = _robot_geoms_by_sensor_view(self.sim.model)
         return self._hidden
 
+    def _sensor_shown(self) -> np.ndarray:
+        self._sensor_hidden()
+        return self._shown
+
+    def _free_contexts(self) -> None:
+        """Free the render contexts, if they were made in the GL context current on this thread."""
+        if self._gl is getattr(_GLContext._local, "context", None):
+            for context in (self._context, self._sensor_context):
+                if context is not None:
+                    try:
+                        self._gl.make_current()
+                        context.free()
+                    except Exception:
+                        pass
+        self._context, self._sensor_context = None, None
+
     def close(self) -> None:
-        """Free the render context (the shared OpenGL context stays for the next scene)."""
-        if self._context is not None and self._gl is getattr(_GLContext._local, "context", None):
-            try:
-                self._gl.make_current()
-                self._context.free()
-            except Exception:
-                pass
-        self._context, self._scene, self._gl, self._closed = None, None, None, True
+        """Free the render contexts (the shared OpenGL context stays for the next scene)."""
+        self._free_contexts()
+        self._scene, self._gl, self._closed = None, None, True
+
+
+def _render_context(model: mujoco.MjModel) -> mujoco.MjrContext:
+    try:
+        context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, context)
+    except Exception as exc:  # no EGL, no framebuffer: the caller reports not_available
+        raise RenderError(f"offscreen rendering is not available: {exc}") from exc
+    context.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+    return context
+
+
+def _robot_geoms_by_sensor_view(m: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
+    """The robot's visible geoms that the sensor frame hides, and those it shows (the arms from the elbows and the
+    hands)."""
+    root = m.body("pelvis").rootid
+    shown_bodies = ("hand", "wrist", "elbow")
+    hidden, shown = [], []
+    for g in range(m.ngeom):
+        if m.body_rootid[m.geom_bodyid[g]] == root and m.geom_group[g] < 3:
+            (shown if any(k in m.body(m.geom_bodyid[g]).name for k in shown_bodies) else hidden).append(g)
+    return np.array(hidden, dtype=int), np.array(shown, dtype=int)
 
 
 def look(rig: CameraRig, camera: str = "head", width: int = 320, height: int = 240) -> LookResult:

@@ -28,3 +28,37 @@ def test_sensing_before_each_call_leaves_the_physics_alone():
     looked, q_looked = _session(sense=True)
     assert plain == looked and [r for r, _ in plain] == ["grasped", "reached", "placed"]
     assert np.array_equal(q_plain, q_looked)
+
+
+def test_the_sensor_frame_draws_the_hands_at_low_detail_and_look_at_full():
+    from scipy.spatial import cKDTree
+
+    from ctm_mcp.robot import mesh_detail
+    from ctm_mcp.robot.skills.look import _render_context
+
+    robot = KitchenRobot("robot at table, coke on table", seed=0)
+    robot.grasp("coke")                      # the hand and the can fill part of the head camera's view
+    rig, m = robot.cameras, robot.sim.model
+    low = rig.sensor_frame("head", 64, 64)
+    meshes = rig._low_detail
+    assert meshes, "the shown arms and hands have meshes"
+    full_faces = sum(int(m.mesh_facenum[d.mesh]) for d in meshes)
+    low_faces = sum(len(d.faces) for d in meshes)
+    assert low_faces < full_faces / 5
+    for d in meshes:                          # every original vertex lies within a cell diagonal of the new ones
+        va, vn = m.mesh_vertadr[d.mesh], m.mesh_vertnum[d.mesh]
+        original = m.mesh_vert[va:va + vn]
+        nearest, _ = cKDTree(d.vertices).query(original)
+        assert nearest.max() <= mesh_detail.CELL_M * np.sqrt(3) + 1e-6
+    # the same frame drawn with the full meshes differs only along the hands' outlines
+    full_context = _render_context(m)
+    rig._sensor_context, low_context = full_context, rig._sensor_context
+    try:
+        full = rig.sensor_frame("head", 64, 64)
+    finally:
+        rig._sensor_context = low_context
+        full_context.free()
+    assert np.abs(low.rgb.astype(int) - full.rgb.astype(int)).mean() < 2.0
+    assert np.mean(np.abs(low.depth - full.depth) > 0.01) < 0.01
+    # the simulated model and the look tool keep every triangle
+    assert int(m.mesh_facenum[meshes[0].mesh]) > len(meshes[0].faces)
