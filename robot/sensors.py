@@ -2,8 +2,9 @@
 
 The robot layer reads; the thinking layer (``ctm/``) encodes. Nothing here knows about PyTorch or MCP.
 
-* RGB-D from the head camera at 64×64 (MuJoCo offscreen, ``MUJOCO_GL=egl``), one lit pass, the robot's body hidden
-  but for its arms and hands (:meth:`CameraRig.sensor_frame`).
+* RGB-D at 64×64 from the head camera turned toward the call's target (:func:`gaze_point`), a 35° view (MuJoCo
+  offscreen, ``MUJOCO_GL=egl``), one lit pass, the robot's body hidden but for its arms and hands
+  (:meth:`CameraRig.sensor_frame`).
 * Proprioception: joint positions, velocities and commanded torques (as a fraction of each motor's rating) of the
   43 body joints, and the base's pose and velocity.
 * Touch: the eight palm and fingertip touch sensors (log-compressed newtons) and whether each hand holds something.
@@ -32,6 +33,11 @@ if TYPE_CHECKING:
     from .tools import MotionCall
 
 IMAGE_SIZE = 64
+#: The gaze's vertical field of view: at the usual 0.6-1.2 m from the head a 35 degree view is 0.4-0.8 m across,
+#: so a can is 6-10 pixels wide at 64 x 64 and a neighbour a few centimetres from it is pixels away, not merged.
+GAZE_FOVY_DEG = 35.0
+#: Where on a location's surface the gaze rests: this far in from its front edge, opposite the robot.
+GAZE_INWARD_M = 0.15
 AUDIO_SAMPLES = 4000              # 0.25 s at 16 kHz
 TOUCH_SENSORS = tuple(link for h in HANDS for link in TOUCH_LINKS[h])
 TACTILE_DIM = len(TOUCH_SENSORS) + len(HANDS)
@@ -116,6 +122,26 @@ def call_features(sim: Simulation, call: MotionCall) -> np.ndarray:
     return np.array([f[k] for k in CALL_FEATURES], dtype=np.float32)
 
 
+def gaze_point(sim: Simulation, call: MotionCall) -> np.ndarray:
+    """The world point the camera turns to before the call: the object a grasp is for; the part of a location's
+    surface opposite the robot (where a place sets down, and what stands there); a move_to's goal on the floor."""
+    target = call.tool.encode(sim, call, dict.fromkeys(CALL_FEATURES, 0.0))
+    if target.xyz is not None and (target.location is None or target.yaw is None):   # an object, or a bare pose
+        return np.asarray(target.xyz, dtype=np.float64)
+    if target.location in LOCATIONS:
+        loc = LOCATIONS[target.location]
+        edge_mid, inward, depth, width = surface_frame(loc)
+        along = np.array([-inward[1], inward[0]])
+        base = np.array(sim.base_pose()[:2]) if target.xyz is None else np.asarray(target.xyz[:2])
+        lateral = float(np.clip(along @ (base - edge_mid), -width / 2, width / 2))
+        point = edge_mid + along * lateral + inward * (depth / 2 if loc.is_bin else min(GAZE_INWARD_M, depth / 2))
+        return np.array([point[0], point[1], loc.height_m])
+    if target.xyz is not None:
+        return np.asarray(target.xyz, dtype=np.float64)
+    x, y, _ = sim.base_pose()
+    return np.array([x, y, 0.0])
+
+
 def object_features(sim: Simulation, obj: str, f: dict[str, float]) -> None:
     """The object's category one-hot and half height, for a call about it."""
     if obj not in sim.object_names:
@@ -127,7 +153,7 @@ def object_features(sim: Simulation, obj: str, f: dict[str, float]) -> None:
 
 def read_sensors(sim: Simulation, cameras: CameraRig, call: MotionCall, audio: np.ndarray | None = None
                  ) -> SensorFrame:
-    frame = cameras.sensor_frame("head", IMAGE_SIZE, IMAGE_SIZE)
+    frame = cameras.sensor_frame("head", IMAGE_SIZE, IMAGE_SIZE, look_at=gaze_point(sim, call), fovy_deg=GAZE_FOVY_DEG)
     if audio is None:
         audio = np.zeros(AUDIO_SAMPLES, dtype=np.float32)
     return SensorFrame(frame.rgb, frame.depth, proprioception(sim), touch(sim),

@@ -72,16 +72,16 @@ def hazard_world(rng: np.random.Generator) -> HazardWorld:
         parts.append(f"{kinds[int(rng.integers(len(kinds)))]} on {dest}")
     world = HazardWorld(", ".join(parts), start)
     idx = list(range(n_start))
-    if rng.random() < 0.6:
-        for _ in range(int(rng.integers(1, 3))):
+    if rng.random() < 0.8:
+        for _ in range(int(rng.integers(1, 4))):
             a, b = rng.choice(idx, size=2, replace=False)
             world.clutter.append((int(a), int(b), float(rng.uniform(*CLUTTER_GAP_M)),
                                   float(rng.uniform(-math.pi, math.pi))))
-    if rng.random() < 0.3:
+    if rng.random() < 0.45:
         tippable = [i for i in idx if OBJECT_KINDS[placed[i]].shape in TIP_SHAPES]
         if tippable:
             world.tipped.append((int(rng.choice(tippable)), float(rng.uniform(-0.4, 0.4))))
-    if rng.random() < 0.25:
+    if rng.random() < 0.35:
         world.edge.append((int(rng.choice(idx)), float(rng.uniform(0.0, 0.03))))
     return world
 

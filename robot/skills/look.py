@@ -183,7 +183,8 @@ class CameraRig:
         visible = self._visible(np.flipud(rgb_buf)) if segment else []
         return LookResult(camera, rgb, depth, visible, sim.time_s)
 
-    def sensor_frame(self, camera: str, width: int, height: int) -> LookResult:
+    def sensor_frame(self, camera: str, width: int, height: int, look_at: np.ndarray | None = None,
+                     fovy_deg: float | None = None) -> LookResult:
         """What the thinking layer sees: colour and depth from one lit pass, at the network's resolution, with the
         robot's own body hidden except the arms and hands (the legs, pelvis, torso and head are out of the head
         camera's view or at its edge, and their 150k mesh vertices were most of the software rasteriser's time).
@@ -198,6 +199,8 @@ class CameraRig:
             self._update(camera)
         finally:
             sim.model.geom_group[hidden] = groups
+        if look_at is not None:
+            _aim(scene, np.asarray(look_at, dtype=np.float64), fovy_deg)
         mujoco.mjr_render(rect, scene, context)
         mujoco.mjr_readPixels(rgb_buf, depth_buf, rect, context)
         return LookResult(camera, np.flipud(rgb_buf).copy(), self._metric_depth(np.flipud(depth_buf)), [], sim.time_s)
@@ -227,6 +230,25 @@ class CameraRig:
         """Free the render contexts (the shared OpenGL context stays for the next scene)."""
         self._free_contexts()
         self._scene, self._gl, self._closed = None, None, True
+
+
+def _aim(scene: mujoco.MjvScene, target: np.ndarray, fovy_deg: float | None) -> None:
+    """Turn the scene's (mono) camera pair toward ``target``, keeping their positions, and set their field of view."""
+    for cam in scene.camera:
+        pos = np.asarray(cam.pos, dtype=np.float64)
+        forward = target - pos
+        norm = np.linalg.norm(forward)
+        if not np.isfinite(norm) or norm < 1e-6:
+            return
+        forward /= norm
+        up = np.array([0.0, 0.0, 1.0]) - forward[2] * forward
+        if np.linalg.norm(up) < 1e-6:                      # straight down or up: keep the camera's own up
+            up = np.asarray(cam.up, dtype=np.float64)
+        cam.forward = forward
+        cam.up = up / np.linalg.norm(up)
+        if fovy_deg is not None:
+            half = cam.frustum_near * np.tan(np.radians(fovy_deg) / 2)
+            cam.frustum_top, cam.frustum_bottom = half, -half
 
 
 def _render_context(model: mujoco.MjModel) -> mujoco.MjrContext:

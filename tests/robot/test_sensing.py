@@ -62,3 +62,23 @@ def test_the_sensor_frame_draws_the_hands_at_low_detail_and_look_at_full():
     assert np.mean(np.abs(low.depth - full.depth) > 0.01) < 0.01
     # the simulated model and the look tool keep every triangle
     assert int(m.mesh_facenum[meshes[0].mesh]) > len(meshes[0].faces)
+
+
+def test_the_gaze_centres_the_calls_target():
+    from ctm_mcp.robot.sensors import gaze_point, read_sensors
+
+    robot = KitchenRobot("robot at far counter, apple on far counter, coke on table", seed=1)
+    call = robot.bind("grasp", {"object": "apple"})
+    assert np.allclose(gaze_point(robot.sim, call), robot.sim.object_position("apple"))
+    cam = robot.sim.data.cam_xpos[robot.sim.model.camera("head").id].copy()
+    frame = read_sensors(robot.sim, robot.cameras, call)
+    # the ray through the image centre meets the apple: the depth there is the distance less about its radius
+    distance = np.linalg.norm(robot.sim.object_position("apple") - cam)
+    centre = frame.depth[31:33, 31:33]
+    assert np.all(centre < distance) and np.all(centre > distance - 0.06)
+    # a place looks at the surface in front of the robot, at the surface's height
+    robot.grasp("apple")
+    point = gaze_point(robot.sim, robot.bind("place", {"location": "far counter"}))
+    from ctm_mcp.robot.catalog import LOCATIONS
+    assert abs(point[2] - LOCATIONS["far counter"].height_m) < 1e-9
+    assert np.linalg.norm(point[:2] - np.array(robot.sim.base_pose()[:2])) < 1.0
