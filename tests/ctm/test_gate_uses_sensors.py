@@ -10,7 +10,8 @@ down) each time. New weights that stop looking, or stop feeling, fail here; new 
 more pass, and their own floors can be recorded by rerunning the command.
 
 An input whose recorded drop is below ``MEANINGFUL_DROP`` is reported as an expected failure (the shipped weights
-do not use it yet; today that is the camera, see the README), not guarded by a floor of noise.
+do not use it), not guarded by a floor of noise. The previous weights did not use the camera (drop 0.004); the
+shipped ones, trained on the gaze view, lose 0.088 without it on this sample (floor 0.043).
 
 Skipped, saying why, while no sample is shipped, while no floors are recorded, or while the shipped weights' input
 sizes do not fit the sample (until retrained weights are shipped).
@@ -34,7 +35,7 @@ from ctm_mcp.ctm.weights import weights_metadata
 SAMPLE = Path(__file__).resolve().parents[1] / "data" / "gate_heldout_sample.npz"
 RECORD = SAMPLE.with_suffix(".json")
 SHIPPED = Path(ctm.__file__).parent / "weights" / "gate.pt"
-WRITE = ("ctm-mcp-gate-table --test /work/data/heldout.npz --weights ctm/weights/gate.pt --write-sample "
+WRITE = ("ctm-mcp-gate-table --test heldout.npz --weights ctm/weights/gate.pt --write-sample "
          "tests/data/gate_heldout_sample.npz --n 240")
 
 
