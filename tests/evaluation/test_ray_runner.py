@@ -1,8 +1,8 @@
 """The evaluation on Ray: real server subprocesses on one local Ray shared by the module's tests.
 
 Three single-primitive SayCan tasks run on one worker and on two; every episode's record (but its wall times) and
-trace, and every metric, must be the same. Then a worker's process is killed while its episode is in flight (as soon as its server's log opens): Ray
-restarts it and reruns the episode, which comes out as it did undisturbed.
+trace, and every metric, must be the same. Then a worker's process is killed while its episode is in flight (as
+soon as its server's log opens): Ray restarts it and reruns the episode, which comes out as it did undisturbed.
 """
 
 from __future__ import annotations
