@@ -30,7 +30,7 @@ from .sim import Simulation
 from .skills.look import CameraRig
 
 if TYPE_CHECKING:
-    from .tools import MotionCall
+    from .tools import CallTarget, MotionCall
 
 IMAGE_SIZE = 64
 #: The gaze's vertical field of view: at the usual 0.6-1.2 m from the head a 35 degree view is 0.4-0.8 m across,
@@ -93,10 +93,16 @@ def touch(sim: Simulation) -> np.ndarray:
 
 
 def call_features(sim: Simulation, call: MotionCall) -> np.ndarray:
-    """The gated call as numbers: which tool, and where its target is relative to the robot.
+    """The gated call as numbers: which tool, and where its target is relative to the robot."""
+    return encode_call(sim, call)[0]
+
+
+def encode_call(sim: Simulation, call: MotionCall) -> tuple[np.ndarray, CallTarget]:
+    """The call's features (:func:`call_features`) and where its target is (for :func:`gaze_point`), from one
+    :meth:`~ctm_mcp.robot.tools.MotionTool.encode`.
 
     ``call`` is bound (validated against the world, a move_to resolved to its goal pose): its tool sets its own
-    entries and says where its target is (:meth:`~ctm_mcp.robot.tools.MotionTool.encode`); the rest is common.
+    entries and says where its target is; the rest is common.
     """
     f = dict.fromkeys(CALL_FEATURES, 0.0)
     f[f"tool_{call.name}"] = 1.0
@@ -119,13 +125,13 @@ def call_features(sim: Simulation, call: MotionCall) -> np.ndarray:
         f["target_distance_m"] = float(np.linalg.norm(rel))
     dyaw = target_yaw - base[2]
     f["target_cos_yaw"], f["target_sin_yaw"] = math.cos(dyaw), math.sin(dyaw)
-    return np.array([f[k] for k in CALL_FEATURES], dtype=np.float32)
+    return np.array([f[k] for k in CALL_FEATURES], dtype=np.float32), target
 
 
-def gaze_point(sim: Simulation, call: MotionCall) -> np.ndarray:
-    """The world point the camera turns to before the call: the object a grasp is for; the part of a location's
-    surface opposite the robot (where a place sets down, and what stands there); a move_to's goal on the floor."""
-    target = call.tool.encode(sim, call, dict.fromkeys(CALL_FEATURES, 0.0))
+def gaze_point(sim: Simulation, target: CallTarget) -> np.ndarray:
+    """The world point the camera turns to before a call whose target is ``target`` (:func:`encode_call`): the
+    object a grasp is for; the part of a location's surface opposite the robot (where a place sets down, and what
+    stands there); a move_to's goal on the floor."""
     if target.xyz is not None and (target.location is None or target.yaw is None):   # an object, or a bare pose
         return np.asarray(target.xyz, dtype=np.float64)
     if target.location in LOCATIONS:
@@ -153,8 +159,10 @@ def object_features(sim: Simulation, obj: str, f: dict[str, float]) -> None:
 
 def read_sensors(sim: Simulation, cameras: CameraRig, call: MotionCall, audio: np.ndarray | None = None
                  ) -> SensorFrame:
-    frame = cameras.sensor_frame("head", IMAGE_SIZE, IMAGE_SIZE, look_at=gaze_point(sim, call), fovy_deg=GAZE_FOVY_DEG)
+    features, target = encode_call(sim, call)
+    frame = cameras.sensor_frame("head", IMAGE_SIZE, IMAGE_SIZE, look_at=gaze_point(sim, target),
+                                 fovy_deg=GAZE_FOVY_DEG)
     if audio is None:
         audio = np.zeros(AUDIO_SAMPLES, dtype=np.float32)
     return SensorFrame(frame.rgb, frame.depth, proprioception(sim), touch(sim),
-                       np.asarray(audio, dtype=np.float32), call_features(sim, call), sim.time_s)
+                       np.asarray(audio, dtype=np.float32), features, sim.time_s)

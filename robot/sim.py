@@ -93,7 +93,7 @@ class Snapshot:
     held: dict[str, str | None]
     time_s: float
     step_count: int
-    sleep: tuple[tuple[np.ndarray, ...], tuple[int, ...]] = ((), ())
+    sleep: tuple[tuple[np.ndarray, ...], tuple[int, ...]]    # _SLEEP_ARRAYS' copies, _SLEEP_COUNTS' values
 
 
 @dataclass
@@ -515,15 +515,14 @@ class Simulation:
         for w in range(len(self.data.warning)):
             self.data.warning[w].number = 0
         mujoco.mj_forward(self.model, self.data)
+        # After that pass the bodies' poses match the restored qpos; only then may the sleep state go back (a
+        # sleeping body whose pose is stale is woken by mj_forward).
         arrays, counts = snap.sleep
-        if arrays:
-            # After that pass the bodies' poses match the restored qpos; only then may the sleep state go back (a
-            # sleeping body whose pose is stale is woken by mj_forward).
-            for name, saved in zip(_SLEEP_ARRAYS, arrays, strict=True):
-                getattr(self.data, name)[:] = saved
-            for name, count in zip(_SLEEP_COUNTS, counts, strict=True):
-                setattr(self.data, name, count)
-            mujoco.mj_forward(self.model, self.data)
+        for name, saved in zip(_SLEEP_ARRAYS, arrays, strict=True):
+            getattr(self.data, name)[:] = saved
+        for name, count in zip(_SLEEP_COUNTS, counts, strict=True):
+            setattr(self.data, name, count)
+        mujoco.mj_forward(self.model, self.data)
         self.controller.set_state(snap.controller)
         self.controller.dyn.update(self.data.qpos, self.data.qvel)
         self.held = dict(snap.held)

@@ -6,6 +6,7 @@ from collections.abc import Callable
 
 import mujoco
 import numpy as np
+
 from ctm_mcp.schemas.vocabulary import HAND_AUTO, HAND_FILL_ORDER
 
 from ..catalog import LOCATIONS

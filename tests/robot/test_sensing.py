@@ -65,11 +65,11 @@ def test_the_sensor_frame_draws_the_hands_at_low_detail_and_look_at_full():
 
 
 def test_the_gaze_centres_the_calls_target():
-    from ctm_mcp.robot.sensors import gaze_point, read_sensors
+    from ctm_mcp.robot.sensors import encode_call, gaze_point, read_sensors
 
     robot = KitchenRobot("robot at far counter, apple on far counter, coke on table", seed=1)
     call = robot.bind("grasp", {"object": "apple"})
-    assert np.allclose(gaze_point(robot.sim, call), robot.sim.object_position("apple"))
+    assert np.allclose(gaze_point(robot.sim, encode_call(robot.sim, call)[1]), robot.sim.object_position("apple"))
     cam = robot.sim.data.cam_xpos[robot.sim.model.camera("head").id].copy()
     frame = read_sensors(robot.sim, robot.cameras, call)
     # the ray through the image centre meets the apple: the depth there is the distance less about its radius
@@ -78,7 +78,7 @@ def test_the_gaze_centres_the_calls_target():
     assert np.all(centre < distance) and np.all(centre > distance - 0.06)
     # a place looks at the surface in front of the robot, at the surface's height
     robot.grasp("apple")
-    point = gaze_point(robot.sim, robot.bind("place", {"location": "far counter"}))
+    point = gaze_point(robot.sim, encode_call(robot.sim, robot.bind("place", {"location": "far counter"}))[1])
     from ctm_mcp.robot.catalog import LOCATIONS
     assert abs(point[2] - LOCATIONS["far counter"].height_m) < 1e-9
     assert np.linalg.norm(point[:2] - np.array(robot.sim.base_pose()[:2])) < 1.0
