@@ -295,8 +295,8 @@ class KitchenRobot:
 
     def pelvis_pose(self) -> list[float]:
         """The pelvis in the world frame: x, y, z (m) and the quaternion w, x, y, z."""
-        body = self.sim.data.body("pelvis")
-        return [*map(float, body.xpos), *map(float, body.xquat)]
+        data, body = self.sim.data, self.sim.pelvis_body    # by id: a look-up by name costs 20 us at the scene rate
+        return [*data.xpos[body].tolist(), *data.xquat[body].tolist()]
 
     def object_info(self) -> dict[str, dict[str, Any]]:
         held = {o: h for h, o in self.sim.held.items() if o is not None}

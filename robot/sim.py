@@ -157,6 +157,7 @@ class Simulation:
         m = self.model
         self.object_names = list(self.scene.objects)
         self.object_body = {n: m.body(n).id for n in self.object_names}
+        self.pelvis_body = int(m.body("pelvis").id)
         self.object_geom = {n: m.geom(n).id for n in self.object_names}
         self.object_qadr = {n: m.joint(n).qposadr[0] for n in self.object_names}
         self.object_dadr = {n: m.joint(n).dofadr[0] for n in self.object_names}

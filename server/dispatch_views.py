@@ -5,7 +5,6 @@ from. A mixin of :class:`~ctm_mcp.server.dispatch.Dispatcher`, whose state it re
 from __future__ import annotations
 
 import logging
-import weakref
 from typing import Any
 
 from ctm_mcp.robot.state import RobotState, SceneState
@@ -23,7 +22,6 @@ class DispatcherViews:
     _jobs_started: int = 0
     _scene_epoch: int = -1
     _robot_state_epoch: int = -1
-    _pelvis_body: tuple[weakref.ref[Any], int] | None = None  # (the sim, the pelvis body's id in it)
 
     # --------------------------------------------------------------------------------- telemetry (robot thread)
 
@@ -63,22 +61,9 @@ class DispatcherViews:
             # the scene state's just read (robot.object_info() would work them out a second time); the log turns
             # it all into messages on its writer thread.
             info = {o.name: o for o in self._scene_cache.objects}
-            base_pose = [_float(v) for v in self._pelvis_pose(robot)]
+            base_pose = [_float(v) for v in robot.pelvis_pose()]
             self.log.log_objects(robot.object_poses(), self._sim_time_s, base_pose=base_pose, info=info, force=force)
             self._scene3d.on_snapshot(robot, self.log, force)  # a new world (start, reset): its scene first
-
-    def _pelvis_pose(self, robot: Any) -> list[float]:
-        """``robot.pelvis_pose()`` (x, y, z, qw, qx, qy, qz in the world) without its look-up of the body by name
-        each time (20 µs at the scene rate): the pelvis body's rows of MuJoCo's ``xpos`` and ``xquat``."""
-        try:
-            sim = robot.sim
-            body = self._pelvis_body
-            if body is None or body[0]() is not sim:
-                self._pelvis_body = body = (weakref.ref(sim), int(sim.model.body("pelvis").id))
-            data = sim.data
-            return [*data.xpos[body[1]].tolist(), *data.xquat[body[1]].tolist()]
-        except Exception:  # a robot without a MuJoCo sim (a test double): ask it
-            return robot.pelvis_pose()
 
     def _end_of_job_sample(self) -> None:
         """One joint state and one object snapshot when a job ends (and at the start), at full fidelity: never
