@@ -28,24 +28,36 @@ class LowDetailMesh:
     normals: np.ndarray       # (V, 3) float32, area-weighted vertex normals
 
 
+def cluster_vertices(vertices: np.ndarray, faces: np.ndarray, cell_m: float,
+                     origin: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Thin a triangle mesh by vertex clustering: vertices in the same ``cell_m`` cube of a grid anchored at
+    ``origin`` (default: the mesh frame's origin) merge into their mean, triangles that collapse or repeat are
+    dropped, the others keep their order and winding, and vertices no triangle uses go. Returns ``(vertices (m, 3)
+    float64, faces (k, 3))``, faces indexing vertices."""
+    verts = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    if len(verts) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
+    shifted = verts if origin is None else verts - origin
+    _, cell_of = np.unique(np.floor(shifted / float(cell_m)).astype(np.int64), axis=0, return_inverse=True)
+    cell_of = cell_of.ravel()
+    centres = np.stack([np.bincount(cell_of, verts[:, k]) for k in range(3)], axis=1) \
+        / np.bincount(cell_of)[:, None]
+    tri = cell_of[np.asarray(faces).reshape(-1, 3)]
+    tri = tri[(tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 0] != tri[:, 2])]
+    _, first = np.unique(np.sort(tri, axis=1), axis=0, return_index=True)   # one of each merged triangle
+    tri = tri[np.sort(first)]
+    used, reindexed = np.unique(tri.ravel(), return_inverse=True)
+    return centres[used], reindexed.reshape(-1, 3)
+
+
 def cluster(model: mujoco.MjModel, mesh: int, cell_m: float = CELL_M) -> LowDetailMesh:
-    """Mesh ``mesh`` of ``model`` with its vertices merged on a grid of ``cell_m``."""
+    """Mesh ``mesh`` of ``model`` with its vertices merged on a grid of ``cell_m`` (:func:`cluster_vertices`)."""
     va, vn = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
     fa, fn = model.mesh_faceadr[mesh], model.mesh_facenum[mesh]
-    verts = model.mesh_vert[va:va + vn].astype(np.float64)
-    _, cell_of = np.unique(np.floor(verts / cell_m).astype(np.int64), axis=0, return_inverse=True)
-    cell_of = cell_of.ravel()
-    n = int(cell_of.max()) + 1
-    centres = np.zeros((n, 3))
-    np.add.at(centres, cell_of, verts)
-    centres /= np.bincount(cell_of, minlength=n)[:, None]
-    faces = cell_of[model.mesh_face[fa:fa + fn]]
-    faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])]
-    _, first = np.unique(np.sort(faces, axis=1), axis=0, return_index=True)   # one of each merged triangle
-    faces = faces[np.sort(first)]
+    centres, faces = cluster_vertices(model.mesh_vert[va:va + vn], model.mesh_face[fa:fa + fn], cell_m)
     tri = centres[faces]
     face_normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])     # length: twice the area
-    normals = np.zeros((n, 3))
+    normals = np.zeros_like(centres)
     for corner in range(3):
         np.add.at(normals, faces[:, corner], face_normals)
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)

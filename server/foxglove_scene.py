@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 import pydantic_core
 
+from ctm_mcp.robot.mesh_detail import cluster_vertices
 from ctm_mcp.schemas import log as S
 
 _log = logging.getLogger(__name__)
@@ -91,27 +92,12 @@ def read_stl(path: Path) -> np.ndarray:
 
 
 def cluster_mesh(soup: np.ndarray, cell_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Thin a triangle soup by vertex clustering: vertices in the same ``cell_m`` cube merge into their mean,
-    triangles that collapse or repeat are dropped, the others keep their winding. Returns ``(vertices (m, 3),
-    faces (k, 3))``, faces indexing vertices."""
+    """Thin a triangle soup (three vertices a triangle) by vertex clustering on a grid anchored at its lowest
+    corner (:func:`ctm_mcp.robot.mesh_detail.cluster_vertices`). Returns ``(vertices (m, 3), faces (k, 3))``."""
     soup = np.asarray(soup, dtype=np.float64).reshape(-1, 3)
     if len(soup) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
-    cells = np.floor((soup - soup.min(axis=0)) / float(cell_m)).astype(np.int64)
-    dims = cells.max(axis=0) + 1
-    key = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
-    _, inv = np.unique(key, return_inverse=True)
-    inv = inv.ravel()
-    count = np.bincount(inv)
-    verts = np.stack([np.bincount(inv, soup[:, k]) for k in range(3)], axis=1) / count[:, None]
-    tri = inv.reshape(-1, 3)
-    tri = tri[(tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 0] != tri[:, 2])]
-    srt = np.sort(tri, axis=1)
-    n = len(verts)
-    _, first = np.unique((srt[:, 0] * n + srt[:, 1]) * n + srt[:, 2], return_index=True)
-    tri = tri[np.sort(first)]
-    used, faces = np.unique(tri.ravel(), return_inverse=True)
-    return verts[used], faces.reshape(-1, 3)
+    return cluster_vertices(soup, np.arange(len(soup)).reshape(-1, 3), cell_m, origin=soup.min(axis=0))
 
 
 #: glTF is y-up; the node turns the z-up mesh by -90 degrees about x, which a z-up viewer (Foxglove's 3D panel
