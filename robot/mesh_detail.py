@@ -38,13 +38,18 @@ def cluster_vertices(vertices: np.ndarray, faces: np.ndarray, cell_m: float,
     if len(verts) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
     shifted = verts if origin is None else verts - origin
-    _, cell_of = np.unique(np.floor(shifted / float(cell_m)).astype(np.int64), axis=0, return_inverse=True)
+    cells = np.floor(shifted / float(cell_m)).astype(np.int64)
+    cells -= cells.min(axis=0)
+    dims = cells.max(axis=0) + 1
+    # One integer per cell, in the cells' lexicographic order (a 1-D unique is ~20x faster than one over rows).
+    _, cell_of = np.unique((cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2], return_inverse=True)
     cell_of = cell_of.ravel()
     centres = np.stack([np.bincount(cell_of, verts[:, k]) for k in range(3)], axis=1) \
         / np.bincount(cell_of)[:, None]
     tri = cell_of[np.asarray(faces).reshape(-1, 3)]
     tri = tri[(tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 0] != tri[:, 2])]
-    _, first = np.unique(np.sort(tri, axis=1), axis=0, return_index=True)   # one of each merged triangle
+    srt, n = np.sort(tri, axis=1), len(centres)
+    _, first = np.unique((srt[:, 0] * n + srt[:, 1]) * n + srt[:, 2], return_index=True)  # one of each triangle
     tri = tri[np.sort(first)]
     used, reindexed = np.unique(tri.ravel(), return_inverse=True)
     return centres[used], reindexed.reshape(-1, 3)
