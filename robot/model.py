@@ -24,6 +24,10 @@ from ctm_mcp.schemas.vocabulary import HANDS
 from .assets import G1Files, find_g1_files
 
 BASE_JOINTS = ("base_x", "base_y", "base_yaw")
+#: The two bodies: ``planar`` rides an actuated planar base at standing height; ``floating`` has a free joint at the
+#: pelvis, no base actuators, and stands on its feet.
+BASES = ("planar", "floating")
+FLOATING_JOINT = "floating_base"
 
 LEG_JOINTS = tuple(
     f"{side}_{j}_joint"
@@ -113,6 +117,67 @@ class JointMap:
         return np.array([lookup[n] for n in names], dtype=int)
 
 
+@dataclass(frozen=True)
+class FloatingJointMap:
+    """MuJoCo's and Pinocchio's coordinates of the floating G1.
+
+    The pelvis pose is MuJoCo's free joint (position, quaternion w first; linear velocity in the world frame,
+    angular velocity in the pelvis frame) and Pinocchio's free flyer (position, quaternion w last; both velocities
+    in the pelvis frame). The actuated joints map by name, as in :class:`JointMap`; ``names`` lists them in
+    Pinocchio's velocity order, which starts after the flyer's six dofs.
+    """
+
+    names: tuple[str, ...]
+    mj_q: np.ndarray
+    mj_v: np.ndarray
+    pin_q: np.ndarray
+    pin_v: np.ndarray
+    mj_actuator: np.ndarray
+    base_qadr: int
+    base_dadr: int
+
+    def mj_to_pin_q(self, qpos: np.ndarray, out: np.ndarray) -> np.ndarray:
+        a = self.base_qadr
+        out[0:3] = qpos[a:a + 3]
+        out[3:6] = qpos[a + 4:a + 7]
+        out[6] = qpos[a + 3]
+        out[self.pin_q] = qpos[self.mj_q]
+        return out
+
+    def mj_to_pin_v(self, qpos: np.ndarray, qvel: np.ndarray, out: np.ndarray) -> np.ndarray:
+        a, d = self.base_qadr, self.base_dadr
+        rot = np.zeros(9)
+        mujoco.mju_quat2Mat(rot, qpos[a + 3:a + 7])
+        out[0:3] = rot.reshape(3, 3).T @ qvel[d:d + 3]
+        out[3:6] = qvel[d + 3:d + 6]
+        out[self.pin_v] = qvel[self.mj_v]
+        return out
+
+    def index(self, names: tuple[str, ...] | list[str]) -> np.ndarray:
+        """Positions of the given joints in the Pinocchio velocity order (the flyer's six dofs come first)."""
+        lookup = {n: i for i, n in enumerate(self.names)}
+        return np.array([6 + lookup[n] for n in names], dtype=int)
+
+
+def build_floating_joint_map(model: mujoco.MjModel, pmodel: pin.Model) -> FloatingJointMap:
+    """Match the floating G1's MuJoCo joints to Pinocchio's by name; the free flyer to the free joint."""
+    actuator_of = {model.actuator(a).name: a for a in range(model.nu)}
+    names, mj_q, mj_v, pin_q, pin_v, act = [], [], [], [], [], []
+    for jid in range(2, pmodel.njoints):             # 0 is the universe, 1 the free flyer
+        name = pmodel.names[jid]
+        joint = model.joint(name)
+        names.append(name)
+        mj_q.append(joint.qposadr[0])
+        mj_v.append(joint.dofadr[0])
+        pin_q.append(pmodel.joints[jid].idx_q)
+        pin_v.append(pmodel.joints[jid].idx_v)
+        act.append(actuator_of[name])
+    base = model.joint(FLOATING_JOINT)
+    as_int = lambda xs: np.asarray(xs, dtype=int)  # noqa: E731
+    return FloatingJointMap(tuple(names), as_int(mj_q), as_int(mj_v), as_int(pin_q), as_int(pin_v), as_int(act),
+                            int(base.qposadr[0]), int(base.dofadr[0]))
+
+
 def _urdf_text(files: G1Files) -> str:
     text = files.urdf.read_text()
     text = re.sub(r"package://[^\"]*/meshes/", "", text)
@@ -162,11 +227,14 @@ def _robot_geometry(files: G1Files) -> tuple[dict[str, tuple[np.ndarray, np.ndar
     return sites, float(-foot_bottom + 0.001)
 
 
-def robot_spec(files: G1Files | None = None) -> mujoco.MjSpec:
-    """The G1 as an ``MjSpec``: planar base, motors, armature, touch sensors and the head camera.
+def robot_spec(files: G1Files | None = None, base: str = "planar") -> mujoco.MjSpec:
+    """The G1 as an ``MjSpec``: its base (see ``BASES``), motors, armature, touch sensors and the head camera.
 
-    The kitchen and its objects are added to this spec's world by :mod:`.kitchen` before it is compiled.
+    The kitchen and its objects are added to this spec's world by :mod:`.kitchen` before it is compiled. The
+    floating body's geoms also collide with the floor: its feet stand on it, and any other link on it is a fall.
     """
+    if base not in BASES:
+        raise ValueError(f"unknown base {base!r}; one of {', '.join(BASES)}")
     files = files or find_g1_files()
     touch_sites, pelvis_height_m = _robot_geometry(files)
     robot = mujoco.MjSpec.from_string(_urdf_text(files), assets=_mesh_assets(files))
@@ -174,16 +242,19 @@ def robot_spec(files: G1Files | None = None) -> mujoco.MjSpec:
 
     pelvis = robot.body("pelvis")
     pelvis.pos = [0.0, 0.0, pelvis_height_m]
-    for name, axis, kind in (
-        ("base_x", (1, 0, 0), mujoco.mjtJoint.mjJNT_SLIDE),
-        ("base_y", (0, 1, 0), mujoco.mjtJoint.mjJNT_SLIDE),
-        ("base_yaw", (0, 0, 1), mujoco.mjtJoint.mjJNT_HINGE),
-    ):
-        pelvis.add_joint(name=name, type=kind, axis=list(axis), armature=1.0)
+    if base == "floating":
+        pelvis.add_freejoint(name=FLOATING_JOINT)
+    else:
+        for name, axis, kind in (
+            ("base_x", (1, 0, 0), mujoco.mjtJoint.mjJNT_SLIDE),
+            ("base_y", (0, 1, 0), mujoco.mjtJoint.mjJNT_SLIDE),
+            ("base_yaw", (0, 0, 1), mujoco.mjtJoint.mjJNT_HINGE),
+        ):
+            pelvis.add_joint(name=name, type=kind, axis=list(axis), armature=1.0)
 
     limits = _urdf_effort_limits(files)
     for joint in robot.joints:
-        if joint.name in BASE_JOINTS:
+        if joint.name in BASE_JOINTS or joint.name == FLOATING_JOINT:
             continue
         is_finger = "_hand_" in joint.name
         joint.armature = FINGER_ARMATURE if is_finger else BODY_ARMATURE
@@ -192,6 +263,8 @@ def robot_spec(files: G1Files | None = None) -> mujoco.MjSpec:
         if geom.contype == 0 and geom.conaffinity == 0:
             continue  # a visual mesh
         geom.contype, geom.conaffinity = ROBOT_CONTACT
+        if base == "floating":
+            geom.conaffinity |= FLOOR_BIT
         # The collision meshes duplicate the visual ones: keep them out of the rendered groups (0-2), which
         # halves the triangles the offscreen renderer draws.
         geom.group = 3
@@ -213,9 +286,10 @@ def robot_spec(files: G1Files | None = None) -> mujoco.MjSpec:
     camera = robot.body(CAMERA_BODY)
     camera.add_camera(name="head", quat=[0.5, 0.5, -0.5, -0.5], fovy=58.0, resolution=[640, 480])
 
-    for name in BASE_JOINTS:
-        limit = BASE_TORQUE_LIMIT_NM if name == "base_yaw" else BASE_FORCE_LIMIT_N
-        _add_motor(robot, name, limit)
+    if base == "planar":
+        for name in BASE_JOINTS:
+            limit = BASE_TORQUE_LIMIT_NM if name == "base_yaw" else BASE_FORCE_LIMIT_N
+            _add_motor(robot, name, limit)
     for name, limit in limits.items():
         _add_motor(robot, name, limit)
     return robot
@@ -252,9 +326,15 @@ def set_physics_options(spec: mujoco.MjSpec) -> None:
     spec.option.enableflags |= int(mujoco.mjtEnableBit.mjENBL_SLEEP)
 
 
-def build_pinocchio(files: G1Files | None = None) -> pin.Model:
-    """The same URDF in Pinocchio, with the planar base as a composite root joint (x, y, yaw)."""
+def build_pinocchio(files: G1Files | None = None, base: str = "planar") -> pin.Model:
+    """The same URDF in Pinocchio, with the planar base as a composite root joint (x, y, yaw), or a free flyer.
+
+    The free flyer's configuration is the pelvis pose (x, y, z, then the quaternion x, y, z, w): the same pose as
+    MuJoCo's free joint, whose quaternion is w first (:class:`FloatingJointMap` converts).
+    """
     files = files or find_g1_files()
+    if base == "floating":
+        return pin.buildModelFromUrdf(str(files.urdf), pin.JointModelFreeFlyer())
     root = pin.JointModelComposite()
     root.addJoint(pin.JointModelPX())
     root.addJoint(pin.JointModelPY())

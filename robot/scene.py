@@ -70,8 +70,8 @@ class Scene:
             scene.objects[start.name] = start
         return scene
 
-    def build(self) -> mujoco.MjModel:
-        spec = robot_spec()
+    def build(self, base: str = "planar") -> mujoco.MjModel:
+        spec = robot_spec(base=base)
         add_kitchen(spec)
         for start in self.objects.values():
             add_object(spec, start.name, start.kind, start.position, start.yaw_rad)

@@ -1,0 +1,348 @@
+"""Whole-body inverse dynamics of the floating G1 standing on both feet: one QP per control step.
+
+Decision vector x = [q̈ (nv); λ (12)], λ the two soles' contact wrenches (force; moment) in each sole's own frame:
+
+    min   Σ_k w_k ‖J_k q̈ + J̇_k q̇ − ẍ*_k‖²                      CoM, pelvis and torso orientation, hand poses,
+                                                                 joint posture (every actuated joint)
+    s.t.  M_b q̈ + h_b = J_c,bᵀ λ                                the six unactuated rows of M q̈ + h = Sᵀτ + J_cᵀλ
+          J_c q̈ + J̇_c q̇ = −K_c J_c q̇                            the soles stay where they are
+          f_z ≥ f_min,  |f_x|, |f_y| ≤ μ f_z                     unilateral contact, friction pyramid
+          |m_x| ≤ Y f_z,  |m_y| ≤ X f_z,  |m_z| ≤ μ_z f_z        centre of pressure inside each sole
+          −τ_max ≤ M_j q̈ + h_j − J_c,jᵀ λ ≤ τ_max                 the body joints' torque limits
+
+The joint torques follow from the actuated rows, τ = M_j q̈ + h_j − J_c,jᵀ λ. The fingers are in the dynamics
+(their accelerations are decision variables that follow a posture task), but their torques come from the grip's
+force control, a PD clipped at the grip limit (as on the planar body): the QP knows nothing of what the fingers
+press against.
+
+Solved with DAQP (dense, 61 variables). Gains and weights are in :class:`BalanceGains`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import daqp
+import numpy as np
+import pinocchio as pin
+
+from ..model import ARM_JOINTS, FINGER_JOINTS, FOOT_BODIES, HANDS, PALM_BODY, TIMESTEP_S, FloatingJointMap
+
+LOCAL = pin.ReferenceFrame.LOCAL
+LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+#: The sole frame in the ankle roll link: the middle of the four contact spheres (x −0.05…0.12, y ±0.025…0.03,
+#: 5 mm radius at z −0.03), on their underside.
+SOLE_OFFSET_M = np.array([0.035, 0.0, -0.035])
+SOLE_HALF_LENGTH_M, SOLE_HALF_WIDTH_M = 0.085, 0.025
+SOLE_FRAMES = {side: f"{side}_sole" for side in HANDS}
+TORSO_FRAME = "torso_link"
+PELVIS_FRAME = "pelvis"
+_INF = 1e30
+
+
+@dataclass
+class BalanceGains:
+    com_kp: float = 100.0            # ω = 10 rad/s on the CoM
+    com_kd: float = 20.0
+    orientation_kp: float = 225.0
+    orientation_kd: float = 30.0
+    hand_kp: float = 400.0
+    hand_kd: float = 40.0
+    hand_ki: float = 2000.0           # integral action on the palm position: an unmodelled load in the hand
+    hand_integral_limit: float = 0.02  # m s
+    posture_kp: float = 100.0
+    posture_kd: float = 20.0
+    contact_kd: float = 20.0          # drives any sole velocity to zero
+    w_com: float = 100.0
+    w_orientation: float = 10.0
+    w_hand: float = 30.0
+    w_posture_legs: float = 0.1
+    w_posture_upper: float = 1.0
+    w_wrench: float = 1e-6
+    w_qdd: float = 1e-6
+    friction: float = 0.6             # of the pyramid (the floor's is 1.0)
+    yaw_friction_m: float = 0.02
+    cop_margin: float = 0.8           # of the sole's half length and width
+    min_normal_n: float = 5.0
+    finger_kp: float = 3.0
+    finger_kd: float = 0.05
+
+
+@dataclass
+class HandTask:
+    """A world pose for a palm, held by the QP's hand task (position; rotation matrix)."""
+
+    position: np.ndarray
+    rotation: np.ndarray
+
+
+@dataclass
+class BalanceTimings:
+    pinocchio_s: float = 0.0
+    qp_s: float = 0.0
+    steps: int = 0
+    failures: int = 0
+
+
+@dataclass
+class BalanceReference:
+    com: np.ndarray
+    pelvis_rotation: np.ndarray
+    torso_rotation: np.ndarray
+    q_joints: np.ndarray
+    hands: dict[str, HandTask | None] = field(default_factory=lambda: {h: None for h in HANDS})
+    #: The palm position error integrated over time, per hand (m s), for the hand task's integral action.
+    hand_integral: dict[str, np.ndarray] = field(default_factory=lambda: {h: np.zeros(3) for h in HANDS})
+
+
+def add_sole_frames(pmodel: pin.Model) -> None:
+    """Give Pinocchio a frame at each sole's centre (see ``SOLE_OFFSET_M``), once."""
+    for side, foot in zip(HANDS, FOOT_BODIES):
+        if pmodel.existFrame(SOLE_FRAMES[side]):
+            continue
+        body = pmodel.frames[pmodel.getFrameId(foot)]
+        placement = body.placement * pin.SE3(np.eye(3), SOLE_OFFSET_M)
+        pmodel.addFrame(pin.Frame(SOLE_FRAMES[side], body.parentJoint, pmodel.getFrameId(foot), placement,
+                                  pin.FrameType.OP_FRAME))
+
+
+def _orientation_error(R: np.ndarray, R_ref: np.ndarray) -> np.ndarray:
+    """The rotation that takes R to R_ref, as a world-frame rotation vector."""
+    return R @ pin.log3(R.T @ R_ref)
+
+
+class StandingBalance:
+    """Torques for the floating G1 standing on both soles, from MuJoCo's state, one QP per step."""
+
+    def __init__(self, pmodel: pin.Model, jmap: FloatingJointMap, effort: np.ndarray,
+                 gains: BalanceGains | None = None) -> None:
+        add_sole_frames(pmodel)
+        self.model = pmodel
+        self.data = pmodel.createData()
+        self.jmap = jmap
+        self.gains = gains or BalanceGains()
+        self.timestep_s = TIMESTEP_S
+        nv = pmodel.nv
+        self.nv, self.nj = nv, nv - 6
+        self.effort = np.asarray(effort, dtype=float)            # per actuated joint, Pinocchio order
+        self.sole_ids = [pmodel.getFrameId(SOLE_FRAMES[h]) for h in HANDS]
+        self.torso_id = pmodel.getFrameId(TORSO_FRAME)
+        self.pelvis_id = pmodel.getFrameId(PELVIS_FRAME)
+        self.palm_ids = {h: pmodel.getFrameId(PALM_BODY[h]) for h in HANDS}
+        self.finger_idx = np.concatenate([jmap.index(FINGER_JOINTS[h]) for h in HANDS])
+        self.arm_idx = {h: jmap.index(ARM_JOINTS[h]) for h in HANDS}
+        self.body_joint_idx = np.setdiff1d(np.arange(6, nv), self.finger_idx)   # actuated, not fingers
+        self.q = pin.neutral(pmodel)
+        self.v = np.zeros(nv)
+        self._zero = np.zeros(nv)
+        self.tau = np.zeros(self.nj)            # last torques, actuated joints in Pinocchio order
+        self.wrench = np.zeros(12)
+        self.success = True
+        self.timings = BalanceTimings()
+        self.reference: BalanceReference | None = None
+        self.finger_ref = np.zeros(len(self.finger_idx))
+        self.grip_limit = self.effort[self.finger_idx - 6].copy()
+        self._build_wrench_constraints()
+
+    # --- references ----------------------------------------------------------------------------------------------
+
+    def update(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
+        """Pinocchio's kinematics and dynamics at MuJoCo's state."""
+        m, d = self.model, self.data
+        self.jmap.mj_to_pin_q(qpos, self.q)
+        self.jmap.mj_to_pin_v(qpos, qvel, self.v)
+        pin.computeAllTerms(m, d, self.q, self.v)
+        # Second-order kinematics at zero acceleration: the drifts J̇q̇ of every frame and of the CoM.
+        pin.centerOfMass(m, d, self.q, self.v, self._zero)
+        pin.updateFramePlacements(m, d)
+
+    def hold_here(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
+        """Stand as the robot is now: the CoM over the middle of the soles, at today's height; the pelvis and torso
+        level at today's heading; every joint where it is; no hand task."""
+        self.update(qpos, qvel)
+        d = self.data
+        soles = [d.oMf[i].translation for i in self.sole_ids]
+        com = d.com[0].copy()
+        com[:2] = 0.5 * (soles[0][:2] + soles[1][:2])
+        self.reference = BalanceReference(
+            com=com, pelvis_rotation=_level(d.oMf[self.pelvis_id].rotation),
+            torso_rotation=_level(d.oMf[self.torso_id].rotation), q_joints=self.q[7:].copy())
+        self.finger_ref = self.q[7:][self.finger_idx - 6].copy()
+
+    def set_hand(self, hand: str, task: HandTask | None) -> None:
+        assert self.reference is not None
+        self.reference.hands[hand] = task
+        if task is None:
+            self.reference.hand_integral[hand] = np.zeros(3)
+            self.reference.q_joints[self.arm_idx[hand] - 6] = self.q[7:][self.arm_idx[hand] - 6]
+
+    def support_polygon_margin(self, in_contact: np.ndarray | None = None) -> float:
+        """How far the CoM's ground projection lies inside the support polygon (m; negative: outside): the convex
+        hull of the soles in contact (both unless ``in_contact`` says otherwise), at the last :meth:`update`."""
+        d = self.data
+        c = d.com[0][:2]
+        corners = []
+        feet = [i for i, on in zip(self.sole_ids, [True, True] if in_contact is None else in_contact) if on]
+        if not feet:
+            return float("-inf")
+        for i in feet:
+            M = d.oMf[i]
+            for sx in (-1, 1):
+                for sy in (-1, 1):
+                    corners.append((M.act(np.array([sx * SOLE_HALF_LENGTH_M, sy * SOLE_HALF_WIDTH_M, 0.0])))[:2])
+        return _hull_margin(np.array(corners), c)
+
+    # --- the QP --------------------------------------------------------------------------------------------------
+
+    def _build_wrench_constraints(self) -> None:
+        g = self.gains
+        mu, X, Y = g.friction, g.cop_margin * SOLE_HALF_LENGTH_M, g.cop_margin * SOLE_HALF_WIDTH_M
+        rows = []    # one sole's wrench (fx fy fz mx my mz): row · w ≤ 0
+        for sign in (1, -1):
+            rows.append([sign, 0, -mu, 0, 0, 0])
+            rows.append([0, sign, -mu, 0, 0, 0])
+            rows.append([0, 0, -Y, sign, 0, 0])
+            rows.append([0, 0, -X, 0, sign, 0])
+            rows.append([0, 0, -g.yaw_friction_m, 0, 0, sign])
+        one = np.array(rows, dtype=float)
+        self._wrench_rows = np.zeros((2 * len(one) + 2, 12))
+        self._wrench_upper = np.zeros(2 * len(one) + 2)
+        for k in range(2):
+            self._wrench_rows[k * len(one):(k + 1) * len(one), 6 * k:6 * k + 6] = one
+            self._wrench_rows[2 * len(one) + k, 6 * k + 2] = -1.0          # −f_z ≤ −f_min
+            self._wrench_upper[2 * len(one) + k] = -g.min_normal_n
+
+    def step(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
+        """This step's torques (actuated joints, Pinocchio order); also kept in ``self.tau``."""
+        t0 = time.perf_counter()
+        self.update(qpos, qvel)
+        t1 = time.perf_counter()
+        ref = self.reference
+        assert ref is not None, "hold_here() first"
+        m, d, g = self.model, self.data, self.gains
+        nv, q, v = self.nv, self.q, self.v
+        M, h = d.M, d.nle
+        nx = nv + 12
+
+        # Cost rows A x ≈ b, weights per row.
+        A_rows, b_rows, w_rows = [], [], []
+
+        def task(J: np.ndarray, target: np.ndarray, weight: float) -> None:
+            row = np.zeros((J.shape[0], nx))
+            row[:, :nv] = J
+            A_rows.append(row)
+            b_rows.append(target)
+            w_rows.append(np.full(J.shape[0], weight))
+
+        com, vcom = d.com[0], d.vcom[0]
+        task(d.Jcom, g.com_kp * (ref.com - com) - g.com_kd * vcom - d.acom[0], g.w_com)
+        for fid, R_ref in ((self.pelvis_id, ref.pelvis_rotation), (self.torso_id, ref.torso_rotation)):
+            J = pin.getFrameJacobian(m, d, fid, LWA)[3:]
+            R = d.oMf[fid].rotation
+            w = pin.getFrameVelocity(m, d, fid, LWA).angular
+            drift = pin.getFrameClassicalAcceleration(m, d, fid, LWA).angular
+            task(J, g.orientation_kp * _orientation_error(R, R_ref) - g.orientation_kd * w - drift, g.w_orientation)
+        hand_active = {hh: ref.hands[hh] is not None for hh in HANDS}
+        for hh in HANDS:
+            ht = ref.hands[hh]
+            if ht is None:
+                continue
+            fid = self.palm_ids[hh]
+            J = pin.getFrameJacobian(m, d, fid, LWA)
+            M_f = d.oMf[fid]
+            vel = pin.getFrameVelocity(m, d, fid, LWA).vector
+            drift = pin.getFrameClassicalAcceleration(m, d, fid, LWA).vector
+            err = np.concatenate([ht.position - M_f.translation, _orientation_error(M_f.rotation, ht.rotation)])
+            integral = ref.hand_integral[hh]
+            integral += err[:3] * self.timestep_s
+            np.clip(integral, -g.hand_integral_limit, g.hand_integral_limit, out=integral)
+            target = g.hand_kp * err - g.hand_kd * vel - drift
+            target[:3] += g.hand_ki * integral
+            task(J, target, g.w_hand)
+        # Posture: every actuated joint toward its reference (the fingers toward their targets).
+        q_ref = ref.q_joints.copy()
+        q_ref[self.finger_idx - 6] = self.finger_ref
+        qdd_post = g.posture_kp * (q_ref - q[7:]) - g.posture_kd * v[6:]
+        w_post = np.full(self.nj, g.w_posture_upper)
+        for leg in range(12):
+            w_post[leg] = g.w_posture_legs
+        for hh in HANDS:
+            if hand_active[hh]:
+                w_post[self.arm_idx[hh] - 6] = 1e-3
+        row = np.zeros((self.nj, nx))
+        row[:, 6:nv] = np.eye(self.nj)
+        A_rows.append(row)
+        b_rows.append(qdd_post)
+        w_rows.append(w_post)
+        A = np.vstack(A_rows)
+        b = np.concatenate(b_rows)
+        w = np.concatenate(w_rows)
+        Aw = A.T * w
+        H = Aw @ A
+        H[np.diag_indices(nv)] += g.w_qdd
+        H[np.arange(nv, nx), np.arange(nv, nx)] += g.w_wrench
+        f = -(Aw @ b)
+
+        # Constraints.
+        Jc = np.vstack([pin.getFrameJacobian(m, d, i, LOCAL) for i in self.sole_ids])          # 12 × nv
+        vc = Jc @ v
+        drift_c = np.concatenate([pin.getFrameAcceleration(m, d, i, LOCAL).vector for i in self.sole_ids])
+        n_eq = 6 + 12
+        nb = len(self.body_joint_idx)
+        n_w = len(self._wrench_rows)
+        C = np.zeros((n_eq + n_w + nb, nx))
+        up = np.zeros(n_eq + n_w + nb)
+        lo = np.zeros(n_eq + n_w + nb)
+        C[:6, :nv] = M[:6]
+        C[:6, nv:] = -Jc[:, :6].T
+        up[:6] = lo[:6] = -h[:6]
+        C[6:18, :nv] = Jc
+        up[6:18] = lo[6:18] = -drift_c - g.contact_kd * vc
+        C[18:18 + n_w, nv:] = self._wrench_rows
+        up[18:18 + n_w] = self._wrench_upper
+        lo[18:18 + n_w] = -_INF
+        bj = self.body_joint_idx
+        C[18 + n_w:, :nv] = M[bj]
+        C[18 + n_w:, nv:] = -Jc[:, bj].T
+        lim = self.effort[bj - 6]
+        up[18 + n_w:] = lim - h[bj]
+        lo[18 + n_w:] = -lim - h[bj]
+        sense = np.zeros(len(up), dtype=np.intc)
+        sense[:n_eq] = 5
+        x, _, exitflag, _ = daqp.solve(H, f, C, up, lo, sense)
+        t2 = time.perf_counter()
+        self.timings.pinocchio_s += t1 - t0
+        self.timings.qp_s += t2 - t1
+        self.timings.steps += 1
+        self.success = exitflag > 0
+        if not self.success:
+            # No admissible wrench: the CoM has left the soles or a torque limit binds. Keep the posture PD on the
+            # joints (what a real robot's safety controller does) and report it: the caller decides it is a fall.
+            self.timings.failures += 1
+            self.tau[:] = np.clip(M[6:, 6:] @ qdd_post + h[6:], -self.effort, self.effort)
+        else:
+            qdd, lam = x[:nv], x[nv:]
+            self.wrench[:] = lam
+            self.tau[:] = M[6:] @ qdd + h[6:] - Jc[:, 6:].T @ lam
+        # The fingers: force control, a PD on their targets plus gravity, clipped at the grip limit.
+        fi = self.finger_idx - 6
+        tau_f = g.finger_kp * (self.finger_ref - q[7:][fi]) - g.finger_kd * v[6:][fi] + h[6:][fi]
+        self.tau[fi] = np.clip(tau_f, -self.grip_limit, self.grip_limit)
+        return self.tau
+
+
+def _level(R: np.ndarray) -> np.ndarray:
+    """R's heading alone: the rotation about the world z that points x where R points its x."""
+    yaw = float(np.arctan2(R[1, 0], R[0, 0]))
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _hull_margin(points: np.ndarray, p: np.ndarray) -> float:
+    """Signed distance from p to the boundary of the convex hull of ``points`` (positive inside)."""
+    from scipy.spatial import ConvexHull
+
+    hull = ConvexHull(points)
+    # Each facet: n·x + c ≤ 0 inside, n a unit outward normal.
+    return float(-np.max(hull.equations[:, :2] @ p + hull.equations[:, 2]))

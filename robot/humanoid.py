@@ -1,0 +1,379 @@
+"""The floating G1: a free joint at the pelvis, standing and walking on its own feet in the kitchen.
+
+Two controllers share the body, and one of them is in charge at each 2 ms step:
+
+* **standing** (:class:`~.control.balance.StandingBalance`): the whole-body QP with both soles in contact, which
+  keeps the CoM over the soles while the hand tasks reach;
+* **walking** (:class:`~.control.locomotion.WalkingPolicy`): the pretrained velocity-tracking policy, fed velocity
+  commands by a path follower along the same A* path the planar body drives, the arms held at their posture.
+
+A walk ends by commanding zero velocity until both feet are flat and still, then standing hands over to the QP. An
+e-stop does the same at once: the command is zero from the next control step. A fall (the pelvis below
+``FALL_PELVIS_HEIGHT_M``, or a robot link other than a sole on the floor) ends any motion as ``fell``; the robot
+is then restored to the last standing snapshot.
+
+What this module does not do yet: the skills (grasp, place, look) and the server run on the planar body; here the
+arms take hand-pose tasks directly (:meth:`FloatingRobot.reach`). See the README's floating-base section.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from .catalog import LOCATIONS
+from .control.balance import HandTask, StandingBalance
+from .control.locomotion import WalkingPolicy, WalkingState
+from .kitchen import Pose2D, standoff_pose
+from .model import (
+    FOOT_BODIES,
+    REST_ARM_RAD,
+    STANDING_POSTURE_RAD,
+    build_floating_joint_map,
+    build_pinocchio,
+    standing_pelvis_height_m,
+)
+from .planner import FloorMap
+from .scene import Scene
+
+FALL_PELVIS_HEIGHT_M = 0.55
+GOAL_TOLERANCE_M = 0.06          # the walk stops here ...
+GOAL_YAW_TOLERANCE_RAD = 0.08
+FINAL_TOLERANCE_M = 0.15         # ... and counts as arrived once standing within this (the gait's last steps
+FINAL_YAW_TOLERANCE_RAD = 0.2    # after the stop carry the pelvis 5-10 cm on)
+APPROACH_SPEED_M_S = 0.3         # within 0.5 m of the goal
+SETTLE_SPEED_M_S = 0.02          # a walk hands over to standing once the pelvis moves slower than this
+WALK_TIMEOUT_S = 60.0
+
+
+class Fell(Exception):
+    """The robot fell: the pelvis dropped below the fall height or a link other than a sole touched the floor."""
+
+
+_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+
+
+@dataclass
+class FloatingSnapshot:
+    time_s: float
+    state: np.ndarray            # MuJoCo's integration state (qpos, qvel, act, warm start, ctrl, applied forces)
+    mode: str
+    walking: WalkingState
+    reference: object
+    finger_ref: np.ndarray
+
+
+@dataclass
+class WalkResult:
+    reached: bool
+    stopped: bool
+    fell: bool
+    distance_m: float
+    duration_s: float
+    final_error_m: float
+    final_yaw_error_rad: float
+    min_com_margin_m: float
+
+
+def wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+class FloatingRobot:
+    """The floating G1 in a kitchen scene (``Scene.from_text``), stepped under its standing or walking controller."""
+
+    def __init__(self, scene: str | None = None, seed: int = 0, at: str | None = None) -> None:
+        self.scene = Scene.from_text(scene, seed)
+        self.model = self.scene.build(base="floating")
+        self.data = mujoco.MjData(self.model)
+        self.pmodel = build_pinocchio(base="floating")
+        self.jmap = build_floating_joint_map(self.model, self.pmodel)
+        self.pmodel.armature[self.jmap.pin_v] = self.model.dof_armature[self.jmap.mj_v]
+        self.effort = self.model.actuator_gear[self.jmap.mj_actuator, 0].copy()
+        self.balance = StandingBalance(self.pmodel, self.jmap, self.effort)
+        self.walker = WalkingPolicy(self.jmap, self.effort)
+        self.floor = FloorMap()
+        self.mode = "standing"
+        self._stop = False
+        self._stop_at_s: float | None = None
+        self.stopped_at_s: float | None = None      # when the last walk's command went to zero on an e-stop
+        self.pelvis = int(self.model.body("pelvis").id)
+        self._index_contacts()
+        self._place(standoff_pose(LOCATIONS[at or self.scene.spec.robot_at]))
+        self._last_standing = self.snapshot()
+
+    # --- set-up --------------------------------------------------------------------------------------------------
+
+    def _index_contacts(self) -> None:
+        m = self.model
+        root = m.body_rootid[self.pelvis]
+        self._robot_geom = np.array([m.body_rootid[m.geom_bodyid[g]] == root for g in range(m.ngeom)])
+        feet = {m.body(name).id for name in FOOT_BODIES}
+        self._sole_geom = np.array([m.geom_bodyid[g] in feet for g in range(m.ngeom)])
+        self._floor_geom = int(m.geom("floor").id)
+        self._foot_body = [m.body(name).id for name in FOOT_BODIES]
+
+    def _place(self, pose: Pose2D) -> None:
+        m, d = self.model, self.data
+        a = self.jmap.base_qadr
+        d.qpos[a:a + 3] = [pose.x_m, pose.y_m, standing_pelvis_height_m() - 0.001]
+        d.qpos[a + 3:a + 7] = [math.cos(pose.yaw_rad / 2), 0.0, 0.0, math.sin(pose.yaw_rad / 2)]
+        for name, value in {**STANDING_POSTURE_RAD, **REST_ARM_RAD["left"], **REST_ARM_RAD["right"]}.items():
+            d.qpos[m.joint(name).qposadr[0]] = value
+        mujoco.mj_forward(m, d)
+        self.balance.hold_here(d.qpos, d.qvel)
+        self.settle(0.3)
+
+    # --- state ---------------------------------------------------------------------------------------------------
+
+    @property
+    def time_s(self) -> float:
+        return float(self.data.time)
+
+    def base_pose(self) -> np.ndarray:
+        """Pelvis (x, y, yaw) in the world."""
+        a = self.jmap.base_qadr
+        w, x, y, z = self.data.qpos[a + 3:a + 7]
+        return np.array([self.data.qpos[a], self.data.qpos[a + 1], math.atan2(2 * (w * z + x * y),
+                                                                               1 - 2 * (y * y + z * z))])
+
+    def pelvis_height_m(self) -> float:
+        return float(self.data.qpos[self.jmap.base_qadr + 2])
+
+    def imu(self) -> tuple[np.ndarray, np.ndarray]:
+        """The pelvis IMU: angular velocity (pelvis frame, rad/s) and gravity's direction in the pelvis frame."""
+        a, dadr = self.jmap.base_qadr, self.jmap.base_dadr
+        gravity = np.zeros(3)
+        q = self.data.qpos[a + 3:a + 7]
+        mujoco.mju_rotVecQuat(gravity, np.array([0.0, 0.0, -1.0]), np.array([q[0], -q[1], -q[2], -q[3]]))
+        return self.data.qvel[dadr + 3:dadr + 6].copy(), gravity
+
+    def foot_forces(self) -> np.ndarray:
+        """The floor's normal force on each foot (left, right), N, summed over its contacts."""
+        m, d = self.model, self.data
+        out = np.zeros(2)
+        force = np.zeros(6)
+        for i in range(d.ncon):
+            c = d.contact[i]
+            g1, g2 = c.geom[0], c.geom[1]
+            if self._floor_geom not in (g1, g2):
+                continue
+            body = m.geom_bodyid[g2 if g1 == self._floor_geom else g1]
+            if body in self._foot_body:
+                mujoco.mj_contactForce(m, d, i, force)
+                out[self._foot_body.index(body)] += force[0]
+        return out
+
+    def fallen(self) -> str | None:
+        """Why the robot counts as fallen, or None."""
+        if self.pelvis_height_m() < FALL_PELVIS_HEIGHT_M:
+            return f"the pelvis is {self.pelvis_height_m():.2f} m above the floor"
+        d = self.data
+        for i in range(d.ncon):
+            g1, g2 = d.contact.geom[i]
+            if self._floor_geom in (g1, g2):
+                other = g2 if g1 == self._floor_geom else g1
+                if self._robot_geom[other] and not self._sole_geom[other]:
+                    return f"{self.model.body(self.model.geom_bodyid[other]).name} touches the floor"
+        return None
+
+    def snapshot(self) -> FloatingSnapshot:
+        d = self.data
+        ref = self.balance.reference
+        state = np.zeros(mujoco.mj_stateSize(self.model, _STATE))
+        mujoco.mj_getState(self.model, d, state, _STATE)
+        return FloatingSnapshot(float(d.time), state, self.mode,
+                                self.walker.state(), _copy_reference(ref), self.balance.finger_ref.copy())
+
+    def restore(self, snap: FloatingSnapshot) -> None:
+        d = self.data
+        mujoco.mj_setState(self.model, d, snap.state, _STATE)
+        mujoco.mj_forward(self.model, d)
+        self.mode = snap.mode
+        self.walker.set_state(snap.walking)
+        self.balance.reference = _copy_reference(snap.reference)
+        self.balance.finger_ref = snap.finger_ref.copy()
+
+    # --- stepping ------------------------------------------------------------------------------------------------
+
+    def request_stop(self) -> None:
+        """The e-stop: a walk commands zero velocity from the next control step and ends standing."""
+        self._stop = True
+
+    def request_stop_at(self, sim_time_s: float) -> None:
+        """An e-stop due at this simulation time (exact, for tests and replays)."""
+        self._stop_at_s = sim_time_s
+
+    def step(self, n: int = 1, push_n: np.ndarray | None = None) -> None:
+        """``n`` physics steps under the controller in charge; raises :class:`Fell` (after restoring the last
+        standing snapshot) if the robot falls."""
+        m, d = self.model, self.data
+        act = self.jmap.mj_actuator
+        for _ in range(n):
+            if self.mode == "standing":
+                tau = self.balance.step(d.qpos, d.qvel)
+                d.ctrl[act] = np.clip(tau / self.effort, -1.0, 1.0)
+            else:
+                tau = self.walker.step(d.qpos, d.qvel)
+                d.ctrl[act[self.walker.joint_idx]] = tau / self.effort[self.walker.joint_idx]
+                self._finger_torques()
+            if push_n is not None:
+                d.xfrc_applied[self.pelvis, :3] = push_n
+            mujoco.mj_step(m, d)
+            if push_n is not None:
+                d.xfrc_applied[self.pelvis, :3] = 0.0
+            why = self.fallen()
+            if why is not None:
+                self.restore(self._last_standing)
+                raise Fell(why)
+
+    def _finger_torques(self) -> None:
+        """While walking the fingers keep the grip's force control (the same law as standing)."""
+        bal, d = self.balance, self.data
+        g = bal.gains
+        fi = bal.finger_idx - 6
+        q = d.qpos[self.jmap.mj_q[fi]]
+        v = d.qvel[self.jmap.mj_v[fi]]
+        tau = np.clip(g.finger_kp * (bal.finger_ref - q) - g.finger_kd * v, -bal.grip_limit, bal.grip_limit)
+        d.ctrl[self.jmap.mj_actuator[fi]] = tau / self.effort[fi]
+
+    def settle(self, duration_s: float) -> None:
+        self.step(int(round(duration_s / self.model.opt.timestep)))
+
+    def mark_standing(self) -> None:
+        """Keep the current state as the one a fall restores."""
+        self._last_standing = self.snapshot()
+
+    # --- motions -------------------------------------------------------------------------------------------------
+
+    def stand(self) -> None:
+        """Hand over to the standing QP where the robot is now."""
+        self.mode = "standing"
+        self.balance.hold_here(self.data.qpos, self.data.qvel)
+
+    def reach(self, hand: str, position: np.ndarray, rotation: np.ndarray | None = None,
+              duration_s: float = 1.5) -> float:
+        """Move a palm to a world pose along a straight line while standing; returns the final position error."""
+        bal = self.balance
+        start = bal.data.oMf[bal.palm_ids[hand]]
+        p0, R = start.translation.copy(), (start.rotation.copy() if rotation is None else rotation)
+        n = int(duration_s / self.model.opt.timestep)
+        for k in range(1, n + 1):
+            s = k / n
+            s = s * s * (3 - 2 * s)
+            bal.set_hand(hand, HandTask(p0 + s * (np.asarray(position) - p0), R))
+            self.step()
+        self.settle(0.3)
+        return float(np.linalg.norm(bal.data.oMf[bal.palm_ids[hand]].translation - position))
+
+    def walk_to(self, goal: Pose2D, max_s: float = WALK_TIMEOUT_S) -> WalkResult:
+        """Walk along an A* path to ``goal`` (pelvis x, y, yaw), then stand. The e-stop ends it early."""
+        self._stop = False
+        self.stopped_at_s = None
+        start = self.base_pose()
+        path = self.floor.plan(start[:2], np.array([goal.x_m, goal.y_m]))
+        if path is None:
+            raise ValueError(f"no collision-free path to ({goal.x_m:.2f}, {goal.y_m:.2f})")
+        waypoints = [np.asarray(p) for p in path[1:]] or [np.array([goal.x_m, goal.y_m])]
+        self.mark_standing()
+        self.mode = "walking"
+        w = self.walker
+        w.reset()
+        # The arms keep their posture (a carry posture, if they hold something) instead of the policy's swing.
+        for h, idx in ((h, self.balance.arm_idx[h]) for h in ("left", "right")):
+            w.hold_arms(h, self.data.qpos[self.jmap.mj_q[idx - 6]])
+        t0 = self.time_s
+        self._walked_m, self._last_xy = 0.0, start[:2].copy()
+        self._min_margin = float("inf")
+        goal_xy = np.array([goal.x_m, goal.y_m])
+        reached = fell = stopped = False
+        try:
+            # The stop after a walk drifts 5-10 cm; one short correction may follow it.
+            for _ in range(2):
+                self.mode = "walking"
+                stopped = self._follow(waypoints, goal, t0 + max_s)
+                self._stand_still(stopped)
+                pose = self.base_pose()
+                reached = (float(np.linalg.norm(pose[:2] - goal_xy)) < FINAL_TOLERANCE_M
+                           and abs(wrap(goal.yaw_rad - pose[2])) < FINAL_YAW_TOLERANCE_RAD)
+                if reached or stopped or self.time_s - t0 >= max_s:
+                    break
+                waypoints = [goal_xy]
+        except Fell:
+            fell, stopped = True, self._stop
+        pose = self.base_pose()
+        return WalkResult(reached, stopped, fell, self._walked_m, self.time_s - t0,
+                          float(np.linalg.norm(pose[:2] - goal_xy)), abs(wrap(goal.yaw_rad - pose[2])),
+                          self._min_margin)
+
+    def _follow(self, waypoints: list[np.ndarray], goal: Pose2D, deadline_s: float) -> bool:
+        """Velocity commands along the waypoints until the goal pose is within tolerance (False) or the e-stop
+        (True), one command per policy step."""
+        w = self.walker
+        goal_xy = np.array([goal.x_m, goal.y_m])
+        i = 0
+        while self.time_s < deadline_s:
+            if self._stop_at_s is not None and self.time_s >= self._stop_at_s:
+                self._stop, self._stop_at_s = True, None
+            if self._stop:
+                return True
+            pose = self.base_pose()
+            self._walked_m += float(np.linalg.norm(pose[:2] - self._last_xy))
+            self._last_xy = pose[:2].copy()
+            while i < len(waypoints) - 1 and np.linalg.norm(waypoints[i] - pose[:2]) < 0.25:
+                i += 1
+            to = waypoints[i] - pose[:2]
+            d_goal = float(np.linalg.norm(goal_xy - pose[:2]))
+            yaw_err = wrap(goal.yaw_rad - pose[2])
+            if i == len(waypoints) - 1 and d_goal < GOAL_TOLERANCE_M:
+                if abs(yaw_err) < GOAL_YAW_TOLERANCE_RAD:
+                    return False
+                w.set_command(0.0, 0.0, float(np.clip(1.5 * yaw_err, -0.6, 0.6)))
+            else:
+                c, s = math.cos(pose[2]), math.sin(pose[2])
+                local = np.array([c * to[0] + s * to[1], -s * to[0] + c * to[1]])
+                heading = math.atan2(local[1], local[0])
+                if i == len(waypoints) - 1 and d_goal < 0.5:
+                    # Close to the goal: step forward and sideways in the pelvis frame, turn toward its yaw.
+                    speed = np.clip(1.2 * local, -APPROACH_SPEED_M_S, APPROACH_SPEED_M_S)
+                    speed = np.where(np.abs(speed) < 0.08, np.sign(speed) * 0.08 * (np.abs(local) > 0.02), speed)
+                    w.set_command(speed[0], speed[1], 1.0 * yaw_err)
+                else:
+                    forward = 0.5 * max(0.0, math.cos(heading)) ** 2
+                    w.set_command(max(forward, 0.1 if abs(heading) < 0.6 else 0.0), 0.0,
+                                  float(np.clip(1.5 * heading, -0.8, 0.8)))
+            self.step(10)
+            self._min_margin = min(self._min_margin, self.com_margin_walking())
+        return False
+
+    def _stand_still(self, stopped: bool) -> None:
+        """Zero command until the pelvis is still on both feet, then stand on the QP."""
+        self.walker.set_command(0.0, 0.0, 0.0)
+        if stopped:
+            self.stopped_at_s = self.time_s
+        for _ in range(300):
+            self.step(10)
+            if np.linalg.norm(self.data.qvel[self.jmap.base_dadr:self.jmap.base_dadr + 3]) < SETTLE_SPEED_M_S \
+                    and (self.foot_forces() > 50.0).all():
+                break
+        self.stand()
+        self.settle(0.2)
+        self.mark_standing()
+
+    def com_margin_walking(self) -> float:
+        """How far the CoM's ground projection lies inside the support polygon of the feet in contact now (m)."""
+        self.balance.update(self.data.qpos, self.data.qvel)
+        return self.balance.support_polygon_margin(self.foot_forces() > 20.0)
+
+
+def _copy_reference(ref):
+    if ref is None:
+        return None
+    from dataclasses import replace
+
+    return replace(ref, com=ref.com.copy(), q_joints=ref.q_joints.copy(), hands=dict(ref.hands),
+                   hand_integral={h: i.copy() for h, i in ref.hand_integral.items()})
+

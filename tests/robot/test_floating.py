@@ -1,0 +1,215 @@
+"""The floating G1: a free joint at the pelvis, standing on the whole-body QP and walking on the policy.
+
+Everything here runs the real MuJoCo kitchen with the floating body (``Scene.build(base="floating")``); nothing
+holds the pelvis up but the feet on the floor.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import mujoco
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from ctm_mcp.robot import model as M
+from ctm_mcp.robot.catalog import LOCATIONS
+from ctm_mcp.robot.humanoid import Fell, FloatingRobot
+from ctm_mcp.robot.kitchen import standoff_pose
+
+FRAMES = ("left_hand_palm_link", "right_hand_palm_link", "head_link", "left_ankle_roll_link", "right_ankle_roll_link")
+
+
+@pytest.fixture(scope="module")
+def models():
+    mj = M.robot_spec(base="floating").compile()
+    pm = M.build_pinocchio(base="floating")
+    jmap = M.build_floating_joint_map(mj, pm)
+    pm.armature[jmap.pin_v] = mj.dof_armature[jmap.mj_v]
+    return mj, pm, jmap
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return FloatingRobot()
+
+
+def _random_state(mj, jmap, rng):
+    data = mujoco.MjData(mj)
+    for j in range(mj.njnt):
+        if mj.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:
+            continue
+        lo, hi = mj.jnt_range[j] if mj.jnt_limited[j] else (-2.0, 2.0)
+        data.qpos[mj.jnt_qposadr[j]] = rng.uniform(lo, hi)
+    a = jmap.base_qadr
+    data.qpos[a:a + 3] = rng.uniform(-1, 1, 3)
+    quat = rng.normal(size=4)
+    data.qpos[a + 3:a + 7] = quat / np.linalg.norm(quat)
+    return data
+
+
+def test_the_floating_body_has_a_free_joint_and_no_base_motors(models):
+    mj, pm, jmap = models
+    assert mj.jnt_type[mj.joint(M.FLOATING_JOINT).id] == mujoco.mjtJoint.mjJNT_FREE
+    assert pm.nv == 6 + len(jmap.names) == 49 and mj.nu == len(jmap.names) == 43
+    assert not any(mj.actuator(a).name in M.BASE_JOINTS for a in range(mj.nu))
+    with pytest.raises(ValueError, match="unknown base"):
+        M.robot_spec(base="wheeled")
+
+
+def test_forward_kinematics_agree_at_any_pelvis_pose(models):
+    mj, pm, jmap = models
+    pdata = pm.createData()
+    rng = np.random.default_rng(11)
+    worst = 0.0
+    for _ in range(20):
+        data = _random_state(mj, jmap, rng)
+        mujoco.mj_kinematics(mj, data)
+        q = jmap.mj_to_pin_q(data.qpos, np.zeros(pm.nq))
+        pin.framesForwardKinematics(pm, pdata, q)
+        for frame in FRAMES:
+            worst = max(worst, float(np.abs(pdata.oMf[pm.getFrameId(frame)].translation
+                                            - data.xpos[mj.body(frame).id]).max()))
+    assert worst < 1e-6
+
+
+def test_mass_matrix_and_bias_forces_agree_with_the_base_frames_converted(models):
+    # MuJoCo's free joint takes its linear velocity in the world frame, Pinocchio's free flyer in the pelvis frame:
+    # v_pin = T v_mj with T = blockdiag(Rᵀ, I), so M_mj = Tᵀ M_pin T, and h_mj = Tᵀ h_pin when the pelvis has no
+    # linear velocity (Ṫ v_mj = 0 then).
+    mj, pm, jmap = models
+    pdata = pm.createData()
+    rng = np.random.default_rng(5)
+    data = _random_state(mj, jmap, rng)
+    data.qvel[:] = rng.normal(size=mj.nv)
+    data.qvel[jmap.base_dadr:jmap.base_dadr + 3] = 0.0
+    mujoco.mj_forward(mj, data)
+    q = jmap.mj_to_pin_q(data.qpos, np.zeros(pm.nq))
+    v = jmap.mj_to_pin_v(data.qpos, data.qvel, np.zeros(pm.nv))
+    order = np.concatenate([np.arange(jmap.base_dadr, jmap.base_dadr + 6), jmap.mj_v])
+    R = pin.Quaternion(q[6], q[3], q[4], q[5]).toRotationMatrix()
+    T = np.eye(pm.nv)
+    T[:3, :3] = R.T
+    M_mj = np.zeros((mj.nv, mj.nv))
+    mujoco.mj_fullM(mj, data, M_mj)
+    M_pin = pin.crba(pm, pdata, q)
+    assert np.allclose(M_mj[np.ix_(order, order)], T.T @ M_pin @ T, atol=1e-9)
+    h_pin = pin.nonLinearEffects(pm, pdata, q, v)
+    assert np.allclose(data.qfrc_bias[order], T.T @ h_pin, atol=1e-8)
+
+
+def test_standing_thirty_seconds_unperturbed(robot):
+    r = robot
+    r.stand()
+    start = r.snapshot()
+    feet0 = [r.data.xpos[b].copy() for b in r._foot_body]
+    pose0, z0 = r.base_pose(), r.pelvis_height_m()
+    margins = []
+    for _ in range(30):
+        r.settle(1.0)
+        margins.append(r.balance.support_polygon_margin())
+    assert r.balance.timings.failures == 0
+    assert np.linalg.norm(r.base_pose()[:2] - pose0[:2]) < 0.01
+    assert abs(r.pelvis_height_m() - z0) < 0.005
+    assert max(float(np.linalg.norm(r.data.xpos[b] - f)) for b, f in zip(r._foot_body, feet0)) < 0.002
+    assert min(margins) > 0.05                 # the CoM stays well inside the soles
+    forces = r.foot_forces()
+    weight = float(sum(r.model.body_subtreemass[r.pelvis] for _ in [0])) * 9.81
+    assert forces.sum() == pytest.approx(weight, rel=0.05)
+    assert abs(forces[0] - forces[1]) < 0.1 * weight
+    r.restore(start)
+
+
+def test_standing_through_a_fifty_newton_push_at_the_pelvis(robot):
+    r = robot
+    r.stand()
+    start = r.snapshot()
+    pose0 = r.base_pose()
+    worst = float("inf")
+    r.step(int(0.2 / 0.002), push_n=np.array([50.0, 0.0, 0.0]))
+    for _ in range(20):
+        r.settle(0.1)
+        worst = min(worst, r.balance.support_polygon_margin())
+    assert r.fallen() is None and r.balance.timings.failures == 0
+    assert worst > 0.0
+    assert np.linalg.norm(r.base_pose()[:2] - pose0[:2]) < 0.03
+    r.restore(start)
+
+
+def test_an_arm_reaches_with_a_loaded_hand_while_standing(robot):
+    r = robot
+    r.stand()
+    start = r.snapshot()
+    palm = r.model.body(M.PALM_BODY["right"]).id
+    mass0 = float(r.model.body_mass[palm])
+    r.model.body_mass[palm] = mass0 + 1.0       # a 1 kg load the QP does not know about
+    try:
+        p0 = r.balance.data.oMf[r.balance.palm_ids["right"]].translation.copy()
+        error = r.reach("right", p0 + np.array([0.0, 0.0, 0.0]) + r.balance.data.oMf[r.balance.pelvis_id].rotation
+                        @ np.array([0.25, 0.05, 0.25]))
+        assert error < 0.01
+        assert r.balance.support_polygon_margin() > 0.03
+        assert r.fallen() is None and r.balance.timings.failures == 0
+    finally:
+        r.model.body_mass[palm] = mass0
+        r.restore(start)
+
+
+@pytest.mark.parametrize("pair", list(itertools.combinations(list(LOCATIONS), 2)))
+def test_walks_between_every_pair_of_locations(pair):
+    a, b = pair
+    r = FloatingRobot(at=a)
+    for goal in (b, a):
+        result = r.walk_to(standoff_pose(LOCATIONS[goal]))
+        assert result.reached and not result.fell, (goal, result)
+        assert result.final_error_m < 0.15 and result.final_yaw_error_rad < 0.2, (goal, result)
+        assert r.mode == "standing" and r.fallen() is None
+        r.settle(0.5)
+        assert r.balance.timings.failures == 0
+
+
+def test_the_e_stop_ends_a_walk_within_one_control_step_and_stands():
+    r = FloatingRobot(at="table")
+    r.request_stop_at(r.time_s + 3.0)
+    result = r.walk_to(standoff_pose(LOCATIONS["far counter"]))
+    assert result.stopped and not result.reached and not result.fell
+    assert r.stopped_at_s is not None and r.stopped_at_s - (r.time_s - result.duration_s + 3.0) <= 0.02 + 1e-9
+    assert r.mode == "standing"
+    r.settle(1.0)                     # the standing QP brings the CoM over the middle of the soles
+    here = r.base_pose()
+    r.settle(1.0)
+    assert np.linalg.norm(r.base_pose()[:2] - here[:2]) < 0.005 and r.fallen() is None
+
+
+def test_a_fall_is_detected_and_the_last_standing_state_restored(robot):
+    r = robot
+    r.stand()
+    r.mark_standing()
+    before = r.snapshot()
+    with pytest.raises(Fell, match="floor|pelvis"):
+        for _ in range(200):
+            r.step(10, push_n=np.array([0.0, 400.0, 0.0]))
+    assert np.array_equal(r.snapshot().state, before.state) and r.time_s == before.time_s
+    r.settle(1.0)
+    assert r.fallen() is None
+
+
+def test_walking_is_deterministic_and_repeats_from_a_snapshot():
+    runs = []
+    for _ in range(2):
+        r = FloatingRobot(at="table")
+        r.walk_to(standoff_pose(LOCATIONS["user"]))
+        runs.append(r.data.qpos.copy())
+    assert np.array_equal(runs[0], runs[1])
+    snap = r.snapshot()
+    first = r.walk_to(standoff_pose(LOCATIONS["table"]))
+    q_first = r.data.qpos.copy()
+    r.restore(snap)
+    second = r.walk_to(standoff_pose(LOCATIONS["table"]))
+    assert first == second and np.array_equal(q_first, r.data.qpos)
+
+
+def test_the_imu_reads_gravity_and_the_pelvis_rate(robot):
+    rate, gravity = robot.imu()
+    assert gravity[2] == pytest.approx(-1.0, abs=0.01) and np.abs(rate).max() < 0.05
