@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+import pinocchio as pin
 
 from .catalog import LOCATIONS
 from .control.balance import HandTask, StandingBalance
@@ -256,15 +257,17 @@ class FloatingRobot:
 
     def reach(self, hand: str, position: np.ndarray, rotation: np.ndarray | None = None,
               duration_s: float = 1.5) -> float:
-        """Move a palm to a world pose along a straight line while standing; returns the final position error."""
+        """Move a palm to a world pose while standing, along a straight line and turning at an even rate (smooth in
+        time); returns the final position error."""
         bal = self.balance
         start = bal.data.oMf[bal.palm_ids[hand]]
-        p0, R = start.translation.copy(), (start.rotation.copy() if rotation is None else rotation)
+        p0, R0 = start.translation.copy(), start.rotation.copy()
+        turn = pin.log3(R0.T @ (R0 if rotation is None else rotation))     # the rotation to make, in the palm frame
         n = int(duration_s / self.model.opt.timestep)
         for k in range(1, n + 1):
             s = k / n
             s = s * s * (3 - 2 * s)
-            bal.set_hand(hand, HandTask(p0 + s * (np.asarray(position) - p0), R))
+            bal.set_hand(hand, HandTask(p0 + s * (np.asarray(position) - p0), R0 @ pin.exp3(s * turn)))
             self.step()
         self.settle(0.3)
         return float(np.linalg.norm(bal.data.oMf[bal.palm_ids[hand]].translation - position))
