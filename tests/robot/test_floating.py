@@ -115,7 +115,7 @@ def test_standing_thirty_seconds_unperturbed(robot):
     assert max(float(np.linalg.norm(r.data.xpos[b] - f)) for b, f in zip(r._foot_body, feet0)) < 0.002
     assert min(margins) > 0.05                 # the CoM stays well inside the soles
     forces = r.foot_forces()
-    weight = float(sum(r.model.body_subtreemass[r.pelvis] for _ in [0])) * 9.81
+    weight = float(r.model.body_subtreemass[r.pelvis]) * 9.81
     assert forces.sum() == pytest.approx(weight, rel=0.05)
     assert abs(forces[0] - forces[1]) < 0.1 * weight
     r.restore(start)
@@ -146,8 +146,8 @@ def test_an_arm_reaches_with_a_loaded_hand_while_standing(robot):
     r.model.body_mass[palm] = mass0 + 1.0       # a 1 kg load the QP does not know about
     try:
         p0 = r.balance.data.oMf[r.balance.palm_ids["right"]].translation.copy()
-        error = r.reach("right", p0 + np.array([0.0, 0.0, 0.0]) + r.balance.data.oMf[r.balance.pelvis_id].rotation
-                        @ np.array([0.25, 0.05, 0.25]))
+        forward_up = r.balance.data.oMf[r.balance.pelvis_id].rotation @ np.array([0.25, 0.05, 0.25])
+        error = r.reach("right", p0 + forward_up)
         assert error < 0.01
         assert r.balance.support_polygon_margin() > 0.03
         assert r.fallen() is None and r.balance.timings.failures == 0
