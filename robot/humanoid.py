@@ -27,10 +27,13 @@ import pinocchio as pin
 
 from .catalog import LOCATIONS
 from .control.balance import HandTask, StandingBalance
+from .control.ik import ArmIK
 from .control.locomotion import WalkingPolicy, WalkingState
 from .kitchen import Pose2D, standoff_pose
 from .model import (
     FOOT_BODIES,
+    HANDS,
+    PALM_BODY,
     REST_ARM_RAD,
     STANDING_POSTURE_RAD,
     build_floating_joint_map,
@@ -48,6 +51,7 @@ FINAL_YAW_TOLERANCE_RAD = 0.2    # after the stop carry the pelvis 5-10 cm on)
 APPROACH_SPEED_M_S = 0.3         # within 0.5 m of the goal
 SETTLE_SPEED_M_S = 0.02          # a walk hands over to standing once the pelvis moves slower than this
 WALK_TIMEOUT_S = 60.0
+_LEGS_AND_WAIST = 15             # the first actuated joints in Pinocchio's order: both legs, then the waist
 
 
 class Fell(Exception):
@@ -96,6 +100,8 @@ class FloatingRobot:
         self.effort = self.model.actuator_gear[self.jmap.mj_actuator, 0].copy()
         self.balance = StandingBalance(self.pmodel, self.jmap, self.effort)
         self.walker = WalkingPolicy(self.jmap, self.effort)
+        self._gravity_data = self.pmodel.createData()
+        self._q_pin = pin.neutral(self.pmodel)
         self.floor = FloorMap()
         self.mode = "standing"
         self._stop = False
@@ -103,7 +109,12 @@ class FloatingRobot:
         self.stopped_at_s: float | None = None      # when the last walk's command went to zero on an e-stop
         self.pelvis = int(self.model.body("pelvis").id)
         self._index_contacts()
+        self.ik = {h: ArmIK(self.pmodel, PALM_BODY[h], self.jmap.pin_q[self.balance.arm_idx[h] - 6],
+                            self.balance.arm_idx[h]) for h in HANDS}
         self._place(standoff_pose(LOCATIONS[at or self.scene.spec.robot_at]))
+        # The stance the QP returns to after a walk (the policy walks lower, knees more bent).
+        self._stance_legs = self.balance.reference.q_joints[:_LEGS_AND_WAIST].copy()
+        self._stance_com_z = float(self.balance.reference.com[2])
         self._last_standing = self.snapshot()
 
     # --- set-up --------------------------------------------------------------------------------------------------
@@ -218,7 +229,7 @@ class FloatingRobot:
                 tau = self.balance.step(d.qpos, d.qvel)
                 d.ctrl[act] = np.clip(tau / self.effort, -1.0, 1.0)
             else:
-                tau = self.walker.step(d.qpos, d.qvel)
+                tau = self.walker.step(d.qpos, d.qvel, self._arm_gravity())
                 d.ctrl[act[self.walker.joint_idx]] = tau / self.effort[self.walker.joint_idx]
                 self._finger_torques()
             if push_n is not None:
@@ -230,6 +241,14 @@ class FloatingRobot:
             if why is not None:
                 self.restore(self._last_standing)
                 raise Fell(why)
+
+    def _arm_gravity(self) -> dict[str, np.ndarray]:
+        """Gravity's torques at each arm's joints now (the hand and what it holds included: MuJoCo's own bias
+        forces at the arm dofs, which for a held object add its weight through the grip's contacts only partly, so
+        the model's static load is what is compensated)."""
+        q = self.jmap.mj_to_pin_q(self.data.qpos, self._q_pin)
+        g = pin.computeGeneralizedGravity(self.pmodel, self._gravity_data, q)
+        return {h: g[self.balance.arm_idx[h]] for h in HANDS}
 
     def _finger_torques(self) -> None:
         """While walking the fingers keep the grip's force control (the same law as standing)."""
@@ -250,10 +269,48 @@ class FloatingRobot:
 
     # --- motions -------------------------------------------------------------------------------------------------
 
-    def stand(self) -> None:
-        """Hand over to the standing QP where the robot is now."""
+    def stand(self, rise_s: float = 0.0) -> None:
+        """Hand over to the standing QP where the robot is now; with ``rise_s``, rise from there to the standing
+        stance (legs and waist, CoM height) over that time."""
         self.mode = "standing"
-        self.balance.hold_here(self.data.qpos, self.data.qvel)
+        bal = self.balance
+        bal.hold_here(self.data.qpos, self.data.qvel)
+        if rise_s <= 0.0:
+            return
+        ref = bal.reference
+        legs0, z0 = ref.q_joints[:_LEGS_AND_WAIST].copy(), float(ref.com[2])
+        n = int(rise_s / self.model.opt.timestep)
+        for k in range(1, n + 1):
+            s = k / n
+            s = s * s * (3 - 2 * s)
+            ref.q_joints[:_LEGS_AND_WAIST] = legs0 + s * (self._stance_legs - legs0)
+            ref.com[2] = z0 + s * (self._stance_com_z - z0)
+            self.step()
+
+    def move_arm(self, hand: str, q_arm: np.ndarray, duration_s: float = 1.5) -> None:
+        """Move one arm to joint angles (``ARM_JOINTS`` order) along a smooth joint path while standing, by the
+        QP's posture task (no hand task)."""
+        bal = self.balance
+        bal.set_hand(hand, None)
+        idx = bal.arm_idx[hand] - 6
+        q0 = bal.reference.q_joints[idx].copy()
+        n = int(duration_s / self.model.opt.timestep)
+        for k in range(1, n + 1):
+            s = k / n
+            s = s * s * (3 - 2 * s)
+            bal.reference.q_joints[idx] = q0 + s * (q_arm - q0)
+            self.step()
+        self.settle(0.3)
+
+    def solve_arm(self, hand: str, position: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+        """The arm's joint angles that put the palm at a world pose, the rest of the body where it is now; raises
+        ValueError when no solution is within the IK's tolerance."""
+        q = self.balance.q.copy()
+        result = self.ik[hand].solve(q, pin.SE3(rotation, np.asarray(position, dtype=float)))
+        if not result.converged:
+            raise ValueError(f"no {hand} arm configuration reaches {np.round(position, 3).tolist()} "
+                             f"({100 * result.position_error_m:.1f} cm off)")
+        return result.q[self.ik[hand].q_idx].copy()
 
     def reach(self, hand: str, position: np.ndarray, rotation: np.ndarray | None = None,
               duration_s: float = 1.5) -> float:
@@ -272,15 +329,26 @@ class FloatingRobot:
         self.settle(0.3)
         return float(np.linalg.norm(bal.data.oMf[bal.palm_ids[hand]].translation - position))
 
-    def walk_to(self, goal: Pose2D, max_s: float = WALK_TIMEOUT_S) -> WalkResult:
-        """Walk along an A* path to ``goal`` (pelvis x, y, yaw), then stand. The e-stop ends it early."""
+    def walk_to(self, goal: Pose2D, max_s: float = WALK_TIMEOUT_S, direct: bool = False) -> WalkResult:
+        """Walk along an A* path to ``goal`` (pelvis x, y, yaw), then stand. The e-stop ends it early. ``direct``
+        walks straight there (a step toward or back from a surface, closer than the planner's clearance)."""
         self._stop = False
         self.stopped_at_s = None
         start = self.base_pose()
-        path = self.floor.plan(start[:2], np.array([goal.x_m, goal.y_m]))
-        if path is None:
-            raise ValueError(f"no collision-free path to ({goal.x_m:.2f}, {goal.y_m:.2f})")
-        waypoints = [np.asarray(p) for p in path[1:]] or [np.array([goal.x_m, goal.y_m])]
+        goal_xy = np.array([goal.x_m, goal.y_m])
+        if direct:
+            waypoints = [goal_xy]
+        else:
+            # Standing closer to furniture than the planner's clearance (after working at a surface): first step
+            # straight out to the nearest free floor, as the planar body's navigate does.
+            here = start[:2]
+            escape = [] if self.floor.is_free(here) else [self.floor.nearest_free(here)]
+            if escape and escape[0] is None:
+                raise ValueError("the robot is boxed in and cannot step away")
+            path = self.floor.plan(escape[0] if escape else here, goal_xy)
+            if path is None:
+                raise ValueError(f"no collision-free path to ({goal.x_m:.2f}, {goal.y_m:.2f})")
+            waypoints = [np.asarray(p) for p in escape + list(path[1:])] or [goal_xy]
         self.mark_standing()
         self.mode = "walking"
         w = self.walker
@@ -291,7 +359,6 @@ class FloatingRobot:
         t0 = self.time_s
         self._walked_m, self._last_xy = 0.0, start[:2].copy()
         self._min_margin = float("inf")
-        goal_xy = np.array([goal.x_m, goal.y_m])
         reached = fell = stopped = False
         try:
             # The stop after a walk drifts 5-10 cm; one short correction may follow it.
@@ -362,7 +429,7 @@ class FloatingRobot:
             if np.linalg.norm(self.data.qvel[self.jmap.base_dadr:self.jmap.base_dadr + 3]) < SETTLE_SPEED_M_S \
                     and (self.foot_forces() > 50.0).all():
                 break
-        self.stand()
+        self.stand(rise_s=1.0)
         self.settle(0.2)
         self.mark_standing()
 

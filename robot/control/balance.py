@@ -9,6 +9,7 @@ Decision vector x = [q̈ (nv); λ (12)], λ the two soles' contact wrenches (for
           f_z ≥ f_min,  |f_x|, |f_y| ≤ μ f_z                     unilateral contact, friction pyramid
           |m_x| ≤ Y f_z,  |m_y| ≤ X f_z,  |m_z| ≤ μ_z f_z        centre of pressure inside each sole
           −τ_max ≤ M_j q̈ + h_j − J_c,jᵀ λ ≤ τ_max                 the body joints' torque limits
+          q̈_min ≤ q̈_j ≤ q̈_max                                   stop at the joint limits within 50 ms
 
 The joint torques follow from the actuated rows, τ = M_j q̈ + h_j − J_c,jᵀ λ. The fingers are in the dynamics
 (their accelerations are decision variables that follow a posture task), but their torques come from the grip's
@@ -39,6 +40,7 @@ SOLE_FRAMES = {side: f"{side}_sole" for side in HANDS}
 TORSO_FRAME = "torso_link"
 PELVIS_FRAME = "pelvis"
 _INF = 1e30
+LIMIT_HORIZON_S = 0.05
 
 
 @dataclass
@@ -143,6 +145,9 @@ class StandingBalance:
         self.reference: BalanceReference | None = None
         self.finger_ref = np.zeros(len(self.finger_idx))
         self.grip_limit = self.effort[self.finger_idx - 6].copy()
+        self.q_lower = pmodel.lowerPositionLimit[7:].copy()
+        self.q_upper = pmodel.upperPositionLimit[7:].copy()
+        self._limit_gain = 2.0 / LIMIT_HORIZON_S ** 2
         self._build_wrench_constraints()
 
     # --- references ----------------------------------------------------------------------------------------------
@@ -308,8 +313,19 @@ class StandingBalance:
         lim = self.effort[bj - 6]
         up[18 + n_w:] = lim - h[bj]
         lo[18 + n_w:] = -lim - h[bj]
+        # Simple bounds on q̈ (DAQP takes them as the leading entries of the bounds): each body joint decelerates in
+        # time to stop at its limit within LIMIT_HORIZON_S; the pelvis and the fingers are free.
+        reach = q[7:] + v[6:] * LIMIT_HORIZON_S
+        qdd_hi = np.full(nv, _INF)
+        qdd_lo = np.full(nv, -_INF)
+        qdd_hi[bj] = ((self.q_upper - reach) * self._limit_gain)[bj - 6]
+        qdd_lo[bj] = ((self.q_lower - reach) * self._limit_gain)[bj - 6]
+        crossed = qdd_lo > qdd_hi       # already past a limit: let the posture task bring it back
+        qdd_lo[crossed], qdd_hi[crossed] = -_INF, _INF
+        up = np.concatenate([qdd_hi, up])
+        lo = np.concatenate([qdd_lo, lo])
         sense = np.zeros(len(up), dtype=np.intc)
-        sense[:n_eq] = 5
+        sense[nv:nv + n_eq] = 5
         x, _, exitflag, _ = daqp.solve(H, f, C, up, lo, sense)
         t2 = time.perf_counter()
         self.timings.pinocchio_s += t1 - t0

@@ -30,7 +30,8 @@ DEFAULT_ANGLES_RAD = np.array(
     [-0.312, 0.0, 0.0, 0.669, -0.363, 0.0] * 2 + [0.0, 0.0, 0.0]
     + [0.2, 0.2, 0.0, 0.6, 0.0, 0.0, 0.0] + [0.2, -0.2, 0.0, 0.6, 0.0, 0.0, 0.0])
 ANG_VEL_SCALE, DOF_VEL_SCALE = 0.25, 0.05
-#: Gains of an arm held at the carry posture (the policy's own arm gains, 14 N m/rad, let a held can sag).
+#: Gains of an arm held at the carry posture, with gravity compensation (the policy's own arm gains, 14 N m/rad,
+#: sag under a load).
 CARRY_KP, CARRY_KD = 60.0, 3.0
 MAX_SPEED_M_S, MAX_TURN_RAD_S = 0.6, 0.8
 
@@ -115,8 +116,10 @@ class WalkingPolicy:
         }
         return np.concatenate([np.asarray(terms[k], dtype=np.float32).ravel() for k in sorted(terms)])[None]
 
-    def step(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
-        """This physics step's torques for the policy's joints (``self.names`` order)."""
+    def step(self, qpos: np.ndarray, qvel: np.ndarray, arm_gravity: dict[str, np.ndarray] | None = None
+             ) -> np.ndarray:
+        """This physics step's torques for the policy's joints (``self.names`` order). ``arm_gravity``: each held
+        arm's gravity torques (``ARM_JOINTS`` order), added to its hold so that a loaded arm does not sag."""
         if self.step_count % POLICY_PERIOD_STEPS == 0:
             self._advance_phase()
             action = self.session.run(None, {self._input: self.observation(qpos, qvel)})[0][0].astype(float)
@@ -130,6 +133,8 @@ class WalkingPolicy:
             if hold is not None:
                 s = self.arm_slots[h]
                 tau[s] = CARRY_KP * (hold - q[s]) - CARRY_KD * v[s]
+                if arm_gravity is not None:
+                    tau[s] += arm_gravity[h]
         return np.clip(tau, -self.effort, self.effort)
 
     def _advance_phase(self) -> None:
