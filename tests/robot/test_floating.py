@@ -13,10 +13,12 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from ctm_mcp.robot import humanoid_manipulation as HM
 from ctm_mcp.robot import model as M
 from ctm_mcp.robot.catalog import LOCATIONS
 from ctm_mcp.robot.humanoid import Fell, FloatingRobot
 from ctm_mcp.robot.kitchen import standoff_pose
+from ctm_mcp.robot.skills.grasp import LIFT_M
 
 FRAMES = ("left_hand_palm_link", "right_hand_palm_link", "head_link", "left_ankle_roll_link", "right_ankle_roll_link")
 
@@ -213,3 +215,23 @@ def test_walking_is_deterministic_and_repeats_from_a_snapshot():
 def test_the_imu_reads_gravity_and_the_pelvis_rate(robot):
     rate, gravity = robot.imu()
     assert gravity[2] == pytest.approx(-1.0, abs=0.01) and np.abs(rate).max() < 0.05
+
+
+@pytest.mark.parametrize(("scene", "obj", "hand"), [
+    ("robot at user, coke on table", "coke", "right"),
+    ("robot at table, apple on close counter", "apple", "right"),
+    ("robot at table, sponge on far counter", "sponge", "right"),
+    ("robot at table, pepsi on user", "pepsi", "left"),
+])
+def test_an_object_is_picked_up_and_placed_at_every_surface_while_standing(scene, obj, hand):
+    # The robot walks there, steps in, grasps by friction alone (two hand links touching, the object rising with
+    # the hand), and sets it down again: the QP holds the balance throughout, the soles never leave the floor.
+    r = FloatingRobot(scene)
+    where = r.scene.objects[obj].location
+    got = HM.grasp(r, obj, hand)
+    assert got.success, got.message
+    assert got.rise_m > 0.5 * LIFT_M and len(HM.hand_contacts(r, hand, obj)) >= 2
+    put = HM.place(r, obj, where, hand)
+    assert put.success, put.message
+    assert not HM.hand_contacts(r, hand, obj)
+    assert r.fallen() is None and r.balance.timings.failures == 0 and r.balance.support_polygon_margin() > 0.03

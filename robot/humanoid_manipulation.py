@@ -1,0 +1,123 @@
+"""Grasp and place on the floating G1, standing on the contact QP.
+
+The same geometry as the planar body's skills (``skills/grasp.py``): the palm's grasp pose from the object's kind,
+the stand-off line in front of the object, the approach from behind it. What differs is how the body gets there:
+the robot walks to the stand-off pose, steps in toward the surface on the policy, raises the arm beside the body
+and then over the surface by IK and the QP's posture task (a straight joint path from the hanging arm sweeps the
+hand through the table's edge), and reaches, closes and lifts with the QP's hand task while the QP keeps the CoM
+over the soles. Success is physical, as on the planar body: two hand links touch the object and it rose with the
+hand; a placed object rests on the surface, out of the hand.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .catalog import LOCATIONS
+from .humanoid import FloatingRobot
+from .kitchen import standoff_pose
+from .model import FINGER_JOINTS, HANDS
+from .motion import CLOSED_FINGERS, GRIP_TORQUE_NM, OPEN_FINGERS, rot_z, surface_coords
+from .skills.grasp import APPROACH_M, LIFT_M, READY_HEIGHT_M, READY_IN_BASE_M, grasp_base_lateral, palm_offset, side
+
+STEP_IN_M = 0.22          # from the surface's edge, where the pelvis stands to work (the planar body: 0.17)
+BESIDE_IN_BASE_M = 0.30   # the arm first rises beside the body, this far out to the side
+
+
+@dataclass
+class ManipulationResult:
+    success: bool
+    message: str
+    rise_m: float = 0.0
+
+
+def _in_base(robot: FloatingRobot, xy: np.ndarray | list[float], z: float) -> np.ndarray:
+    bp = robot.base_pose()
+    p = np.array([bp[0], bp[1], 0.0]) + rot_z(float(bp[2])) @ np.array([xy[0], xy[1], 0.0])
+    p[2] = z
+    return p
+
+
+def _fingers(robot: FloatingRobot, hand: str, target: np.ndarray, grip_nm: float | None) -> None:
+    bal = robot.balance
+    n = len(FINGER_JOINTS[hand])
+    sl = slice(HANDS.index(hand) * n, (HANDS.index(hand) + 1) * n)
+    bal.finger_ref[sl] = target
+    rated = robot.effort[bal.finger_idx[sl] - 6]
+    bal.grip_limit[sl] = rated if grip_nm is None else np.minimum(rated, grip_nm)
+
+
+def hand_contacts(robot: FloatingRobot, hand: str, obj: str) -> set[str]:
+    """The hand links touching ``obj`` now."""
+    m, d = robot.model, robot.data
+    body = m.body(obj).id
+    links = set()
+    for i in range(d.ncon):
+        b1, b2 = (int(m.geom_bodyid[g]) for g in d.contact.geom[i])
+        other = b2 if b1 == body else b1 if b2 == body else None
+        if other is not None:
+            name = m.body(other).name
+            if name.startswith(f"{hand}_hand_") or name == f"{hand}_wrist_yaw_link":
+                links.add(name)
+    return links
+
+
+def _raise_over(robot: FloatingRobot, hand: str, surface_height_m: float, yaw: float) -> None:
+    """The arm up beside the body, then forward over the surface, both at READY_HEIGHT_M above it."""
+    R = rot_z(yaw)
+    z = surface_height_m + READY_HEIGHT_M
+    for xy in ([0.0, -side(hand) * BESIDE_IN_BASE_M], [READY_IN_BASE_M, -side(hand) * 0.2]):
+        robot.move_arm(hand, robot.solve_arm(hand, _in_base(robot, xy, z), R))
+
+
+def grasp(robot: FloatingRobot, obj: str, hand: str = "right") -> ManipulationResult:
+    """Pick ``obj`` up from the surface it rests on, from wherever the robot stands."""
+    where = robot.scene.objects[obj].location
+    loc = LOCATIONS[where]
+    d, m = robot.data, robot.model
+    body = m.body(obj).id
+    lateral = grasp_base_lateral(hand, surface_coords(loc, d.xpos[body]).lateral_m)
+    robot.walk_to(standoff_pose(loc, lateral))
+    robot.walk_to(standoff_pose(loc, lateral, STEP_IN_M), direct=True)
+    _raise_over(robot, hand, loc.height_m, loc.approach_yaw_rad)
+    R = rot_z(loc.approach_yaw_rad)
+    pos = d.xpos[body].copy()
+    grasp_p = np.array([pos[0], pos[1], max(pos[2], loc.height_m + 0.048)]) - R @ palm_offset(
+        robot.scene.objects[obj].kind, hand)
+    robot.reach(hand, grasp_p - R @ np.array([APPROACH_M, 0.0, 0.0]), R)
+    robot.reach(hand, grasp_p, R, duration_s=1.0)
+    _fingers(robot, hand, CLOSED_FINGERS[hand], GRIP_TORQUE_NM)
+    robot.settle(0.7)
+    if len(hand_contacts(robot, hand, obj)) < 2:
+        return ManipulationResult(False, f"the fingers closed without holding {obj}")
+    z0 = float(d.xpos[body][2])
+    robot.reach(hand, grasp_p + np.array([0.0, 0.0, LIFT_M]), R, duration_s=0.8)
+    robot.settle(0.3)
+    rise = float(d.xpos[body][2]) - z0
+    if rise < 0.5 * LIFT_M or len(hand_contacts(robot, hand, obj)) < 2:
+        return ManipulationResult(False, f"{obj} slipped out of the {hand} hand", rise)
+    return ManipulationResult(True, f"holding {obj} in the {hand} hand", rise)
+
+
+def place(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> ManipulationResult:
+    """Set the held ``obj`` down on ``where``, the surface the robot stands at, open the hand and withdraw it."""
+    d, m = robot.data, robot.model
+    body = m.body(obj).id
+    palm = robot.balance.data.oMf[robot.balance.palm_ids[hand]]
+    kind = robot.scene.objects[obj].kind
+    loc = LOCATIONS[where]
+    R = palm.rotation.copy()
+    down = palm.translation.copy()
+    down[2] -= float(d.xpos[body][2]) - (loc.height_m + kind.half_height_m) - 0.005
+    robot.reach(hand, down, R, duration_s=1.2)
+    _fingers(robot, hand, OPEN_FINGERS[hand], GRIP_TORQUE_NM)
+    robot.settle(0.6)
+    _fingers(robot, hand, OPEN_FINGERS[hand], None)
+    robot.reach(hand, down - R @ np.array([APPROACH_M, 0.0, 0.0]), R, duration_s=1.0)
+    robot.settle(0.5)
+    if hand_contacts(robot, hand, obj):
+        return ManipulationResult(False, f"{obj} is still in the {hand} hand")
+    resting = abs(float(d.xpos[body][2]) - (loc.height_m + kind.half_height_m)) < 0.02
+    return ManipulationResult(resting, f"{obj} {'rests' if resting else 'does not rest'} on the {where}")
