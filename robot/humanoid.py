@@ -49,6 +49,7 @@ GOAL_YAW_TOLERANCE_RAD = 0.08
 FINAL_TOLERANCE_M = 0.15         # ... and counts as arrived once standing within this (the gait's last steps
 FINAL_YAW_TOLERANCE_RAD = 0.2    # after the stop carry the pelvis 5-10 cm on)
 APPROACH_SPEED_M_S = 0.3         # within 0.5 m of the goal
+BACKWARD_SPEED_M_S = 0.12        # stepping back (faster, with a load held forward, it sat down)
 SETTLE_SPEED_M_S = 0.02          # a walk hands over to standing once the pelvis moves slower than this
 WALK_TIMEOUT_S = 60.0
 _LEGS_AND_WAIST = 15             # the first actuated joints in Pinocchio's order: both legs, then the waist
@@ -81,6 +82,7 @@ class WalkResult:
     final_error_m: float
     final_yaw_error_rad: float
     min_com_margin_m: float
+    fall: str | None = None        # why it fell, if it did
 
 
 def wrap(a: float) -> float:
@@ -104,6 +106,8 @@ class FloatingRobot:
         self._q_pin = pin.neutral(self.pmodel)
         self.floor = FloorMap()
         self.mode = "standing"
+        #: What each hand holds (set by the grasp and place of :mod:`.humanoid_manipulation`).
+        self.held: dict[str, str | None] = {h: None for h in HANDS}
         self._stop = False
         self._stop_at_s: float | None = None
         self.stopped_at_s: float | None = None      # when the last walk's command went to zero on an e-stop
@@ -353,13 +357,16 @@ class FloatingRobot:
         self.mode = "walking"
         w = self.walker
         w.reset()
-        # The arms keep their posture (a carry posture, if they hold something) instead of the policy's swing.
-        for h, idx in ((h, self.balance.arm_idx[h]) for h in ("left", "right")):
-            w.hold_arms(h, self.data.qpos[self.jmap.mj_q[idx - 6]])
+        # An arm that holds something keeps its carry posture; the policy swings a free arm, as it was trained to
+        # (held still, both arms cost the gait its heading: 0.2 rad of yaw drift in 2 s against 0.04).
+        for h in HANDS:
+            idx = self.balance.arm_idx[h]
+            w.hold_arms(h, self.data.qpos[self.jmap.mj_q[idx - 6]] if self.held[h] else None)
         t0 = self.time_s
         self._walked_m, self._last_xy = 0.0, start[:2].copy()
         self._min_margin = float("inf")
         reached = fell = stopped = False
+        why = None
         try:
             # The stop after a walk drifts 5-10 cm; one short correction may follow it.
             for _ in range(2):
@@ -372,12 +379,12 @@ class FloatingRobot:
                 if reached or stopped or self.time_s - t0 >= max_s:
                     break
                 waypoints = [goal_xy]
-        except Fell:
-            fell, stopped = True, self._stop
+        except Fell as exc:
+            fell, stopped, why = True, self._stop, str(exc)
         pose = self.base_pose()
         return WalkResult(reached, stopped, fell, self._walked_m, self.time_s - t0,
                           float(np.linalg.norm(pose[:2] - goal_xy)), abs(wrap(goal.yaw_rad - pose[2])),
-                          self._min_margin)
+                          self._min_margin, why)
 
     def _follow(self, waypoints: list[np.ndarray], goal: Pose2D, deadline_s: float) -> bool:
         """Velocity commands along the waypoints until the goal pose is within tolerance (False) or the e-stop
@@ -409,6 +416,7 @@ class FloatingRobot:
                 if i == len(waypoints) - 1 and d_goal < 0.5:
                     # Close to the goal: step forward and sideways in the pelvis frame, turn toward its yaw.
                     speed = np.clip(1.2 * local, -APPROACH_SPEED_M_S, APPROACH_SPEED_M_S)
+                    speed[0] = max(speed[0], -BACKWARD_SPEED_M_S)
                     speed = np.where(np.abs(speed) < 0.08, np.sign(speed) * 0.08 * (np.abs(local) > 0.02), speed)
                     w.set_command(speed[0], speed[1], 1.0 * yaw_err)
                 else:

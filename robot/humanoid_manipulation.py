@@ -21,6 +21,7 @@ from .kitchen import standoff_pose
 from .model import FINGER_JOINTS, HANDS
 from .motion import CLOSED_FINGERS, GRIP_TORQUE_NM, OPEN_FINGERS, rot_z, surface_coords
 from .skills.grasp import APPROACH_M, LIFT_M, READY_HEIGHT_M, READY_IN_BASE_M, grasp_base_lateral, palm_offset, side
+from .skills.posture import CARRY_HEIGHT_M, CARRY_IN_BASE_M
 
 STEP_IN_M = 0.22          # from the surface's edge, where the pelvis stands to work (the planar body: 0.17)
 BESIDE_IN_BASE_M = 0.30   # the arm first rises beside the body, this far out to the side
@@ -98,11 +99,20 @@ def grasp(robot: FloatingRobot, obj: str, hand: str = "right") -> ManipulationRe
     rise = float(d.xpos[body][2]) - z0
     if rise < 0.5 * LIFT_M or len(hand_contacts(robot, hand, obj)) < 2:
         return ManipulationResult(False, f"{obj} slipped out of the {hand} hand", rise)
+    robot.held[hand] = obj
     return ManipulationResult(True, f"holding {obj} in the {hand} hand", rise)
 
 
+def carry_posture(robot: FloatingRobot, hand: str) -> None:
+    """The arm to the planar body's carry pose (in front of the chest, above every surface) by IK. A walk then holds
+    this arm there (with gravity compensation) and leaves the other to the policy."""
+    robot.move_arm(hand, robot.solve_arm(hand, _in_base(robot, CARRY_IN_BASE_M[hand], CARRY_HEIGHT_M),
+                                         rot_z(float(robot.base_pose()[2]))))
+
+
 def place(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> ManipulationResult:
-    """Set the held ``obj`` down on ``where``, the surface the robot stands at, open the hand and withdraw it."""
+    """Set the held ``obj`` down on ``where``, the surface the robot stands at with the hand over it, open the hand
+    and withdraw it."""
     d, m = robot.data, robot.model
     body = m.body(obj).id
     palm = robot.balance.data.oMf[robot.balance.palm_ids[hand]]
@@ -119,5 +129,6 @@ def place(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> Ma
     robot.settle(0.5)
     if hand_contacts(robot, hand, obj):
         return ManipulationResult(False, f"{obj} is still in the {hand} hand")
+    robot.held[hand] = None
     resting = abs(float(d.xpos[body][2]) - (loc.height_m + kind.half_height_m)) < 0.02
     return ManipulationResult(resting, f"{obj} {'rests' if resting else 'does not rest'} on the {where}")

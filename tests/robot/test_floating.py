@@ -235,3 +235,16 @@ def test_an_object_is_picked_up_and_placed_at_every_surface_while_standing(scene
     assert put.success, put.message
     assert not HM.hand_contacts(r, hand, obj)
     assert r.fallen() is None and r.balance.timings.failures == 0 and r.balance.support_polygon_margin() > 0.03
+
+
+@pytest.mark.parametrize("goal", ["user", "far counter", pytest.param("close counter", marks=pytest.mark.slow),
+                                  pytest.param("trash can", marks=pytest.mark.slow)])
+def test_a_can_picked_up_at_the_table_is_carried_to_every_other_location(goal):
+    r = FloatingRobot()
+    assert HM.grasp(r, "coke", "right").success
+    HM.carry_posture(r, "right")
+    result = r.walk_to(standoff_pose(LOCATIONS[goal]))
+    assert result.reached and not result.fell, result
+    assert len(HM.hand_contacts(r, "right", "coke")) >= 2
+    assert r.data.xpos[r.model.body("coke").id][2] > 0.8          # still at carry height, not on the floor
+    assert r.fallen() is None and r.balance.timings.failures == 0
