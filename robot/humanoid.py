@@ -333,9 +333,11 @@ class FloatingRobot:
         self.settle(0.3)
         return float(np.linalg.norm(bal.data.oMf[bal.palm_ids[hand]].translation - position))
 
-    def walk_to(self, goal: Pose2D, max_s: float = WALK_TIMEOUT_S, direct: bool = False) -> WalkResult:
-        """Walk along an A* path to ``goal`` (pelvis x, y, yaw), then stand. The e-stop ends it early. ``direct``
-        walks straight there (a step toward or back from a surface, closer than the planner's clearance)."""
+    def walk_to(self, goal: Pose2D, max_s: float = WALK_TIMEOUT_S, direct: bool = False,
+                tolerance_m: float = FINAL_TOLERANCE_M, attempts: int = 2) -> WalkResult:
+        """Walk along an A* path to ``goal`` (pelvis x, y, yaw), then stand; arrived within ``tolerance_m`` after at
+        most ``attempts`` walks (the first, then corrections). The e-stop ends it early. ``direct`` walks straight
+        there (a step toward or back from a surface, closer than the planner's clearance)."""
         self._stop = False
         self.stopped_at_s = None
         start = self.base_pose()
@@ -368,13 +370,13 @@ class FloatingRobot:
         reached = fell = stopped = False
         why = None
         try:
-            # The stop after a walk drifts 5-10 cm; one short correction may follow it.
-            for _ in range(2):
+            # The stop after a walk drifts 5-10 cm; short corrections may follow it.
+            for _ in range(attempts):
                 self.mode = "walking"
                 stopped = self._follow(waypoints, goal, t0 + max_s)
                 self._stand_still(stopped)
                 pose = self.base_pose()
-                reached = (float(np.linalg.norm(pose[:2] - goal_xy)) < FINAL_TOLERANCE_M
+                reached = (float(np.linalg.norm(pose[:2] - goal_xy)) < tolerance_m
                            and abs(wrap(goal.yaw_rad - pose[2])) < FINAL_YAW_TOLERANCE_RAD)
                 if reached or stopped or self.time_s - t0 >= max_s:
                     break

@@ -17,13 +17,16 @@ import numpy as np
 
 from .catalog import LOCATIONS
 from .humanoid import FloatingRobot
-from .kitchen import standoff_pose
+from .kitchen import standoff_pose, surface_frame
 from .model import FINGER_JOINTS, HANDS
-from .motion import CLOSED_FINGERS, GRIP_TORQUE_NM, OPEN_FINGERS, rot_z, surface_coords
+from .motion import CLOSED_FINGERS, GRIP_TORQUE_NM, OPEN_FINGERS, rot_z, surface_coords, surface_point
 from .skills.grasp import APPROACH_M, LIFT_M, READY_HEIGHT_M, READY_IN_BASE_M, grasp_base_lateral, palm_offset, side
+from .scene import NOMINAL_OBJECT_IN_BASE_M
 from .skills.posture import CARRY_HEIGHT_M, CARRY_IN_BASE_M
 
 STEP_IN_M = 0.22          # from the surface's edge, where the pelvis stands to work (the planar body: 0.17)
+STEP_IN_TOLERANCE_M = 0.05
+MAX_EXTRA_REACH_M = 0.06  # how much further than its usual grasp the hand reaches in to set an object down
 BESIDE_IN_BASE_M = 0.30   # the arm first rises beside the body, this far out to the side
 
 
@@ -81,7 +84,7 @@ def grasp(robot: FloatingRobot, obj: str, hand: str = "right") -> ManipulationRe
     body = m.body(obj).id
     lateral = grasp_base_lateral(hand, surface_coords(loc, d.xpos[body]).lateral_m)
     robot.walk_to(standoff_pose(loc, lateral))
-    robot.walk_to(standoff_pose(loc, lateral, STEP_IN_M), direct=True)
+    step_in(robot, loc, lateral)
     _raise_over(robot, hand, loc.height_m, loc.approach_yaw_rad)
     R = rot_z(loc.approach_yaw_rad)
     pos = d.xpos[body].copy()
@@ -110,6 +113,39 @@ def carry_posture(robot: FloatingRobot, hand: str) -> None:
                                          rot_z(float(robot.base_pose()[2]))))
 
 
+def carry_to(robot: FloatingRobot, where: str, hand: str) -> bool:
+    """Walk to the surface ``where`` with what ``hand`` holds at the carry posture, raise it over the surface's
+    height and step in; False if the robot did not arrive within STEP_IN_TOLERANCE_M."""
+    loc = LOCATIONS[where]
+    carry_posture(robot, hand)
+    if not robot.walk_to(standoff_pose(loc)).reached:
+        return False
+    ready = _in_base(robot, [READY_IN_BASE_M, -side(hand) * 0.2], loc.height_m + READY_HEIGHT_M)
+    robot.move_arm(hand, robot.solve_arm(hand, ready, rot_z(loc.approach_yaw_rad)))
+    return step_in(robot, loc, 0.0)
+
+
+def step_in(robot: FloatingRobot, loc, lateral_m: float) -> bool:
+    """Step straight in to STEP_IN_M from the surface's edge."""
+    return robot.walk_to(standoff_pose(loc, lateral_m, STEP_IN_M), direct=True, tolerance_m=STEP_IN_TOLERANCE_M,
+                         attempts=3).reached
+
+
+def place_spot(robot: FloatingRobot, hand: str, loc, footprint_m: float) -> np.ndarray | None:
+    """Where on the surface the held object goes down: where the hand holds an object it grasps
+    (``NOMINAL_OBJECT_IN_BASE_M`` in the pelvis frame, within the arm's easy reach), moved inside the surface by the
+    object's footprint; None when that takes the hand more than MAX_EXTRA_REACH_M further (the robot stands too far
+    back)."""
+    spot = _in_base(robot, NOMINAL_OBJECT_IN_BASE_M * np.array([1.0, side(hand)]), 0.0)[:2]
+    _, _, depth, width = surface_frame(loc)
+    at = surface_coords(loc, spot)
+    margin = footprint_m + 0.02
+    if at.depth_m < margin - MAX_EXTRA_REACH_M:
+        return None
+    return surface_point(loc, float(np.clip(at.depth_m, margin, depth - margin)),
+                         float(np.clip(at.lateral_m, -width / 2 + margin, width / 2 - margin)))
+
+
 def place(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> ManipulationResult:
     """Set the held ``obj`` down on ``where``, the surface the robot stands at with the hand over it, open the hand
     and withdraw it."""
@@ -119,7 +155,13 @@ def place(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> Ma
     kind = robot.scene.objects[obj].kind
     loc = LOCATIONS[where]
     R = palm.rotation.copy()
-    down = palm.translation.copy()
+    spot = place_spot(robot, hand, loc, kind.footprint_radius_m)
+    if spot is None:
+        return ManipulationResult(False, f"the robot stands too far from the {where} to set {obj} down on it")
+    # Over the spot first (the raised arm holds the object short of the edge), then down onto the surface.
+    over = palm.translation + np.array([spot[0] - d.xpos[body][0], spot[1] - d.xpos[body][1], 0.0])
+    robot.reach(hand, over, R, duration_s=1.0)
+    down = robot.balance.data.oMf[robot.balance.palm_ids[hand]].translation.copy()
     down[2] -= float(d.xpos[body][2]) - (loc.height_m + kind.half_height_m) - 0.005
     robot.reach(hand, down, R, duration_s=1.2)
     _fingers(robot, hand, OPEN_FINGERS[hand], GRIP_TORQUE_NM)

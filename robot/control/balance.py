@@ -164,7 +164,7 @@ class StandingBalance:
 
     def hold_here(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
         """Stand as the robot is now: the CoM over the middle of the soles, at today's height; the pelvis and torso
-        level at today's heading; every joint where it is; no hand task."""
+        level at today's heading; every joint where it is; no hand task. The fingers keep their targets and grip."""
         self.update(qpos, qvel)
         d = self.data
         soles = [d.oMf[i].translation for i in self.sole_ids]
@@ -173,7 +173,6 @@ class StandingBalance:
         self.reference = BalanceReference(
             com=com, pelvis_rotation=_level(d.oMf[self.pelvis_id].rotation),
             torso_rotation=_level(d.oMf[self.torso_id].rotation), q_joints=self.q[7:].copy())
-        self.finger_ref = self.q[7:][self.finger_idx - 6].copy()
 
     def set_hand(self, hand: str, task: HandTask | None) -> None:
         assert self.reference is not None

@@ -6,7 +6,8 @@ policy's own gains turns them into torques at every 2 ms physics step. Where the
 is ``policies/NOTICE.md``.
 
 The arms can be taken from the policy: :meth:`WalkingPolicy.hold_arms` gives an arm fixed joint targets (the carry
-posture) that override the policy's, under stiffer gains, while the policy still sees where the arms really are.
+posture) that override the policy's, under stiffer gains and gravity compensation; the policy then reads its own
+targets for that arm, as if it tracked them.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ DEFAULT_ANGLES_RAD = np.array(
 ANG_VEL_SCALE, DOF_VEL_SCALE = 0.25, 0.05
 #: Gains of an arm held at the carry posture, with gravity compensation (the policy's own arm gains, 14 N m/rad,
 #: sag under a load).
-CARRY_KP, CARRY_KD = 60.0, 3.0
+CARRY_KP, CARRY_KD = 150.0, 6.0
 MAX_SPEED_M_S, MAX_TURN_RAD_S = 0.6, 0.8
 
 
@@ -103,14 +104,24 @@ class WalkingPolicy:
     def observation(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
         a, d = self.base_qadr, self.base_dadr
         gravity = _quat_rotate_inverse(qpos[a + 3:a + 7], np.array([0.0, 0.0, -1.0]))
+        dof_pos = qpos[self.mj_q] - DEFAULT_ANGLES_RAD
+        dof_vel = qvel[self.mj_v] * DOF_VEL_SCALE
+        # A held arm is hidden from the policy: it reads its own last targets for that arm, as if the arm tracked
+        # them. Shown the arm held still, it steered against it (0.04–0.07 rad of heading lost in 2 s; hidden,
+        # 0.01).
+        for h in HANDS:
+            if self.arm_hold[h] is not None:
+                s = self.arm_slots[h]
+                dof_pos[s] = self.target[s] - DEFAULT_ANGLES_RAD[s]
+                dof_vel[s] = 0.0
         terms = {                                 # the policy reads its terms in sorted name order
             "actions": self.last_action,
             "base_ang_vel": qvel[d + 3:d + 6] * ANG_VEL_SCALE,   # MuJoCo's free-joint angular velocity: pelvis frame
             "command_ang_vel": self.command[2:3],
             "command_lin_vel": self.command[:2],
             "cos_phase": np.cos(self.phase),
-            "dof_pos": qpos[self.mj_q] - DEFAULT_ANGLES_RAD,
-            "dof_vel": qvel[self.mj_v] * DOF_VEL_SCALE,
+            "dof_pos": dof_pos,
+            "dof_vel": dof_vel,
             "projected_gravity": gravity,
             "sin_phase": np.sin(self.phase),
         }
