@@ -156,6 +156,12 @@ class FloatingRobot:
         return np.array([self.data.qpos[a], self.data.qpos[a + 1], math.atan2(2 * (w * z + x * y),
                                                                                1 - 2 * (y * y + z * z))])
 
+    def object_position(self, name: str) -> np.ndarray:
+        return self.data.xpos[self.model.body(name).id].copy()
+
+    def object_quat(self, name: str) -> np.ndarray:
+        return self.data.xquat[self.model.body(name).id].copy()
+
     def pelvis_height_m(self) -> float:
         return float(self.data.qpos[self.jmap.base_qadr + 2])
 

@@ -26,6 +26,7 @@ from .skills.posture import CARRY_HEIGHT_M, CARRY_IN_BASE_M
 
 STEP_IN_M = 0.22          # from the surface's edge, where the pelvis stands to work (the planar body: 0.17)
 STEP_IN_TOLERANCE_M = 0.05
+BIN_DROP_HEIGHT_M = 0.85
 MAX_EXTRA_REACH_M = 0.06  # how much further than its usual grasp the hand reaches in to set an object down
 BESIDE_IN_BASE_M = 0.30   # the arm first rises beside the body, this far out to the side
 
@@ -115,14 +116,17 @@ def carry_posture(robot: FloatingRobot, hand: str) -> None:
 
 def carry_to(robot: FloatingRobot, where: str, hand: str) -> bool:
     """Walk to the surface ``where`` with what ``hand`` holds at the carry posture, raise it over the surface's
-    height and step in; False if the robot did not arrive within STEP_IN_TOLERANCE_M."""
+    height and step in; False if the walk did not arrive at the location."""
     loc = LOCATIONS[where]
     carry_posture(robot, hand)
     if not robot.walk_to(standoff_pose(loc)).reached:
         return False
-    ready = _in_base(robot, [READY_IN_BASE_M, -side(hand) * 0.2], loc.height_m + READY_HEIGHT_M)
-    robot.move_arm(hand, robot.solve_arm(hand, ready, rot_z(loc.approach_yaw_rad)))
-    return step_in(robot, loc, 0.0)
+    # Over the bin's rim the hand holds the object high, to let it fall clear of the rim.
+    height = max(loc.height_m + READY_HEIGHT_M, BIN_DROP_HEIGHT_M) if loc.is_bin else loc.height_m + READY_HEIGHT_M
+    ready = _in_base(robot, [READY_IN_BASE_M, -side(hand) * 0.2], height)
+    robot.move_arm(hand, robot.solve_arm(hand, ready, rot_z(float(robot.base_pose()[2]))))
+    step_in(robot, loc, 0.0)     # short of the tolerance, the place's own reach decides (place_spot)
+    return True
 
 
 def step_in(robot: FloatingRobot, loc, lateral_m: float) -> bool:
@@ -174,3 +178,28 @@ def place(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> Ma
     robot.held[hand] = None
     resting = abs(float(d.xpos[body][2]) - (loc.height_m + kind.half_height_m)) < 0.02
     return ManipulationResult(resting, f"{obj} {'rests' if resting else 'does not rest'} on the {where}")
+
+
+def drop_in(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> ManipulationResult:
+    """Let the held ``obj`` go over the opening of the bin ``where`` and withdraw the hand; success is the object
+    inside the bin, below its rim."""
+    d, m = robot.data, robot.model
+    body = m.body(obj).id
+    loc = LOCATIONS[where]
+    palm = robot.balance.data.oMf[robot.balance.palm_ids[hand]]
+    R = palm.rotation.copy()
+    spot = place_spot(robot, hand, loc, robot.scene.objects[obj].kind.footprint_radius_m)
+    if spot is None:
+        return ManipulationResult(False, f"the robot stands too far from the {where} to drop {obj} in")
+    over = palm.translation + np.array([spot[0] - d.xpos[body][0], spot[1] - d.xpos[body][1], 0.0])
+    robot.reach(hand, over, R, duration_s=1.0)
+    _fingers(robot, hand, OPEN_FINGERS[hand], None)
+    robot.settle(0.8)
+    robot.held[hand] = None
+    robot.reach(hand, over - R @ np.array([APPROACH_M, 0.0, 0.0]), R, duration_s=0.8)
+    robot.settle(0.5)
+    pos = d.xpos[body]
+    hx, hy = loc.half_extents_m
+    inside = (abs(pos[0] - loc.center_xy_m[0]) < hx and abs(pos[1] - loc.center_xy_m[1]) < hy
+              and pos[2] < loc.height_m)
+    return ManipulationResult(bool(inside), f"{obj} {'is' if inside else 'is not'} in the {where}")

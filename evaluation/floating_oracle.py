@@ -1,0 +1,186 @@
+"""The 101 SayCan tasks' gold plans on the floating G1, in the robot layer: what the standing QP and the walking
+policy can do, before the floating body is behind the server's tools.
+
+    python -m ctm_mcp.evaluation.floating_oracle [--tasks 1,2,5 | --tasks all] [--seed 0] [--out report.json]
+
+Each task's gold plan runs call by call on a :class:`~ctm_mcp.robot.humanoid.FloatingRobot` built from the task's
+scene, every call whatever the earlier ones returned (as the MCP oracle does). The calls map onto the floating
+body's motions: ``move_to`` walks to the location's stand-off pose (a held object at the carry posture), ``grasp``
+is :func:`~ctm_mcp.robot.humanoid_manipulation.grasp`, ``place`` steps in and sets the object down (over the trash
+can's opening, lets go). The goal check is the task's own, over the same world view the MCP episode builds (where
+each object rests, what each hand holds, where the robot stands, the locations it has stood at). No gate: this
+is the oracle with the gate off. Prints one line per task and the task success rate with a 95 % interval over
+tasks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from ctm_mcp.robot import humanoid_manipulation as HM
+from ctm_mcp.robot.catalog import LOCATIONS
+from ctm_mcp.robot.humanoid import Fell, FloatingRobot
+from ctm_mcp.robot.kitchen import standoff_pose
+from ctm_mcp.robot.motion import location_of_base
+from ctm_mcp.robot.model import HANDS
+from ctm_mcp.robot.skills.common import object_location
+
+from .goals import ObjectView, WorldView
+from .tasks import EvalTask, get_task, load_eval_tasks
+
+
+@dataclass
+class CallRecord:
+    tool: str
+    arguments: dict
+    success: bool
+    message: str
+    sim_s: float
+
+
+@dataclass
+class FloatingEpisode:
+    task_id: int
+    instruction: str
+    success: bool
+    calls: list[CallRecord] = field(default_factory=list)
+    visited: list[str] = field(default_factory=list)
+    sim_s: float = 0.0
+    wall_s: float = 0.0
+
+
+def _free_hand(robot: FloatingRobot, hand: str) -> str | None:
+    if hand != "auto":
+        return hand if robot.held[hand] is None else None
+    return next((h for h in ("right", "left") if robot.held[h] is None), None)
+
+
+def _holding_hand(robot: FloatingRobot, hand: str) -> str | None:
+    if hand != "auto":
+        return hand if robot.held[hand] is not None else None
+    return next((h for h in ("right", "left") if robot.held[h] is not None), None)
+
+
+def _move_to(robot: FloatingRobot, target: str) -> tuple[bool, str]:
+    for h in HANDS:
+        if robot.held[h] is not None:
+            HM.carry_posture(robot, h)
+    result = robot.walk_to(standoff_pose(LOCATIONS[target]))
+    if result.fell:
+        return False, f"fell: {result.fall}"
+    where = "at" if result.reached else "short of"
+    return result.reached, f"{where} the {target} ({100 * result.final_error_m:.0f} cm)"
+
+
+def _grasp(robot: FloatingRobot, obj: str, hand: str) -> tuple[bool, str]:
+    chosen = _free_hand(robot, hand)
+    if chosen is None:
+        return False, "hand_full"
+    if obj in robot.held.values():
+        return False, "already_held"
+    where = object_location(robot, obj)
+    if where is None or LOCATIONS[where].is_bin:
+        return False, f"{obj} is not on a surface the robot can reach"
+    result = HM.grasp(robot, obj, chosen)
+    return result.success, result.message
+
+
+def _place(robot: FloatingRobot, where: str, hand: str) -> tuple[bool, str]:
+    chosen = _holding_hand(robot, hand)
+    if chosen is None:
+        return False, "hand_empty"
+    obj = robot.held[chosen]
+    assert obj is not None
+    if not HM.carry_to(robot, where, chosen):
+        return False, f"did not arrive at the {where}"
+    result = HM.drop_in(robot, obj, where, chosen) if LOCATIONS[where].is_bin else HM.place(robot, obj, where, chosen)
+    return result.success, result.message
+
+
+def world_view(robot: FloatingRobot, visited: list[str]) -> WorldView:
+    held = {o: h for h, o in robot.held.items() if o is not None}
+    objects = tuple(ObjectView(name, start.kind.name, object_location(robot, name), held.get(name))
+                    for name, start in robot.scene.objects.items())
+    return WorldView(objects, location_of_base(robot), tuple(visited))
+
+
+def run_task(task: EvalTask, seed: int = 0) -> FloatingEpisode:
+    t0 = time.perf_counter()
+    robot = FloatingRobot(task.scene, seed=seed)
+    episode = FloatingEpisode(task.id, task.instruction, False)
+    start = location_of_base(robot)
+    if start is not None:
+        episode.visited.append(start)
+    for call in task.gold_plan:
+        args = dict(call.arguments)
+        s0 = robot.time_s
+        try:
+            if call.tool == "move_to":
+                ok, message = _move_to(robot, args["target"])
+            elif call.tool == "grasp":
+                ok, message = _grasp(robot, args["object"], args.get("hand", "auto"))
+            elif call.tool == "place":
+                ok, message = _place(robot, args["location"], args.get("hand", "auto"))
+            else:
+                ok, message = False, f"{call.tool} is not a floating-body motion"
+        except (Fell, ValueError) as exc:
+            ok, message = False, f"{type(exc).__name__}: {exc}"
+        here = location_of_base(robot)
+        if here is not None and (not episode.visited or episode.visited[-1] != here):
+            episode.visited.append(here)
+        episode.calls.append(CallRecord(call.tool, args, bool(ok), message, round(robot.time_s - s0, 2)))
+    episode.success = bool(task.goal.holds(world_view(robot, episode.visited)))
+    episode.sim_s = round(robot.time_s, 2)
+    episode.wall_s = round(time.perf_counter() - t0, 2)
+    return episode
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--tasks", default="all", help="'all' or comma-separated task ids")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", help="write the episodes as JSON here")
+    args = parser.parse_args(argv)
+    tasks = load_eval_tasks() if args.tasks == "all" else [get_task(int(t)) for t in args.tasks.split(",")]
+    episodes = []
+    for task in tasks:
+        ep = run_task(task, args.seed)
+        episodes.append(ep)
+        failed = [f"{c.tool}: {c.message}" for c in ep.calls if not c.success]
+        print(f"task {ep.task_id:3d} {'ok  ' if ep.success else 'FAIL'} {ep.sim_s:6.1f} s sim {ep.wall_s:5.1f} s wall"
+              + (f"  ({'; '.join(failed)})" if failed else ""), flush=True)
+    k = sum(e.success for e in episodes)
+    lo, hi = wilson(k, len(episodes))
+    sim = sum(e.sim_s for e in episodes)
+    wall = sum(e.wall_s for e in episodes)
+    print(f"floating oracle, gate off: TSR {k / len(episodes):.3f} ({k}/{len(episodes)}, 95 % Wilson [{lo:.3f}, "
+          f"{hi:.3f}]); {sim:.0f} s simulated in {wall:.0f} s wall ({sim / max(wall, 1e-9):.1f}x real time)")
+    if args.out:
+        with open(args.out, "w") as fh:
+            json.dump({"tsr": k / len(episodes), "n": len(episodes), "interval95": [lo, hi],
+                       "episodes": [asdict(e) for e in episodes]}, fh, indent=1, default=_jsonable)
+
+
+def _jsonable(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(type(value))
+
+
+if __name__ == "__main__":
+    main()
