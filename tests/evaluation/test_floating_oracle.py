@@ -1,0 +1,28 @@
+"""The SayCan gold plans on the floating body, through the task's own goal check."""
+
+from __future__ import annotations
+
+import pytest
+
+from ctm_mcp.evaluation.floating_oracle import run_task, wilson
+from ctm_mcp.evaluation.tasks import get_task
+
+
+def test_a_fetch_task_succeeds_on_the_floating_body():
+    # Task 1: "bring me an open can": the pepsi from the table to the user's tray, walked, carried and set down.
+    episode = run_task(get_task(1))
+    assert [c.tool for c in episode.calls] == ["move_to", "grasp", "move_to", "place"]
+    assert all(c.success for c in episode.calls), episode.calls
+    assert episode.success and episode.visited[0] == "user" and "table" in episode.visited
+
+
+@pytest.mark.slow
+def test_a_throw_away_task_drops_the_object_into_the_trash_can():
+    episode = run_task(get_task(4))
+    assert episode.success, episode.calls
+
+
+def test_the_interval_is_over_tasks_and_inside_zero_one():
+    lo, hi = wilson(3, 5)
+    assert 0.0 <= lo < 0.6 < hi <= 1.0
+    assert wilson(0, 0) == (0.0, 1.0)
