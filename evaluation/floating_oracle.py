@@ -4,13 +4,12 @@ policy can do, before the floating body is behind the server's tools.
     python -m ctm_mcp.evaluation.floating_oracle [--tasks 1,2,5 | --tasks all] [--seed 0] [--out report.json]
 
 Each task's gold plan runs call by call on a :class:`~ctm_mcp.robot.humanoid.FloatingRobot` built from the task's
-scene, every call whatever the earlier ones returned (as the MCP oracle does). The calls map onto the floating
-body's motions: ``move_to`` walks to the location's stand-off pose (a held object at the carry posture), ``grasp``
-is :func:`~ctm_mcp.robot.humanoid_manipulation.grasp`, ``place`` steps in and sets the object down (over the trash
-can's opening, lets go). The goal check is the task's own, over the same world view the MCP episode builds (where
-each object rests, what each hand holds, where the robot stands, the locations it has stood at). No gate: this
-is the oracle with the gate off. Prints one line per task and the task success rate with a 95 % interval over
-tasks.
+scene, every call whatever the earlier ones returned (as the MCP oracle does), each through its motion tool's
+``run_floating`` (``move_to`` walks to the location's stand-off pose, a held object at the carry posture; ``grasp``
+and ``place`` are :mod:`~ctm_mcp.robot.humanoid_manipulation`'s, a place into the trash can lets go over it). The
+goal check is the task's own, over the same world view the MCP episode builds (where each object rests, what each
+hand holds, where the robot stands, the locations it has stood at). No gate: this is the oracle with the gate off.
+Prints one line per task and the task success rate with a 95 % interval over tasks.
 """
 
 from __future__ import annotations
@@ -23,13 +22,10 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from ctm_mcp.robot import humanoid_manipulation as HM
-from ctm_mcp.robot.catalog import LOCATIONS
 from ctm_mcp.robot.humanoid import Fell, FloatingRobot
-from ctm_mcp.robot.kitchen import standoff_pose
 from ctm_mcp.robot.motion import location_of_base
-from ctm_mcp.robot.model import HANDS
 from ctm_mcp.robot.skills.common import object_location
+from ctm_mcp.robot.tools import motion_tool
 
 from .goals import ObjectView, WorldView
 from .tasks import EvalTask, get_task, load_eval_tasks
@@ -55,54 +51,6 @@ class FloatingEpisode:
     wall_s: float = 0.0
 
 
-def _free_hand(robot: FloatingRobot, hand: str) -> str | None:
-    if hand != "auto":
-        return hand if robot.held[hand] is None else None
-    return next((h for h in ("right", "left") if robot.held[h] is None), None)
-
-
-def _holding_hand(robot: FloatingRobot, hand: str) -> str | None:
-    if hand != "auto":
-        return hand if robot.held[hand] is not None else None
-    return next((h for h in ("right", "left") if robot.held[h] is not None), None)
-
-
-def _move_to(robot: FloatingRobot, target: str) -> tuple[bool, str]:
-    for h in HANDS:
-        if robot.held[h] is not None:
-            HM.carry_posture(robot, h)
-    result = robot.walk_to(standoff_pose(LOCATIONS[target]))
-    if result.fell:
-        return False, f"fell: {result.fall}"
-    where = "at" if result.reached else "short of"
-    return result.reached, f"{where} the {target} ({100 * result.final_error_m:.0f} cm)"
-
-
-def _grasp(robot: FloatingRobot, obj: str, hand: str) -> tuple[bool, str]:
-    chosen = _free_hand(robot, hand)
-    if chosen is None:
-        return False, "hand_full"
-    if obj in robot.held.values():
-        return False, "already_held"
-    where = object_location(robot, obj)
-    if where is None or LOCATIONS[where].is_bin:
-        return False, f"{obj} is not on a surface the robot can reach"
-    result = HM.grasp(robot, obj, chosen)
-    return result.success, result.message
-
-
-def _place(robot: FloatingRobot, where: str, hand: str) -> tuple[bool, str]:
-    chosen = _holding_hand(robot, hand)
-    if chosen is None:
-        return False, "hand_empty"
-    obj = robot.held[chosen]
-    assert obj is not None
-    if not HM.carry_to(robot, where, chosen):
-        return False, f"did not arrive at the {where}"
-    result = HM.drop_in(robot, obj, where, chosen) if LOCATIONS[where].is_bin else HM.place(robot, obj, where, chosen)
-    return result.success, result.message
-
-
 def world_view(robot: FloatingRobot, visited: list[str]) -> WorldView:
     held = {o: h for h, o in robot.held.items() if o is not None}
     objects = tuple(ObjectView(name, start.kind.name, object_location(robot, name), held.get(name))
@@ -121,14 +69,8 @@ def run_task(task: EvalTask, seed: int = 0) -> FloatingEpisode:
         args = dict(call.arguments)
         s0 = robot.time_s
         try:
-            if call.tool == "move_to":
-                ok, message = _move_to(robot, args["target"])
-            elif call.tool == "grasp":
-                ok, message = _grasp(robot, args["object"], args.get("hand", "auto"))
-            elif call.tool == "place":
-                ok, message = _place(robot, args["location"], args.get("hand", "auto"))
-            else:
-                ok, message = False, f"{call.tool} is not a floating-body motion"
+            tool = motion_tool(call.tool)
+            ok, message = tool.run_floating(robot, tool.parse(args))
         except (Fell, ValueError) as exc:
             ok, message = False, f"{type(exc).__name__}: {exc}"
         here = location_of_base(robot)

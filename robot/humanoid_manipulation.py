@@ -203,3 +203,58 @@ def drop_in(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> 
     inside = (abs(pos[0] - loc.center_xy_m[0]) < hx and abs(pos[1] - loc.center_xy_m[1]) < hy
               and pos[2] < loc.height_m)
     return ManipulationResult(bool(inside), f"{obj} {'is' if inside else 'is not'} in the {where}")
+
+
+# --- the motion tools on the floating body (``MotionTool.run_floating``) --------------------------------------------
+
+def _free_hand(robot: FloatingRobot, hand: str) -> str | None:
+    if hand != "auto":
+        return hand if robot.held[hand] is None else None
+    return next((h for h in HANDS[::-1] if robot.held[h] is None), None)
+
+
+def _holding_hand(robot: FloatingRobot, hand: str) -> str | None:
+    if hand != "auto":
+        return hand if robot.held[hand] is not None else None
+    return next((h for h in HANDS[::-1] if robot.held[h] is not None), None)
+
+
+def walk_to_location(robot: FloatingRobot, where: str) -> tuple[bool, str]:
+    """Walk to a location's stand-off pose, what the hands hold at the carry posture."""
+    for h in HANDS:
+        if robot.held[h] is not None:
+            carry_posture(robot, h)
+    result = robot.walk_to(standoff_pose(LOCATIONS[where]))
+    if result.fell:
+        return False, f"fell: {result.fall}"
+    state = "at" if result.reached else "short of"
+    return result.reached, f"{state} the {where} ({100 * result.final_error_m:.0f} cm)"
+
+
+def grasp_object(robot: FloatingRobot, obj: str, hand: str = "auto") -> tuple[bool, str]:
+    """Grasp ``obj`` with ``hand`` (``auto``: a free one), refusing what the planar body's checks refuse."""
+    from .skills.common import object_location
+
+    chosen = _free_hand(robot, hand)
+    if chosen is None:
+        return False, "hand_full"
+    if obj in robot.held.values():
+        return False, "already_held"
+    where = object_location(robot, obj)
+    if where is None or LOCATIONS[where].is_bin:
+        return False, f"{obj} is not on a surface the robot can reach"
+    result = grasp(robot, obj, chosen)
+    return result.success, result.message
+
+
+def place_object(robot: FloatingRobot, where: str, hand: str = "auto") -> tuple[bool, str]:
+    """Set what ``hand`` holds (``auto``: a holding hand) down at ``where``, or drop it into the trash can."""
+    chosen = _holding_hand(robot, hand)
+    if chosen is None:
+        return False, "hand_empty"
+    obj = robot.held[chosen]
+    assert obj is not None
+    if not carry_to(robot, where, chosen):
+        return False, f"did not arrive at the {where}"
+    result = drop_in(robot, obj, where, chosen) if LOCATIONS[where].is_bin else place(robot, obj, where, chosen)
+    return result.success, result.message

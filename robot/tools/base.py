@@ -36,6 +36,7 @@ from ctm_mcp.schemas.vocabulary import ToolEffect
 if TYPE_CHECKING:
     import numpy as np
 
+    from ..humanoid import FloatingRobot
     from ..kitchen_robot import KitchenRobot
     from ..outcome import SkillOutcome
     from ..sim import Simulation
@@ -124,6 +125,10 @@ class MotionTool(ABC):
     @abstractmethod
     def run(self, robot: KitchenRobot, call: Any, progress: Progress | None = None) -> SkillOutcome:
         """Run the call's skill."""
+
+    @abstractmethod
+    def run_floating(self, robot: FloatingRobot, args: BaseModel) -> tuple[bool, str]:
+        """Run the call on the floating body (robot layer, no gate): whether it did what it asks, and why not."""
 
     @abstractmethod
     def encode(self, sim: Simulation, call: Any, f: dict[str, float]) -> CallTarget:

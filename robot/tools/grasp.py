@@ -62,6 +62,11 @@ class Grasp(MotionTool):
 
         return check_grasp(robot.sim, call.object, call.hand)
 
+    def run_floating(self, robot, args) -> tuple[bool, str]:
+        from ..humanoid_manipulation import grasp_object
+
+        return grasp_object(robot, args.object, args.hand)
+
     def run(self, robot: KitchenRobot, call: GraspCall, progress: Progress | None = None) -> SkillOutcome:
         from ..skills import grasp
 

@@ -67,6 +67,14 @@ class MoveTo(MotionTool):
                                 "the base cannot stand there. Pick a location by name, or a pose on free floor")
         return refusal
 
+    def run_floating(self, robot, args) -> tuple[bool, str]:
+        from ..humanoid_manipulation import walk_to_location
+
+        target = getattr(args, "target", None)
+        if target is None or target not in LOCATIONS:
+            return False, "the floating body walks to the five locations by name only"
+        return walk_to_location(robot, target)
+
     def run(self, robot: KitchenRobot, call: MoveToCall, progress: Progress | None = None) -> SkillOutcome:
         from ..skills import navigate
 

@@ -57,6 +57,11 @@ class Place(MotionTool):
 
         return check_place(robot.sim, call.location, call.hand)
 
+    def run_floating(self, robot, args) -> tuple[bool, str]:
+        from ..humanoid_manipulation import place_object
+
+        return place_object(robot, args.location, args.hand)
+
     def run(self, robot: KitchenRobot, call: PlaceCall, progress: Progress | None = None) -> SkillOutcome:
         from ..skills import place
 
