@@ -158,7 +158,13 @@ def test_an_arm_reaches_with_a_loaded_hand_while_standing(robot):
         r.restore(start)
 
 
-@pytest.mark.parametrize("pair", list(itertools.combinations(list(LOCATIONS), 2)))
+#: The pairs the default suite walks: every location in at least one; the other six pairs run with ``-m slow``.
+_QUICK_PAIRS = {("table", "close counter"), ("far counter", "trash can"), ("trash can", "user"),
+                ("close counter", "user")}
+
+
+@pytest.mark.parametrize("pair", [p if p in _QUICK_PAIRS else pytest.param(p, marks=pytest.mark.slow)
+                                  for p in itertools.combinations(list(LOCATIONS), 2)])
 def test_walks_between_every_pair_of_locations(pair):
     a, b = pair
     r = FloatingRobot(at=a)
@@ -237,7 +243,8 @@ def test_an_object_is_picked_up_and_placed_at_every_surface_while_standing(scene
     assert r.fallen() is None and r.balance.timings.failures == 0 and r.balance.support_polygon_margin() > 0.03
 
 
-@pytest.mark.parametrize("goal", ["user", "far counter", pytest.param("close counter", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("goal", ["user", pytest.param("far counter", marks=pytest.mark.slow),
+                                  pytest.param("close counter", marks=pytest.mark.slow)])
 def test_a_can_is_fetched_from_the_table_and_set_down_at_another_surface(goal):
     # Grasped at the table, carried (the carrying arm held, the free one the policy's), walked to the goal, stepped
     # in, set down: the can never leaves the hand on the way and ends up standing on the goal's surface.
