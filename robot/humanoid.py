@@ -5,15 +5,16 @@ Two controllers share the body, and one of them is in charge at each 2 ms step:
 * **standing** (:class:`~.control.balance.StandingBalance`): the whole-body QP with both soles in contact, which
   keeps the CoM over the soles while the hand tasks reach;
 * **walking** (:class:`~.control.locomotion.WalkingPolicy`): the pretrained velocity-tracking policy, fed velocity
-  commands by a path follower along the same A* path the planar body drives, the arms held at their posture.
+  commands by a path follower along the same A* path the planar body drives; an arm that holds something is held at
+  its carry posture, a free arm swings as the policy's.
 
 A walk ends by commanding zero velocity until both feet are flat and still, then standing hands over to the QP. An
 e-stop does the same at once: the command is zero from the next control step. A fall (the pelvis below
 ``FALL_PELVIS_HEIGHT_M``, or a robot link other than a sole on the floor) ends any motion as ``fell``; the robot
 is then restored to the last standing snapshot.
 
-What this module does not do yet: the skills (grasp, place, look) and the server run on the planar body; here the
-arms take hand-pose tasks directly (:meth:`FloatingRobot.reach`). See the README's floating-base section.
+Grasp, carry and place are :mod:`.humanoid_manipulation`; the motion tools reach this body through their
+``run_floating``. The server's tools still run on the planar body (see the README's floating-base section).
 """
 
 from __future__ import annotations
@@ -252,10 +253,11 @@ class FloatingRobot:
                 self.restore(self._last_standing)
                 raise Fell(why)
 
-    def _arm_gravity(self) -> dict[str, np.ndarray]:
-        """Gravity's torques at each arm's joints now (the hand and what it holds included: MuJoCo's own bias
-        forces at the arm dofs, which for a held object add its weight through the grip's contacts only partly, so
-        the model's static load is what is compensated)."""
+    def _arm_gravity(self) -> dict[str, np.ndarray] | None:
+        """Gravity's torques at each arm's joints now, from Pinocchio's model of the robot (what the hand holds is
+        not in it: the hold's stiffness takes that); None while no hand holds anything."""
+        if not any(self.held.values()):
+            return None
         q = self.jmap.mj_to_pin_q(self.data.qpos, self._q_pin)
         g = pin.computeGeneralizedGravity(self.pmodel, self._gravity_data, q)
         return {h: g[self.balance.arm_idx[h]] for h in HANDS}
