@@ -191,6 +191,9 @@ def drop_in(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> 
     spot = place_spot(robot, hand, loc, robot.scene.objects[obj].kind.footprint_radius_m)
     if spot is None:
         return ManipulationResult(False, f"the robot stands too far from the {where} to drop {obj} in")
+    # The robot faces the bin's corner (it is approached on the diagonal): off the diagonal, near the corner, a drop
+    # lands on the rim. Over the diagonal instead, as deep as the spot.
+    spot = surface_point(loc, surface_coords(loc, spot).depth_m, 0.0)
     over = palm.translation + np.array([spot[0] - d.xpos[body][0], spot[1] - d.xpos[body][1], 0.0])
     robot.reach(hand, over, R, duration_s=1.0)
     _fingers(robot, hand, OPEN_FINGERS[hand], None)
