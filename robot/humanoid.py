@@ -31,6 +31,7 @@ from .control.balance import HandTask, StandingBalance
 from .control.ik import ArmIK
 from .control.locomotion import WalkingPolicy, WalkingState
 from .kitchen import Pose2D, standoff_pose
+from .motion import wrap_angle
 from .model import (
     FOOT_BODIES,
     HANDS,
@@ -84,10 +85,6 @@ class WalkResult:
     final_yaw_error_rad: float
     min_com_margin_m: float
     fall: str | None = None        # why it fell, if it did
-
-
-def wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
 
 
 class FloatingRobot:
@@ -263,13 +260,11 @@ class FloatingRobot:
         return {h: g[self.balance.arm_idx[h]] for h in HANDS}
 
     def _finger_torques(self) -> None:
-        """While walking the fingers keep the grip's force control (the same law as standing)."""
+        """While walking the fingers keep the grip's force control: the standing QP's law, without the bias forces
+        (no dynamics are computed while walking)."""
         bal, d = self.balance, self.data
-        g = bal.gains
         fi = bal.finger_idx - 6
-        q = d.qpos[self.jmap.mj_q[fi]]
-        v = d.qvel[self.jmap.mj_v[fi]]
-        tau = np.clip(g.finger_kp * (bal.finger_ref - q) - g.finger_kd * v, -bal.grip_limit, bal.grip_limit)
+        tau = bal.finger_torques(d.qpos[self.jmap.mj_q[fi]], d.qvel[self.jmap.mj_v[fi]])
         d.ctrl[self.jmap.mj_actuator[fi]] = tau / self.effort[fi]
 
     def settle(self, duration_s: float) -> None:
@@ -281,6 +276,14 @@ class FloatingRobot:
 
     # --- motions -------------------------------------------------------------------------------------------------
 
+    def _ramp(self, duration_s: float):
+        """A smooth 0 → 1 (smoothstep) over ``duration_s``, one value per physics step: the caller sets its
+        reference from the value, then steps."""
+        n = int(duration_s / self.model.opt.timestep)
+        for k in range(1, n + 1):
+            s = k / n
+            yield s * s * (3 - 2 * s)
+
     def stand(self, rise_s: float = 0.0) -> None:
         """Hand over to the standing QP where the robot is now; with ``rise_s``, rise from there to the standing
         stance (legs and waist, CoM height) over that time."""
@@ -291,10 +294,7 @@ class FloatingRobot:
             return
         ref = bal.reference
         legs0, z0 = ref.q_joints[:_LEGS_AND_WAIST].copy(), float(ref.com[2])
-        n = int(rise_s / self.model.opt.timestep)
-        for k in range(1, n + 1):
-            s = k / n
-            s = s * s * (3 - 2 * s)
+        for s in self._ramp(rise_s):
             ref.q_joints[:_LEGS_AND_WAIST] = legs0 + s * (self._stance_legs - legs0)
             ref.com[2] = z0 + s * (self._stance_com_z - z0)
             self.step()
@@ -306,10 +306,7 @@ class FloatingRobot:
         bal.set_hand(hand, None)
         idx = bal.arm_idx[hand] - 6
         q0 = bal.reference.q_joints[idx].copy()
-        n = int(duration_s / self.model.opt.timestep)
-        for k in range(1, n + 1):
-            s = k / n
-            s = s * s * (3 - 2 * s)
+        for s in self._ramp(duration_s):
             bal.reference.q_joints[idx] = q0 + s * (q_arm - q0)
             self.step()
         self.settle(0.3)
@@ -332,10 +329,7 @@ class FloatingRobot:
         start = bal.data.oMf[bal.palm_ids[hand]]
         p0, R0 = start.translation.copy(), start.rotation.copy()
         turn = pin.log3(R0.T @ (R0 if rotation is None else rotation))     # the rotation to make, in the palm frame
-        n = int(duration_s / self.model.opt.timestep)
-        for k in range(1, n + 1):
-            s = k / n
-            s = s * s * (3 - 2 * s)
+        for s in self._ramp(duration_s):
             bal.set_hand(hand, HandTask(p0 + s * (np.asarray(position) - p0), R0 @ pin.exp3(s * turn)))
             self.step()
         self.settle(0.3)
@@ -385,7 +379,7 @@ class FloatingRobot:
                 self._stand_still(stopped)
                 pose = self.base_pose()
                 reached = (float(np.linalg.norm(pose[:2] - goal_xy)) < tolerance_m
-                           and abs(wrap(goal.yaw_rad - pose[2])) < FINAL_YAW_TOLERANCE_RAD)
+                           and abs(wrap_angle(goal.yaw_rad - pose[2])) < FINAL_YAW_TOLERANCE_RAD)
                 if reached or stopped or self.time_s - t0 >= max_s:
                     break
                 waypoints = [goal_xy]
@@ -393,7 +387,7 @@ class FloatingRobot:
             fell, stopped, why = True, self._stop, str(exc)
         pose = self.base_pose()
         return WalkResult(reached, stopped, fell, self._walked_m, self.time_s - t0,
-                          float(np.linalg.norm(pose[:2] - goal_xy)), abs(wrap(goal.yaw_rad - pose[2])),
+                          float(np.linalg.norm(pose[:2] - goal_xy)), abs(wrap_angle(goal.yaw_rad - pose[2])),
                           self._min_margin, why)
 
     def _follow(self, waypoints: list[np.ndarray], goal: Pose2D, deadline_s: float) -> bool:
@@ -414,7 +408,7 @@ class FloatingRobot:
                 i += 1
             to = waypoints[i] - pose[:2]
             d_goal = float(np.linalg.norm(goal_xy - pose[:2]))
-            yaw_err = wrap(goal.yaw_rad - pose[2])
+            yaw_err = wrap_angle(goal.yaw_rad - pose[2])
             if i == len(waypoints) - 1 and d_goal < GOAL_TOLERANCE_M:
                 if abs(yaw_err) < GOAL_YAW_TOLERANCE_RAD:
                     return False

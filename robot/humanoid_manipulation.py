@@ -19,7 +19,7 @@ from .catalog import LOCATIONS
 from .humanoid import FloatingRobot
 from .kitchen import standoff_pose, surface_frame
 from .model import FINGER_JOINTS, HANDS
-from .motion import CLOSED_FINGERS, GRIP_TORQUE_NM, OPEN_FINGERS, rot_z, surface_coords, surface_point
+from .motion import CLOSED_FINGERS, GRIP_TORQUE_NM, OPEN_FINGERS, base_frame_pose, rot_z, surface_coords, surface_point
 from .skills.grasp import APPROACH_M, LIFT_M, READY_HEIGHT_M, READY_IN_BASE_M, grasp_base_lateral, palm_offset, side
 from .scene import NOMINAL_OBJECT_IN_BASE_M
 from .skills.posture import CARRY_HEIGHT_M, CARRY_IN_BASE_M
@@ -39,10 +39,8 @@ class ManipulationResult:
 
 
 def _in_base(robot: FloatingRobot, xy: np.ndarray | list[float], z: float) -> np.ndarray:
-    bp = robot.base_pose()
-    p = np.array([bp[0], bp[1], 0.0]) + rot_z(float(bp[2])) @ np.array([xy[0], xy[1], 0.0])
-    p[2] = z
-    return p
+    """A world point at a pelvis-frame xy and a world height (the planar skills' ``base_frame_pose``)."""
+    return base_frame_pose(robot.base_pose(), np.asarray(xy, dtype=float), z).translation.copy()
 
 
 def _fingers(robot: FloatingRobot, hand: str, target: np.ndarray, grip_nm: float | None) -> None:

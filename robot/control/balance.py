@@ -342,9 +342,17 @@ class StandingBalance:
             self.tau[:] = M[6:] @ qdd + h[6:] - Jc[:, 6:].T @ lam
         # The fingers: force control, a PD on their targets plus gravity, clipped at the grip limit.
         fi = self.finger_idx - 6
-        tau_f = g.finger_kp * (self.finger_ref - q[7:][fi]) - g.finger_kd * v[6:][fi] + h[6:][fi]
-        self.tau[fi] = np.clip(tau_f, -self.grip_limit, self.grip_limit)
+        self.tau[fi] = self.finger_torques(q[7:][fi], v[6:][fi], h[6:][fi])
         return self.tau
+
+    def finger_torques(self, q_f: np.ndarray, v_f: np.ndarray, bias: np.ndarray | None = None) -> np.ndarray:
+        """The grip's force control: a PD on the finger targets (plus ``bias``, the fingers' bias forces, when
+        given), clipped at the grip limit."""
+        g = self.gains
+        tau = g.finger_kp * (self.finger_ref - q_f) - g.finger_kd * v_f
+        if bias is not None:
+            tau += bias
+        return np.clip(tau, -self.grip_limit, self.grip_limit)
 
 
 def _level(R: np.ndarray) -> np.ndarray:
