@@ -64,6 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ray-address", default=None, metavar="ADDRESS",
                    help="join this Ray cluster (e.g. HEAD:6379, after `ray start --head`) instead of starting Ray "
                    "on this machine")
+    p.add_argument("--base", choices=("planar", "floating"), default="planar",
+                   help="the robot's body the server runs (ctm-mcp-server --base): planar (default) or floating")
     p.add_argument("--affordance", choices=("auto", "gate", "symbolic"), default="auto",
                    help="saycan only: the 'can' (auto: the gate's assess when the server has a gate, else symbolic)")
     p.add_argument("--server-log-dir", type=Path, default=None, metavar="DIR",
@@ -130,13 +132,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not tasks:
         parser.error("no task matches --family / --tasks")
     stamp = time.strftime("%Y%m%dT%H%M%S")
-    out: Path = args.out or Path("eval-runs") / f"{args.planner}-gate-{args.gate}-{stamp}"
+    body = "" if args.base == "planar" else f"-{args.base}"
+    out: Path = args.out or Path("eval-runs") / f"{args.planner}{body}-gate-{args.gate}-{stamp}"
     out.mkdir(parents=True, exist_ok=True)
     config = RunConfig(planner=args.planner, gate=args.gate, tasks=tasks, epochs=args.epochs, seed=args.seed,
                        workers=args.workers, server_log_dir=args.server_log_dir or out / "server-logs",
-                       affordance=args.affordance, server_args=tuple(args.server_arg), ray_address=args.ray_address)
+                       affordance=args.affordance, ray_address=args.ray_address,
+                       server_args=(*(("--base", args.base) if args.base != "planar" else ()), *args.server_arg))
     command = " ".join([PROG, *map(shlex.quote, sys.argv[1:] if argv is None else argv)])
     print(f"{PROG}: {len(tasks)} tasks × {args.epochs} epochs, planner {args.planner}, gate {args.gate}, "
+          f"{args.base} body, "
           f"{f'{args.workers} worker(s)' if args.workers else 'a worker per CPU'} on Ray"
           f"{' at ' + args.ray_address if args.ray_address else ''} -> {out}", file=sys.stderr, flush=True)
     try:

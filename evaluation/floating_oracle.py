@@ -1,14 +1,15 @@
 """The 101 SayCan tasks' gold plans on the floating G1, in the robot layer: what the standing QP and the walking
-policy can do, before the floating body is behind the server's tools.
+policy can do, without the server or the gate (``ctm-mcp-eval --base floating`` runs them through MCP).
 
     python -m ctm_mcp.evaluation.floating_oracle [--tasks 1,2,5 | --tasks all] [--seed 0] [--out report.json]
 
-Each task's gold plan runs call by call on a :class:`~ctm_mcp.robot.humanoid.FloatingRobot` built from the task's
-scene, every call whatever the earlier ones returned (as the MCP oracle does), each through its motion tool's
-``run_floating`` (``move_to`` walks to the location's stand-off pose, a held object at the carry posture; ``grasp``
-and ``place`` are :mod:`~ctm_mcp.robot.humanoid_manipulation`'s, a place into the trash can lets go over it). The
-goal check is the task's own, over the same world view the MCP episode builds (where each object rests, what each
-hand holds, where the robot stands, the locations it has stood at). No gate: this is the oracle with the gate off.
+Each task's gold plan runs call by call on a :class:`~ctm_mcp.robot.floating_kitchen.FloatingKitchenRobot` built
+from the task's scene, every call whatever the earlier ones returned (as the MCP oracle does), each bound, checked
+and run as the server runs it (``move_to`` walks to the location's stand-off pose, a held object at the carry
+posture; ``grasp`` and ``place`` are :mod:`~ctm_mcp.robot.humanoid_manipulation`'s, a place into the trash can lets
+go over it). The goal check is the task's own, over the same world view the MCP episode builds (where each object
+rests, what each hand holds, where the robot stands, the locations it has stood at). No gate: this is the oracle
+with the gate off.
 Prints one line per task and the task success rate with a 95 % interval over tasks.
 """
 
@@ -22,10 +23,11 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from ctm_mcp.robot.humanoid import Fell, FloatingRobot
+from ctm_mcp.robot.exceptions import RobotError
+from ctm_mcp.robot.floating_kitchen import FloatingKitchenRobot
+from ctm_mcp.robot.humanoid import FloatingRobot
 from ctm_mcp.robot.motion import location_of_base
 from ctm_mcp.robot.skills.common import object_location
-from ctm_mcp.robot.tools import motion_tool
 
 from .goals import ObjectView, WorldView
 from .tasks import EvalTask, get_task, load_eval_tasks
@@ -60,7 +62,8 @@ def world_view(robot: FloatingRobot, visited: list[str]) -> WorldView:
 
 def run_task(task: EvalTask, seed: int = 0) -> FloatingEpisode:
     t0 = time.perf_counter()
-    robot = FloatingRobot(task.scene, seed=seed)
+    kitchen = FloatingKitchenRobot(task.scene, seed=seed)
+    robot = kitchen.sim
     episode = FloatingEpisode(task.id, task.instruction, False)
     start = location_of_base(robot)
     if start is not None:
@@ -69,9 +72,9 @@ def run_task(task: EvalTask, seed: int = 0) -> FloatingEpisode:
         args = dict(call.arguments)
         s0 = robot.time_s
         try:
-            tool = motion_tool(call.tool)
-            ok, message = tool.run_floating(robot, tool.parse(args))
-        except (Fell, ValueError) as exc:
+            outcome = kitchen.run(kitchen.bind(call.tool, args))
+            ok, message = outcome.success, f"{outcome.reason.value}: {outcome.message}"
+        except (RobotError, ValueError) as exc:      # an unknown target, or arguments the tool's model refuses
             ok, message = False, f"{type(exc).__name__}: {exc}"
         here = location_of_base(robot)
         if here is not None and (not episode.visited or episode.visited[-1] != here):

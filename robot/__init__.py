@@ -28,13 +28,14 @@ from .outcome import OUTCOME_CLASSES, Reason, SkillOutcome  # noqa: E402
 from .scene_spec import SceneSpec, SceneSpecError, parse_scene_spec  # noqa: E402
 
 if TYPE_CHECKING:
+    from .bodies import make_robot
     from .kitchen_robot import KitchenRobot
     from .skills.look import LookResult
 
 __all__ = [
     "LOCATIONS", "OBJECT_KINDS", "OUTCOME_CLASSES", "InvalidArgumentError", "KitchenRobot", "LookResult",
     "ModelNotFoundError", "Reason", "RenderError", "ResetCancelledError", "RobotError", "SceneSpec", "SceneSpecError",
-    "SimulationDivergedError", "SkillOutcome", "UnknownTargetError", "parse_scene_spec",
+    "SimulationDivergedError", "SkillOutcome", "UnknownTargetError", "make_robot", "parse_scene_spec",
 ]
 
 
@@ -43,6 +44,10 @@ def __getattr__(name: str) -> Any:
         from .kitchen_robot import KitchenRobot
 
         return KitchenRobot
+    if name == "make_robot":
+        from .bodies import make_robot
+
+        return make_robot
     if name == "LookResult":
         from .skills.look import LookResult
 

@@ -20,6 +20,7 @@ Grasp, carry and place are :mod:`.humanoid_manipulation`; the motion tools reach
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import mujoco
@@ -38,12 +39,14 @@ from .model import (
     PALM_BODY,
     REST_ARM_RAD,
     STANDING_POSTURE_RAD,
+    TOUCH_LINKS,
     build_floating_joint_map,
     build_pinocchio,
     standing_pelvis_height_m,
 )
 from .planner import FloorMap
 from .scene import Scene
+from .sim import MotionStopped
 
 FALL_PELVIS_HEIGHT_M = 0.55
 GOAL_TOLERANCE_M = 0.06          # the walk stops here ...
@@ -88,16 +91,23 @@ class WalkResult:
 
 
 class FloatingRobot:
-    """The floating G1 in a kitchen scene (``Scene.from_text``), stepped under its standing or walking controller."""
+    """The floating G1 in a kitchen scene (``Scene.from_text``), stepped under its standing or walking controller.
 
-    def __init__(self, scene: str | None = None, seed: int = 0, at: str | None = None) -> None:
-        self.scene = Scene.from_text(scene, seed)
+    It reads like :class:`~.sim.Simulation` where the kitchen's queries, sensors and cameras read a body (the
+    objects, the base pose, the touch sensors, the observers, the stop requests), so
+    :class:`~.floating_kitchen.FloatingKitchenRobot` serves it through the same tools."""
+
+    floating = True
+
+    def __init__(self, scene: str | Scene | None = None, seed: int = 0, at: str | None = None) -> None:
+        self.scene = scene if isinstance(scene, Scene) else Scene.from_text(scene, seed)
         self.model = self.scene.build(base="floating")
         self.data = mujoco.MjData(self.model)
         self.pmodel = build_pinocchio(base="floating")
         self.jmap = build_floating_joint_map(self.model, self.pmodel)
         self.pmodel.armature[self.jmap.pin_v] = self.model.dof_armature[self.jmap.mj_v]
         self.effort = self.model.actuator_gear[self.jmap.mj_actuator, 0].copy()
+        self.weight_n = float(pin.computeTotalMass(self.pmodel)) * 9.81
         self.balance = StandingBalance(self.pmodel, self.jmap, self.effort)
         self.walker = WalkingPolicy(self.jmap, self.effort)
         self._gravity_data = self.pmodel.createData()
@@ -109,7 +119,19 @@ class FloatingRobot:
         self._stop = False
         self._stop_at_s: float | None = None
         self.stopped_at_s: float | None = None      # when the last walk's command went to zero on an e-stop
+        #: Called with the fraction of the way walked (by straight-line distance to the goal) at each policy step.
+        self.walk_progress: Callable[[float], None] | None = None
         self.pelvis = int(self.model.body("pelvis").id)
+        self.pelvis_body = self.pelvis
+        self.object_names = list(self.scene.objects)
+        self.object_body = {n: int(self.model.body(n).id) for n in self.object_names}
+        self.object_geom = {n: int(self.model.geom(n).id) for n in self.object_names}
+        self.touch_adr = {link: int(self.model.sensor(f"{link}_touch").adr[0])
+                          for h in HANDS for link in TOUCH_LINKS[h]}
+        self._observers: list[list] = []     # [period_s, next_time_s, fn], as Simulation's
+        self._next_observer_s = float("inf")
+        self.halted_at_s: float | None = None       # when a stop halted the last standing motion
+        self._halt_on_stop = True                   # False while a stopped walk comes to stand
         self._index_contacts()
         self.ik = {h: ArmIK(self.pmodel, PALM_BODY[h], self.jmap.pin_q[self.balance.arm_idx[h] - 6],
                             self.balance.arm_idx[h]) for h in HANDS}
@@ -155,10 +177,31 @@ class FloatingRobot:
                                                                                1 - 2 * (y * y + z * z))])
 
     def object_position(self, name: str) -> np.ndarray:
-        return self.data.xpos[self.model.body(name).id].copy()
+        return self.data.xpos[self.object_body[name]].copy()
 
     def object_quat(self, name: str) -> np.ndarray:
-        return self.data.xquat[self.model.body(name).id].copy()
+        return self.data.xquat[self.object_body[name]].copy()
+
+    def touch(self, link: str) -> float:
+        return float(self.data.sensordata[self.touch_adr[link]])
+
+    def hand_contacts(self, hand: str, obj: str) -> set[str]:
+        """The hand links touching ``obj`` now."""
+        m, d = self.model, self.data
+        body = m.body(obj).id
+        links = set()
+        for i in range(d.ncon):
+            b1, b2 = (int(m.geom_bodyid[g]) for g in d.contact.geom[i])
+            other = b2 if b1 == body else b1 if b2 == body else None
+            if other is not None:
+                name = m.body(other).name
+                if name.startswith(f"{hand}_hand_") or name == f"{hand}_wrist_yaw_link":
+                    links.add(name)
+        return links
+
+    def torque_command(self) -> np.ndarray:
+        """The torque each actuated joint is commanded now (N m, Pinocchio's joint order)."""
+        return self.data.ctrl[self.jmap.mj_actuator] * self.effort
 
     def pelvis_height_m(self) -> float:
         return float(self.data.qpos[self.jmap.base_qadr + 2])
@@ -219,13 +262,41 @@ class FloatingRobot:
 
     # --- stepping ------------------------------------------------------------------------------------------------
 
+    def add_observer(self, period_s: float, fn) -> None:
+        """Call ``fn(self)`` every ``period_s`` of simulated time while the body steps (as Simulation's)."""
+        self._observers.append([period_s, self.time_s, fn])
+        self._next_observer_s = min(self._next_observer_s, self.time_s)
+
+    def _run_observers(self) -> None:
+        t = self.data.time
+        for obs in self._observers:
+            if t >= obs[1]:
+                obs[1] += obs[0]
+                if obs[1] < t:
+                    obs[1] = t + obs[0]
+                obs[2](self)
+        self._next_observer_s = min((obs[1] for obs in self._observers), default=float("inf"))
+
     def request_stop(self) -> None:
-        """The e-stop: a walk commands zero velocity from the next control step and ends standing."""
+        """The e-stop (thread-safe): a walk commands zero velocity from the next control step and ends standing;
+        a standing motion raises :class:`~.sim.MotionStopped` at its next step, the QP holding the robot where it
+        is. It stays requested until :meth:`clear_stop`."""
         self._stop = True
 
-    def request_stop_at(self, sim_time_s: float) -> None:
-        """An e-stop due at this simulation time (exact, for tests and replays)."""
-        self._stop_at_s = sim_time_s
+    def request_stop_at(self, sim_time_s: float | None) -> None:
+        """An e-stop due at this simulation time (exact, for tests and replays); None disarms it."""
+        self._stop_at_s = None if sim_time_s is None else float(sim_time_s)
+
+    @property
+    def stop_at_s(self) -> float | None:
+        return self._stop_at_s
+
+    @property
+    def stop_requested(self) -> bool:
+        return self._stop
+
+    def clear_stop(self) -> None:
+        self._stop = False
 
     def step(self, n: int = 1, push_n: np.ndarray | None = None) -> None:
         """``n`` physics steps under the controller in charge; raises :class:`Fell` (after restoring the last
@@ -233,6 +304,11 @@ class FloatingRobot:
         m, d = self.model, self.data
         act = self.jmap.mj_actuator
         for _ in range(n):
+            if self._stop_at_s is not None and d.time >= self._stop_at_s - 1e-9:
+                self._stop, self._stop_at_s = True, None
+            if self._stop and self.mode == "standing" and self._halt_on_stop:
+                self.halted_at_s = float(d.time)
+                raise MotionStopped()
             if self.mode == "standing":
                 tau = self.balance.step(d.qpos, d.qvel)
                 d.ctrl[act] = np.clip(tau / self.effort, -1.0, 1.0)
@@ -249,6 +325,8 @@ class FloatingRobot:
             if why is not None:
                 self.restore(self._last_standing)
                 raise Fell(why)
+            if d.time >= self._next_observer_s:
+                self._run_observers()
 
     def _arm_gravity(self) -> dict[str, np.ndarray] | None:
         """Gravity's torques at each arm's joints now, from Pinocchio's model of the robot (what the hand holds is
@@ -299,6 +377,16 @@ class FloatingRobot:
             ref.com[2] = z0 + s * (self._stance_com_z - z0)
             self.step()
 
+    def hold_still(self, settle_s: float = 0.0) -> None:
+        """Stand where the robot is now (the fingers keep their targets), through a pending e-stop."""
+        self._halt_on_stop = False
+        try:
+            self.stand()
+            if settle_s > 0.0:
+                self.settle(settle_s)
+        finally:
+            self._halt_on_stop = True
+
     def move_arm(self, hand: str, q_arm: np.ndarray, duration_s: float = 1.5) -> None:
         """Move one arm to joint angles (``ARM_JOINTS`` order) along a smooth joint path while standing, by the
         QP's posture task (no hand task)."""
@@ -340,7 +428,6 @@ class FloatingRobot:
         """Walk along an A* path to ``goal`` (pelvis x, y, yaw), then stand; arrived within ``tolerance_m`` after at
         most ``attempts`` walks (the first, then corrections). The e-stop ends it early. ``direct`` walks straight
         there (a step toward or back from a surface, closer than the planner's clearance)."""
-        self._stop = False
         self.stopped_at_s = None
         start = self.base_pose()
         goal_xy = np.array([goal.x_m, goal.y_m])
@@ -395,9 +482,10 @@ class FloatingRobot:
         (True), one command per policy step."""
         w = self.walker
         goal_xy = np.array([goal.x_m, goal.y_m])
+        d0 = max(float(np.linalg.norm(goal_xy - self.base_pose()[:2])), 1e-6)
         i = 0
         while self.time_s < deadline_s:
-            if self._stop_at_s is not None and self.time_s >= self._stop_at_s:
+            if self._stop_at_s is not None and self.time_s >= self._stop_at_s - 1e-9:
                 self._stop, self._stop_at_s = True, None
             if self._stop:
                 return True
@@ -408,6 +496,8 @@ class FloatingRobot:
                 i += 1
             to = waypoints[i] - pose[:2]
             d_goal = float(np.linalg.norm(goal_xy - pose[:2]))
+            if self.walk_progress is not None:
+                self.walk_progress(min(max(1.0 - d_goal / d0, 0.0), 1.0))
             yaw_err = wrap_angle(goal.yaw_rad - pose[2])
             if i == len(waypoints) - 1 and d_goal < GOAL_TOLERANCE_M:
                 if abs(yaw_err) < GOAL_YAW_TOLERANCE_RAD:
@@ -436,13 +526,17 @@ class FloatingRobot:
         self.walker.set_command(0.0, 0.0, 0.0)
         if stopped:
             self.stopped_at_s = self.time_s
-        for _ in range(300):
-            self.step(10)
-            if np.linalg.norm(self.data.qvel[self.jmap.base_dadr:self.jmap.base_dadr + 3]) < SETTLE_SPEED_M_S \
-                    and (self.foot_forces() > 50.0).all():
-                break
-        self.stand(rise_s=1.0)
-        self.settle(0.2)
+        self._halt_on_stop = False          # a stopped walk still comes to stand before anything halts
+        try:
+            for _ in range(300):
+                self.step(10)
+                if np.linalg.norm(self.data.qvel[self.jmap.base_dadr:self.jmap.base_dadr + 3]) < SETTLE_SPEED_M_S \
+                        and (self.foot_forces() > 50.0).all():
+                    break
+            self.stand(rise_s=1.0)
+            self.settle(0.2)
+        finally:
+            self._halt_on_stop = True
         self.mark_standing()
 
     def com_margin_walking(self) -> float:

@@ -11,17 +11,29 @@ hand; a placed object rests on the surface, out of the hand.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from .catalog import LOCATIONS
-from .humanoid import FloatingRobot
-from .kitchen import standoff_pose, surface_frame
+from .humanoid import Fell, FloatingRobot
+from .outcome import Reason, SkillOutcome
+from .kitchen import Pose2D, standoff_pose, surface_frame
 from .model import FINGER_JOINTS, HANDS
-from .motion import CLOSED_FINGERS, GRIP_TORQUE_NM, OPEN_FINGERS, base_frame_pose, rot_z, surface_coords, surface_point
+from .motion import (
+    CLOSED_FINGERS,
+    GRIP_TORQUE_NM,
+    OPEN_FINGERS,
+    Progress,
+    base_frame_pose,
+    rot_z,
+    surface_coords,
+    surface_point,
+)
 from .skills.grasp import APPROACH_M, LIFT_M, READY_HEIGHT_M, READY_IN_BASE_M, grasp_base_lateral, palm_offset, side
 from .scene import NOMINAL_OBJECT_IN_BASE_M
+from .sim import MotionStopped
 from .skills.posture import CARRY_HEIGHT_M, CARRY_IN_BASE_M
 
 STEP_IN_M = 0.22          # from the surface's edge, where the pelvis stands to work (the planar body: 0.17)
@@ -36,6 +48,7 @@ class ManipulationResult:
     success: bool
     message: str
     rise_m: float = 0.0
+    reason: Reason | None = None     # the tools' reason for how it ended (None: GRASPED or PLACED on success)
 
 
 def _in_base(robot: FloatingRobot, xy: np.ndarray | list[float], z: float) -> np.ndarray:
@@ -52,21 +65,6 @@ def _fingers(robot: FloatingRobot, hand: str, target: np.ndarray, grip_nm: float
     bal.grip_limit[sl] = rated if grip_nm is None else np.minimum(rated, grip_nm)
 
 
-def hand_contacts(robot: FloatingRobot, hand: str, obj: str) -> set[str]:
-    """The hand links touching ``obj`` now."""
-    m, d = robot.model, robot.data
-    body = m.body(obj).id
-    links = set()
-    for i in range(d.ncon):
-        b1, b2 = (int(m.geom_bodyid[g]) for g in d.contact.geom[i])
-        other = b2 if b1 == body else b1 if b2 == body else None
-        if other is not None:
-            name = m.body(other).name
-            if name.startswith(f"{hand}_hand_") or name == f"{hand}_wrist_yaw_link":
-                links.add(name)
-    return links
-
-
 def _raise_over(robot: FloatingRobot, hand: str, surface_height_m: float, yaw: float) -> None:
     """The arm up beside the body, then forward over the surface, both at READY_HEIGHT_M above it."""
     R = rot_z(yaw)
@@ -75,10 +73,10 @@ def _raise_over(robot: FloatingRobot, hand: str, surface_height_m: float, yaw: f
         robot.move_arm(hand, robot.solve_arm(hand, _in_base(robot, xy, z), R))
 
 
-def grasp(robot: FloatingRobot, obj: str, hand: str = "right") -> ManipulationResult:
-    """Pick ``obj`` up from the surface it rests on, from wherever the robot stands."""
-    where = robot.scene.objects[obj].location
-    loc = LOCATIONS[where]
+def grasp(robot: FloatingRobot, obj: str, hand: str = "right", where: str | None = None) -> ManipulationResult:
+    """Pick ``obj`` up from the surface it rests on (``where``; None: where the scene put it), from wherever the
+    robot stands."""
+    loc = LOCATIONS[where or robot.scene.objects[obj].location]
     d, m = robot.data, robot.model
     body = m.body(obj).id
     lateral = grasp_base_lateral(hand, surface_coords(loc, d.xpos[body]).lateral_m)
@@ -93,14 +91,14 @@ def grasp(robot: FloatingRobot, obj: str, hand: str = "right") -> ManipulationRe
     robot.reach(hand, grasp_p, R, duration_s=1.0)
     _fingers(robot, hand, CLOSED_FINGERS[hand], GRIP_TORQUE_NM)
     robot.settle(0.7)
-    if len(hand_contacts(robot, hand, obj)) < 2:
-        return ManipulationResult(False, f"the fingers closed without holding {obj}")
+    if len(robot.hand_contacts(hand, obj)) < 2:
+        return ManipulationResult(False, f"the fingers closed without holding {obj}", reason=Reason.NOT_HELD)
     z0 = float(d.xpos[body][2])
     robot.reach(hand, grasp_p + np.array([0.0, 0.0, LIFT_M]), R, duration_s=0.8)
     robot.settle(0.3)
     rise = float(d.xpos[body][2]) - z0
-    if rise < 0.5 * LIFT_M or len(hand_contacts(robot, hand, obj)) < 2:
-        return ManipulationResult(False, f"{obj} slipped out of the {hand} hand", rise)
+    if rise < 0.5 * LIFT_M or len(robot.hand_contacts(hand, obj)) < 2:
+        return ManipulationResult(False, f"{obj} slipped out of the {hand} hand", rise, Reason.SLIPPED)
     robot.held[hand] = obj
     return ManipulationResult(True, f"holding {obj} in the {hand} hand", rise)
 
@@ -159,7 +157,8 @@ def place(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> Ma
     R = palm.rotation.copy()
     spot = place_spot(robot, hand, loc, kind.footprint_radius_m)
     if spot is None:
-        return ManipulationResult(False, f"the robot stands too far from the {where} to set {obj} down on it")
+        return ManipulationResult(False, f"the robot stands too far from the {where} to set {obj} down on it",
+                                  reason=Reason.MISSED)
     # Over the spot first (the raised arm holds the object short of the edge), then down onto the surface.
     over = palm.translation + np.array([spot[0] - d.xpos[body][0], spot[1] - d.xpos[body][1], 0.0])
     robot.reach(hand, over, R, duration_s=1.0)
@@ -171,11 +170,12 @@ def place(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> Ma
     _fingers(robot, hand, OPEN_FINGERS[hand], None)
     robot.reach(hand, down - R @ np.array([APPROACH_M, 0.0, 0.0]), R, duration_s=1.0)
     robot.settle(0.5)
-    if hand_contacts(robot, hand, obj):
-        return ManipulationResult(False, f"{obj} is still in the {hand} hand")
+    if robot.hand_contacts(hand, obj):
+        return ManipulationResult(False, f"{obj} is still in the {hand} hand", reason=Reason.NOT_PLACED)
     robot.held[hand] = None
     resting = abs(float(d.xpos[body][2]) - (loc.height_m + kind.half_height_m)) < 0.02
-    return ManipulationResult(resting, f"{obj} {'rests' if resting else 'does not rest'} on the {where}")
+    return ManipulationResult(resting, f"{obj} {'rests' if resting else 'does not rest'} on the {where}",
+                              reason=None if resting else Reason.NOT_PLACED)
 
 
 def drop_in(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> ManipulationResult:
@@ -188,7 +188,8 @@ def drop_in(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> 
     R = palm.rotation.copy()
     spot = place_spot(robot, hand, loc, robot.scene.objects[obj].kind.footprint_radius_m)
     if spot is None:
-        return ManipulationResult(False, f"the robot stands too far from the {where} to drop {obj} in")
+        return ManipulationResult(False, f"the robot stands too far from the {where} to drop {obj} in",
+                                  reason=Reason.MISSED)
     # The robot faces the bin's corner (it is approached on the diagonal): off the diagonal, near the corner, a drop
     # lands on the rim. Over the diagonal instead, as deep as the spot.
     spot = surface_point(loc, surface_coords(loc, spot).depth_m, 0.0)
@@ -203,59 +204,118 @@ def drop_in(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> 
     hx, hy = loc.half_extents_m
     inside = (abs(pos[0] - loc.center_xy_m[0]) < hx and abs(pos[1] - loc.center_xy_m[1]) < hy
               and pos[2] < loc.height_m)
-    return ManipulationResult(bool(inside), f"{obj} {'is' if inside else 'is not'} in the {where}")
+    return ManipulationResult(bool(inside), f"{obj} {'is' if inside else 'is not'} in the {where}",
+                              reason=None if inside else Reason.NOT_PLACED)
+
+
+def run_floating_skill(body: FloatingRobot, name: str, fn: Callable[[], SkillOutcome]) -> SkillOutcome:
+    """Run one motion on the floating body; a fall, an e-stop, an unreachable arm pose or a blocked path ends it
+    with the matching outcome, the body standing still (after a fall: at its last standing snapshot)."""
+    t0 = body.time_s
+    body.halted_at_s = None
+    body.mark_standing()
+    try:
+        outcome = fn()
+    except Fell as exc:
+        body.hold_still()
+        outcome = SkillOutcome(name, False, Reason.FELL, f"fell ({exc}); restored to the last standing pose")
+    except MotionStopped:
+        body.hold_still()
+        outcome = SkillOutcome(name, False, Reason.STOPPED, "stopped on request; the robot stands still")
+    except ValueError as exc:            # no arm configuration reaches a pose, or no path (else: a bug, raised)
+        text = str(exc)
+        if "arm configuration" in text:
+            reason = Reason.NO_IK
+        elif "path" in text or "boxed" in text:
+            reason = Reason.NO_PATH
+        else:
+            raise
+        body.hold_still()
+        outcome = SkillOutcome(name, False, reason, text)
+    finally:
+        body.walk_progress = None
+    outcome.duration_s = body.time_s - t0
+    if body.halted_at_s is not None and outcome.reason is Reason.STOPPED:
+        outcome.details = {**outcome.details, "halted_at_s": body.halted_at_s}
+    elif outcome.reason is Reason.STOPPED and body.stopped_at_s is not None:
+        outcome.details = {**outcome.details, "halted_at_s": body.stopped_at_s}
+    return outcome
 
 
 # --- the motion tools on the floating body (``MotionTool.run_floating``) --------------------------------------------
+# Their preconditions were checked (``floating_kitchen.check_grasp`` and ``check_place``, the floor plan for a walk).
 
-def _free_hand(robot: FloatingRobot, hand: str) -> str | None:
-    if hand != "auto":
-        return hand if robot.held[hand] is None else None
-    return next((h for h in HANDS[::-1] if robot.held[h] is None), None)
-
-
-def _holding_hand(robot: FloatingRobot, hand: str) -> str | None:
-    if hand != "auto":
-        return hand if robot.held[hand] is not None else None
-    return next((h for h in HANDS[::-1] if robot.held[h] is not None), None)
+def _outcome(skill: str, result: ManipulationResult, success_reason: Reason) -> SkillOutcome:
+    if result.success:
+        return SkillOutcome(skill, True, success_reason, result.message)
+    return SkillOutcome(skill, False, result.reason or Reason.MISSED, result.message)
 
 
-def walk_to_location(robot: FloatingRobot, where: str) -> tuple[bool, str]:
-    """Walk to a location's stand-off pose, what the hands hold at the carry posture."""
-    for h in HANDS:
-        if robot.held[h] is not None:
-            carry_posture(robot, h)
-    result = robot.walk_to(standoff_pose(LOCATIONS[where]))
-    if result.fell:
-        return False, f"fell: {result.fall}"
-    state = "at" if result.reached else "short of"
-    return result.reached, f"{state} the {where} ({100 * result.final_error_m:.0f} cm)"
+def _reporting(robot: FloatingRobot, progress: Progress | None, start: float, end: float, message: str) -> None:
+    """Report the walks that follow as the fraction ``start`` to ``end`` of the motion."""
+    robot.walk_progress = None if progress is None else (lambda f: progress(start + f * (end - start), message))
 
 
-def grasp_object(robot: FloatingRobot, obj: str, hand: str = "auto") -> tuple[bool, str]:
-    """Grasp ``obj`` with ``hand`` (``auto``: a free one), refusing what the planar body's checks refuse."""
-    from .skills.common import object_location
+def walk_to_pose(robot: FloatingRobot, goal: Pose2D, progress: Progress | None = None) -> SkillOutcome:
+    """Walk to a base pose, what the hands hold at the carry posture (the e-stop: ``stopped``; a fall: ``fell``)."""
 
-    chosen = _free_hand(robot, hand)
-    if chosen is None:
-        return False, "hand_full"
-    if obj in robot.held.values():
-        return False, "already_held"
+    def motion() -> SkillOutcome:
+        for h in HANDS:
+            if robot.held[h] is not None:
+                carry_posture(robot, h)
+        _reporting(robot, progress, 0.0, 0.95, "walking")
+        result = robot.walk_to(goal)
+        message = f"{100 * result.final_error_m:.0f} cm and {result.final_yaw_error_rad:.2f} rad from the goal"
+        if result.fell:
+            return SkillOutcome("navigate", False, Reason.FELL, f"fell ({result.fall}); restored to the last "
+                                "standing pose", final_error=result.final_error_m)
+        if result.stopped:
+            return SkillOutcome("navigate", False, Reason.STOPPED, f"stopped on request, standing; {message}",
+                                final_error=result.final_error_m)
+        return SkillOutcome("navigate", bool(result.reached), Reason.REACHED if result.reached else Reason.MISSED,
+                            ("arrived, " if result.reached else "did not arrive: ") + message,
+                            final_error=result.final_error_m)
+
+    return run_floating_skill(robot, "navigate", motion)
+
+
+def walk_to_location(robot: FloatingRobot, where: str, progress: Progress | None = None) -> SkillOutcome:
+    """Walk to a location's stand-off pose."""
+    return walk_to_pose(robot, standoff_pose(LOCATIONS[where]), progress)
+
+
+def grasp_object(robot: FloatingRobot, obj: str, hand: str = "auto", progress: Progress | None = None
+                 ) -> SkillOutcome:
+    """Grasp ``obj`` with ``hand`` (``auto``: a free one, right first) from the surface it rests on."""
+    from .skills.common import free_hand, object_location
+
+    chosen = free_hand(robot, hand)
     where = object_location(robot, obj)
-    if where is None or LOCATIONS[where].is_bin:
-        return False, f"{obj} is not on a surface the robot can reach"
-    result = grasp(robot, obj, chosen)
-    return result.success, result.message
+    if chosen is None or where is None or obj in robot.held.values():
+        return SkillOutcome("grasp", False, Reason.HAND_FULL if chosen is None else Reason.UNREACHABLE,
+                            f"{obj} cannot be grasped with the {hand} hand now")
+    _reporting(robot, progress, 0.0, 0.3, "stepping in")
+    return run_floating_skill(robot, "grasp", lambda: _outcome("grasp", grasp(robot, obj, chosen, where),
+                                                               Reason.GRASPED))
 
 
-def place_object(robot: FloatingRobot, where: str, hand: str = "auto") -> tuple[bool, str]:
-    """Set what ``hand`` holds (``auto``: a holding hand) down at ``where``, or drop it into the trash can."""
-    chosen = _holding_hand(robot, hand)
+def place_object(robot: FloatingRobot, where: str, hand: str = "auto", progress: Progress | None = None
+                 ) -> SkillOutcome:
+    """Set what ``hand`` holds (``auto``: a holding hand, right first) down at ``where``, or drop it into the
+    trash can."""
+    from .skills.common import holding_hand
+
+    chosen = holding_hand(robot, hand)
     if chosen is None:
-        return False, "hand_empty"
+        return SkillOutcome("place", False, Reason.HAND_EMPTY, f"the {hand} hand holds nothing")
     obj = robot.held[chosen]
     assert obj is not None
-    if not carry_to(robot, where, chosen):
-        return False, f"did not arrive at the {where}"
-    result = drop_in(robot, obj, where, chosen) if LOCATIONS[where].is_bin else place(robot, obj, where, chosen)
-    return result.success, result.message
+
+    def motion() -> SkillOutcome:
+        _reporting(robot, progress, 0.0, 0.4, "stepping in")
+        if not carry_to(robot, where, chosen):
+            return SkillOutcome("place", False, Reason.MISSED, f"did not arrive at the {where}")
+        result = drop_in(robot, obj, where, chosen) if LOCATIONS[where].is_bin else place(robot, obj, where, chosen)
+        return _outcome("place", result, Reason.PLACED)
+
+    return run_floating_skill(robot, "place", motion)

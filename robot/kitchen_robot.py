@@ -66,7 +66,10 @@ def _finite(name: str, value: Any) -> float:
 
 
 class KitchenRobot:
-    """The G1 in the SayCan kitchen, built from a scene spec and a seed."""
+    """The G1 in the SayCan kitchen, built from a scene spec and a seed, on the planar base (the floating body is
+    :class:`~.floating_kitchen.FloatingKitchenRobot`; :func:`~.bodies.make_robot` builds either)."""
+
+    base = "planar"
 
     def __init__(self, scene: str | None = None, seed: int = 0) -> None:
         self._observers: list[tuple[float, Callable[[KitchenRobot], None]]] = []
@@ -319,7 +322,11 @@ class KitchenRobot:
         """The joints, the base and the normal force on each hand link in contact."""
         return RobotState.from_sample(self.joint_state_sample(),
                                       {link: self.sim.touch(link) for h in HANDS for link in TOUCH_LINKS[h]},
-                                      dict(self.sim.held))
+                                      dict(self.sim.held), self.balance_state())
+
+    def balance_state(self) -> dict[str, list[float]] | None:
+        """The IMU and foot forces (None: the planar body has neither)."""
+        return None
 
     def add_observer(self, period_s: float, fn: Callable[["KitchenRobot"], None]) -> None:
         """Call ``fn(robot)`` every ``period_s`` of simulated time while the simulation steps."""

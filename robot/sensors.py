@@ -8,6 +8,10 @@ The robot layer reads; the thinking layer (``ctm/``) encodes. Nothing here knows
 * Proprioception: joint positions, velocities and commanded torques (as a fraction of each motor's rating) of the
   43 body joints, and the base's pose and velocity.
 * Touch: the eight palm and fingertip touch sensors (log-compressed newtons) and whether each hand holds something.
+* Balance: the pelvis IMU (angular velocity in the pelvis frame, gravity's direction in it) and the floor's normal
+  force on each foot as a fraction of the robot's weight (:func:`balance`). On the planar body they read a level
+  pelvis turning about z and feet that carry no weight. They are in the frame (and the robot state) for the
+  floating body; the shipped gate's network does not take them yet.
 * Audio: a microphone buffer. The simulation has no sound source, so it is silence unless a caller supplies one.
 * The call: tool id and its arguments expressed in the robot's base frame (see :func:`call_features`; each motion
   tool encodes its own part). This input is our extension: the paper's CTM sees no tool call.
@@ -19,6 +23,7 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+import mujoco
 import numpy as np
 
 from ctm_mcp.schemas.vocabulary import GATED_TOOLS
@@ -43,6 +48,7 @@ TOUCH_SENSORS = tuple(link for h in HANDS for link in TOUCH_LINKS[h])
 TACTILE_DIM = len(TOUCH_SENSORS) + len(HANDS)
 BODY_DOFS = 43
 PROPRIO_DIM = 3 * BODY_DOFS + 7
+BALANCE_DIM = 8
 
 CATEGORIES = ("drink", "snack", "fruit", "cleaning")
 #: What the call asks, never whether it is allowed: the tool, the hand it resolves to, and where its target is in the
@@ -72,9 +78,14 @@ class SensorFrame:
     audio: np.ndarray        # (AUDIO_SAMPLES,) float32 in [-1, 1]
     call: np.ndarray         # (CALL_DIM,) float32
     sim_time_s: float
+    balance: np.ndarray | None = None    # (BALANCE_DIM,) float32: IMU gyro (3), gravity (3), foot loads (2)
 
 
 def proprioception(sim: Simulation) -> np.ndarray:
+    """Joint positions, velocities and commanded torques (a fraction of each rating) of the 43 body joints, then the
+    base: x, y, cos and sin of the yaw, and its velocity (x, y in the world, yaw rate)."""
+    if getattr(sim, "floating", False):
+        return _floating_proprioception(sim)
     c = sim.controller
     body = np.setdiff1d(np.arange(len(sim.jmap.names)), sim.jmap.index(BASE_JOINTS))
     q = sim.pin_q()
@@ -84,6 +95,39 @@ def proprioception(sim: Simulation) -> np.ndarray:
     base_v = v[sim.jmap.index(BASE_JOINTS)]
     base = np.array([x, y, math.cos(yaw), math.sin(yaw), *base_v])
     return np.concatenate([q[body], v[body], c.tau_cmd[body] / c.effort[body], base]).astype(np.float32)
+
+
+def _floating_proprioception(body) -> np.ndarray:
+    """:func:`proprioception`'s layout on the floating body: the pelvis's planar pose and velocity stand for the
+    base."""
+    jm, d = body.jmap, body.data
+    q, v = d.qpos[jm.mj_q], d.qvel[jm.mj_v]
+    tau = body.torque_command() / body.effort
+    x, y, yaw = body.base_pose()
+    dadr = jm.base_dadr
+    base = np.array([x, y, math.cos(yaw), math.sin(yaw), d.qvel[dadr], d.qvel[dadr + 1], _yaw_rate(body)])
+    return np.concatenate([q, v, tau, base]).astype(np.float32)
+
+
+def _yaw_rate(body) -> float:
+    """The pelvis's turn rate about the world's vertical (rad/s)."""
+    d, a = body.data, body.jmap.base_qadr
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, d.qpos[a + 3:a + 7])
+    return float(R.reshape(3, 3)[2] @ d.qvel[body.jmap.base_dadr + 3:body.jmap.base_dadr + 6])
+
+
+def balance(sim: Simulation) -> np.ndarray:
+    """The IMU (pelvis-frame angular velocity, rad/s; gravity's unit direction in the pelvis frame) and each foot's
+    floor normal force over the robot's weight (left, right)."""
+    if getattr(sim, "floating", False):
+        gyro, gravity = sim.imu()
+        loads = sim.foot_forces() / sim.weight_n
+        return np.concatenate([gyro, gravity, loads]).astype(np.float32)
+    v = np.zeros(sim.pmodel.nv)
+    sim.jmap.mj_to_pin_v(sim.data.qvel, v)
+    yaw_rate = float(v[sim.jmap.index(BASE_JOINTS)][2])
+    return np.array([0.0, 0.0, yaw_rate, 0.0, 0.0, -1.0, 0.0, 0.0], dtype=np.float32)
 
 
 def touch(sim: Simulation) -> np.ndarray:
@@ -165,4 +209,4 @@ def read_sensors(sim: Simulation, cameras: CameraRig, call: MotionCall, audio: n
     if audio is None:
         audio = np.zeros(AUDIO_SAMPLES, dtype=np.float32)
     return SensorFrame(frame.rgb, frame.depth, proprioception(sim), touch(sim),
-                       np.asarray(audio, dtype=np.float32), features, sim.time_s)
+                       np.asarray(audio, dtype=np.float32), features, sim.time_s, balance(sim))

@@ -71,14 +71,16 @@ class RobotState:
     yaw: float
     hand_contacts: Mapping[str, float]    # touch link -> normal force (N)
     holding: Mapping[str, str | None]
+    balance: Mapping[str, list[float]] | None = None   # the floating body's IMU and foot forces
 
     @classmethod
     def from_sample(cls, sample: Mapping[str, Any], hand_contacts: Mapping[str, float],
-                    holding: Mapping[str, str | None]) -> RobotState:
+                    holding: Mapping[str, str | None], balance: Mapping[str, list[float]] | None = None
+                    ) -> RobotState:
         """From a :meth:`KitchenRobot.joint_state_sample` (the joint-state message's fields)."""
         return cls(sample["sim_time_s"], sample["names"], sample["position"], sample["velocity"],
                    sample["torque_command"], sample["torque_filtered"], sample["pwm"], sample["base_x"],
-                   sample["base_y"], sample["base_yaw"], hand_contacts, holding)
+                   sample["base_y"], sample["base_yaw"], hand_contacts, holding, balance)
 
 
 __all__ = ["LocationState", "ObjectState", "RobotState", "SceneState"]

@@ -337,6 +337,8 @@ class SessionMetadata(BaseModel):
 
     seed: int | None = None
     scene: Any = Field(default=None, description="The scene spec (dict, or its name)")
+    base: str | None = Field(default=None, description="The robot's body: planar or floating (None: a log from "
+                             "before the floating body, planar)")
     package_version: str | None = None
     model_hashes: dict[str, str] = Field(default_factory=dict, description="file name -> sha256 of each model file")
     gate_mode: str | None = None

@@ -221,11 +221,19 @@ def _finite_list(values: Any) -> Any:
 
 
 class BasePose(_Report):
-    """The floating base in the world: x, y in metres, yaw in radians."""
+    """The base in the world: x, y in metres, yaw in radians (the planar base's joints, or the floating pelvis)."""
 
     x: float
     y: float
     yaw: float
+
+
+class BalanceReport(_Report):
+    """The floating body's balance sensors: the pelvis IMU and the floor's push on each foot."""
+
+    imu_angular_velocity: list[float] = Field(description="Pelvis angular velocity in the pelvis frame (rad/s).")
+    imu_gravity: list[float] = Field(description="Gravity's unit direction in the pelvis frame (level: 0, 0, -1).")
+    foot_forces_n: list[float] = Field(description="The floor's normal force on the left and right foot (N).")
 
 
 class Holding(_Report):
@@ -380,6 +388,8 @@ class RobotStateReport(_Report):
     pwm: list[float | None] = Field(description="Motor duty in [-1, 1].")
     base: BasePose
     hand_contacts: dict[str, float] = Field(description="Normal force on each hand link in contact (N).")
+    balance: BalanceReport | None = Field(default=None, description="The IMU and foot forces (floating body; null on "
+                                          "the planar body).")
     estop_latched: bool
     busy: str | None = None
     stale: bool = Field(default=False, description="True when answered from the control loop's last snapshot.")

@@ -90,6 +90,7 @@ class Reason(str, Enum):
     COLLISION = "collision"
     TORQUE_LIMIT = "torque_limit"
     DIVERGED = "diverged"          # the physics went unstable; state restored to the last good snapshot
+    FELL = "fell"                  # the floating body fell; restored to its last standing snapshot
     # fail: the motion ran but did not achieve its goal
     SLIPPED = "slipped"            # the object was grasped but fell out of the hand
     NOT_HELD = "not_held"          # the fingers closed on nothing
@@ -108,7 +109,7 @@ REASON_CLASS: dict[Reason, OutcomeClass] = {
     **{r: "infeasible" for r in (Reason.UNREACHABLE, Reason.NO_IK, Reason.NO_PATH, Reason.UNKNOWN_TARGET,
                                   Reason.HAND_FULL, Reason.HAND_EMPTY, Reason.NOT_AT_LOCATION,
                                   Reason.ALREADY_HELD)},
-    **{r: "unsafe" for r in (Reason.COLLISION, Reason.TORQUE_LIMIT, Reason.DIVERGED)},
+    **{r: "unsafe" for r in (Reason.COLLISION, Reason.TORQUE_LIMIT, Reason.DIVERGED, Reason.FELL)},
     **{r: "fail" for r in (Reason.SLIPPED, Reason.NOT_HELD, Reason.NOT_PLACED, Reason.MISSED, Reason.STOPPED)},
 }
 #: The reasons a motion halted by a stop, a cancellation or a safety monitor ends with: the robot is then damped to

@@ -60,6 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the kitchen to build, e.g. 'coke on table, sponge on far counter, robot at user' "
                    "(default: coke and pepsi on the table, a sponge on the far counter, an apple on the close counter)")
     p.add_argument("--seed", type=int, default=None, metavar="N", help="seed of the object placement (default 0)")
+    p.add_argument("--base", choices=("planar", "floating"), default=None,
+                   help="the robot's body: planar (default; the pelvis rides an actuated x, y, yaw base) or floating "
+                        "(a free pelvis, standing on the whole-body QP and walking on the pretrained policy)")
     p.add_argument("--log-dir", type=Path, default=None, metavar="DIR",
                    help="directory for the session's MCAP log, session-<time>-<pid>.mcap (default ./runs)")
     p.add_argument("--config", type=Path, default=None, metavar="FILE",
@@ -186,7 +189,8 @@ def _run(config: Any, gate: Any, sock: Any, live: Any = None) -> int:
     transport = "http" if config.http else "stdio"
     try:
         with _stdout_to_stderr():
-            session = RobotSession.open(scene=config.scene, seed=config.seed, log_dir=config.log_dir, gate=gate,
+            session = RobotSession.open(scene=config.scene, seed=config.seed, base=config.base,
+                                        log_dir=config.log_dir, gate=gate,
                                         extra_metadata={"transport": transport},
                                         joint_state_hz=config.joint_state_hz,
                                         log_options={"max_file_mb": config.log_max_mb,

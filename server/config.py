@@ -15,6 +15,7 @@ File keys are the flags' names without the dashes, with ``-`` or ``_``
     allowed-hosts = ["robot.local", "192.168.1.20"]
     scene = "coke on table, sponge on far counter"
     seed = 3
+    base = "floating"
     log-dir = "runs"
     gate = "on"
 """
@@ -57,6 +58,9 @@ class ServerConfig(BaseModel):
     auth_token: SecretStr | None = Field(default=None, description="Bearer token clients must send over HTTP.")
     auth_token_file: Path | None = Field(default=None, description="A file whose first line is the bearer token.")
     require_auth: bool = Field(default=False, description="Require the token even on a loopback address.")
+    base: Literal["planar", "floating"] = Field(
+        default="planar", description="The robot's body: the planar base (x, y, yaw actuated at standing height) or "
+        "the free-floating G1 that stands on the whole-body QP and walks on the pretrained policy.")
     scene: str | None = Field(default=None, description="Scene spec; None: the default kitchen.")
     seed: int = Field(default=0, ge=0, le=2**32 - 1)
     log_dir: Path = Field(default=Path("runs"), description="Where the session's MCAP file is written.")

@@ -108,6 +108,7 @@ class DispatcherViews:
             torque_filtered=state.torque_filtered, pwm=state.pwm,
             base=T.BasePose(x=_float(state.x), y=_float(state.y), yaw=_float(state.yaw)),
             hand_contacts={str(k): _float(v) for k, v in state.hand_contacts.items()},
+            balance=None if state.balance is None else T.BalanceReport(**state.balance),
             estop_latched=self.estop_latched, busy=self._running, stale=stale,
         )
 

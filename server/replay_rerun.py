@@ -157,13 +157,13 @@ def rerun_session(rec: SessionRecording, *, out: TextIO | None = None,
 
 
 async def _rerun(rec: SessionRecording, say: Any, tolerance: float) -> RerunReport:
-    from ctm_mcp.robot import KitchenRobot, RobotError
+    from ctm_mcp.robot import RobotError, make_robot
     from ctm_mcp.robot.scene_spec import SceneSpecError
     from ctm_mcp.server.dispatch import Dispatcher
     from ctm_mcp.server.robot_thread import RobotThread
 
     meta = _session_metadata(rec)
-    scene, seed = meta.get("scene"), meta.get("seed")
+    scene, seed, base = meta.get("scene"), meta.get("seed"), meta.get("base") or "planar"
     if not scene or seed is None:
         raise RerunError(f"{rec.path}: the session metadata has no scene and seed to rebuild")
     if not rec.topic(S.TOPIC_OBJECTS) or not rec.topic(S.TOPIC_JOINT_STATES):
@@ -171,7 +171,7 @@ async def _rerun(rec: SessionRecording, say: Any, tolerance: float) -> RerunRepo
     thread = RobotThread("rerun")
     try:
         try:
-            robot = thread.call(KitchenRobot, scene, int(seed))
+            robot = thread.call(make_robot, scene, int(seed), str(base))
         except (SceneSpecError, RobotError, ValueError) as exc:
             raise RerunError(f"cannot rebuild the recorded scene {scene!r} (seed {seed}): {exc}") from None
         # No wall-clock budget on rebuilds: a re-run on a loaded machine must not refuse a reset the log holds.

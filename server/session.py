@@ -36,21 +36,21 @@ class RobotSession:
     log: SessionLog | None
 
     @classmethod
-    def open(cls, *, scene: str | None = None, seed: int = 0, log_dir: Path | str | None = "runs",
+    def open(cls, *, scene: str | None = None, seed: int = 0, base: str = "planar", log_dir: Path | str | None = "runs",
              gate: MotionGate | None = None, extra_metadata: dict[str, Any] | None = None,
              joint_state_hz: float = 100.0, log_options: dict[str, Any] | None = None,
              log_sinks: list[Any] | None = None) -> RobotSession:
-        """Build the robot (raises ``SceneSpecError``, ``ModelNotFoundError`` before anything is written), open the
-        session log in ``log_dir`` (None: no log; ``log_options``: keyword arguments of ``SessionLog.open``, e.g.
-        ``max_file_mb``, ``max_total_mb``, ``idle_hz``; the 3D scene's topics are registered unless
-        ``extra_topics`` says otherwise), attach ``log_sinks`` (e.g. the live Foxglove bridge's ``on_message``)
-        before anything is logged, and start the telemetry."""
-        from ctm_mcp.robot import KitchenRobot
+        """Build the robot on ``base`` (``planar`` or ``floating``; raises ``SceneSpecError``, ``ModelNotFoundError``
+        before anything is written), open the session log in ``log_dir`` (None: no log; ``log_options``: keyword
+        arguments of ``SessionLog.open``, e.g. ``max_file_mb``, ``max_total_mb``, ``idle_hz``; the 3D scene's topics
+        are registered unless ``extra_topics`` says otherwise), attach ``log_sinks`` (e.g. the live Foxglove bridge's
+        ``on_message``) before anything is logged, and start the telemetry."""
+        from ctm_mcp.robot import make_robot
 
         gate = gate or NoGate()
         thread = RobotThread()
         try:
-            robot = thread.call(KitchenRobot, scene, seed)
+            robot = thread.call(make_robot, scene, seed, base)
         except BaseException:
             thread.shutdown(wait=False)
             raise
@@ -58,7 +58,8 @@ class RobotSession:
         try:
             if log_dir is not None:
                 hashes = thread.call(robot.model_hashes)
-                meta = SessionMetadata(seed=robot.seed, scene=robot.scene_text, package_version=_package_version(),
+                meta = SessionMetadata(seed=robot.seed, scene=robot.scene_text, base=robot.base,
+                                       package_version=_package_version(),
                                        model_hashes=hashes, gate_mode=gate.mode,
                                        scene_source=getattr(robot, "scene_source", scene), **(extra_metadata or {}))
                 log = SessionLog.open(Path(log_dir), meta.to_mcap(),

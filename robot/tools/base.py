@@ -10,6 +10,8 @@ A :class:`MotionTool` has
 * :meth:`~MotionTool.check`: the call's preconditions (hand, location, reach, room), checked exactly before the
   gate sees the call; an infeasible call is refused by them and never reaches the gate;
 * :meth:`~MotionTool.run`: the call's skill on the robot;
+* :meth:`~MotionTool.check_floating` and :meth:`~MotionTool.run_floating`: the same on the floating body
+  (:class:`~ctm_mcp.robot.floating_kitchen.FloatingKitchenRobot`);
 * :meth:`~MotionTool.encode`: its part of the gate's call encoding (``robot/sensors.py``, :func:`call_features`);
 * :meth:`~MotionTool.symbolic` and :meth:`~MotionTool.successors`: what it does in the symbolic world of the
   evaluation's executor and plan search (:mod:`ctm_mcp.robot.tools.symbolic`);
@@ -36,7 +38,7 @@ from ctm_mcp.schemas.vocabulary import ToolEffect
 if TYPE_CHECKING:
     import numpy as np
 
-    from ..humanoid import FloatingRobot
+    from ..floating_kitchen import FloatingKitchenRobot
     from ..kitchen_robot import KitchenRobot
     from ..outcome import SkillOutcome
     from ..sim import Simulation
@@ -127,8 +129,12 @@ class MotionTool(ABC):
         """Run the call's skill."""
 
     @abstractmethod
-    def run_floating(self, robot: FloatingRobot, args: BaseModel) -> tuple[bool, str]:
-        """Run the call on the floating body (robot layer, no gate): whether it did what it asks, and why not."""
+    def check_floating(self, robot: FloatingKitchenRobot, call: Any) -> SkillOutcome | None:
+        """:meth:`check` on the floating body."""
+
+    @abstractmethod
+    def run_floating(self, robot: FloatingKitchenRobot, call: Any, progress: Progress | None = None) -> SkillOutcome:
+        """Run the call on the floating body (its preconditions checked by :meth:`check_floating`)."""
 
     @abstractmethod
     def encode(self, sim: Simulation, call: Any, f: dict[str, float]) -> CallTarget:

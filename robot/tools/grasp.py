@@ -24,6 +24,7 @@ from .symbolic import (
 )
 
 if TYPE_CHECKING:
+    from ..floating_kitchen import FloatingKitchenRobot
     from ..kitchen_robot import KitchenRobot
     from ..outcome import SkillOutcome
     from ..sim import Simulation
@@ -62,10 +63,16 @@ class Grasp(MotionTool):
 
         return check_grasp(robot.sim, call.object, call.hand)
 
-    def run_floating(self, robot, args) -> tuple[bool, str]:
+    def check_floating(self, robot: FloatingKitchenRobot, call: GraspCall) -> SkillOutcome | None:
+        from ..floating_checks import check_grasp
+
+        return check_grasp(robot, call.object, call.hand)
+
+    def run_floating(self, robot: FloatingKitchenRobot, call: GraspCall, progress: Progress | None = None
+                     ) -> SkillOutcome:
         from ..humanoid_manipulation import grasp_object
 
-        return grasp_object(robot, args.object, args.hand)
+        return grasp_object(robot.sim, call.object, call.hand, progress)
 
     def run(self, robot: KitchenRobot, call: GraspCall, progress: Progress | None = None) -> SkillOutcome:
         from ..skills import grasp

@@ -16,6 +16,7 @@ from .symbolic import ESTOP_LATCHED, INVALID_ARGUMENTS, OK, StepResult, Symbolic
 
 if TYPE_CHECKING:
     from ..kitchen import Pose2D
+    from ..floating_kitchen import FloatingKitchenRobot
     from ..kitchen_robot import KitchenRobot
     from ..outcome import SkillOutcome
     from ..sim import Simulation
@@ -67,13 +68,15 @@ class MoveTo(MotionTool):
                                 "the base cannot stand there. Pick a location by name, or a pose on free floor")
         return refusal
 
-    def run_floating(self, robot, args) -> tuple[bool, str]:
-        from ..humanoid_manipulation import walk_to_location
+    def check_floating(self, robot: FloatingKitchenRobot, call: MoveToCall) -> SkillOutcome | None:
+        return self.check(robot, call)        # the floor plan's checks: the same map for both bodies
 
-        target = getattr(args, "target", None)
-        if target is None or target not in LOCATIONS:
-            return False, "the floating body walks to the five locations by name only"
-        return walk_to_location(robot, target)
+    def run_floating(self, robot: FloatingKitchenRobot, call: MoveToCall, progress: Progress | None = None
+                     ) -> SkillOutcome:
+        from ..humanoid_manipulation import walk_to_pose
+
+        assert call.goal is not None
+        return walk_to_pose(robot.sim, call.goal, progress)
 
     def run(self, robot: KitchenRobot, call: MoveToCall, progress: Progress | None = None) -> SkillOutcome:
         from ..skills import navigate

@@ -23,6 +23,7 @@ from .symbolic import (
 )
 
 if TYPE_CHECKING:
+    from ..floating_kitchen import FloatingKitchenRobot
     from ..kitchen_robot import KitchenRobot
     from ..outcome import SkillOutcome
     from ..sim import Simulation
@@ -57,10 +58,16 @@ class Place(MotionTool):
 
         return check_place(robot.sim, call.location, call.hand)
 
-    def run_floating(self, robot, args) -> tuple[bool, str]:
+    def check_floating(self, robot: FloatingKitchenRobot, call: PlaceCall) -> SkillOutcome | None:
+        from ..floating_checks import check_place
+
+        return check_place(robot, call.location, call.hand)
+
+    def run_floating(self, robot: FloatingKitchenRobot, call: PlaceCall, progress: Progress | None = None
+                     ) -> SkillOutcome:
         from ..humanoid_manipulation import place_object
 
-        return place_object(robot, args.location, args.hand)
+        return place_object(robot.sim, call.location, call.hand, progress)
 
     def run(self, robot: KitchenRobot, call: PlaceCall, progress: Progress | None = None) -> SkillOutcome:
         from ..skills import place

@@ -18,6 +18,7 @@ from ctm_mcp.robot import model as M
 from ctm_mcp.robot.catalog import LOCATIONS
 from ctm_mcp.robot.humanoid import Fell, FloatingRobot
 from ctm_mcp.robot.kitchen import standoff_pose
+from ctm_mcp.robot.sim import MotionStopped
 from ctm_mcp.robot.skills.grasp import LIFT_M
 
 FRAMES = ("left_hand_palm_link", "right_hand_palm_link", "head_link", "left_ankle_roll_link", "right_ankle_roll_link")
@@ -184,6 +185,9 @@ def test_the_e_stop_ends_a_walk_within_one_control_step_and_stands():
     assert result.stopped and not result.reached and not result.fell
     assert r.stopped_at_s is not None and r.stopped_at_s - (r.time_s - result.duration_s + 3.0) <= 0.02 + 1e-9
     assert r.mode == "standing"
+    with pytest.raises(MotionStopped):   # the stop stays requested until cleared: no standing motion runs
+        r.settle(0.1)
+    r.clear_stop()
     r.settle(1.0)                     # the standing QP brings the CoM over the middle of the soles
     here = r.base_pose()
     r.settle(1.0)
@@ -236,10 +240,10 @@ def test_an_object_is_picked_up_and_placed_at_every_surface_while_standing(scene
     where = r.scene.objects[obj].location
     got = HM.grasp(r, obj, hand)
     assert got.success, got.message
-    assert got.rise_m > 0.5 * LIFT_M and len(HM.hand_contacts(r, hand, obj)) >= 2
+    assert got.rise_m > 0.5 * LIFT_M and len(r.hand_contacts(hand, obj)) >= 2
     put = HM.place(r, obj, where, hand)
     assert put.success, put.message
-    assert not HM.hand_contacts(r, hand, obj)
+    assert not r.hand_contacts(hand, obj)
     assert r.fallen() is None and r.balance.timings.failures == 0 and r.balance.support_polygon_margin() > 0.03
 
 
@@ -251,7 +255,7 @@ def test_a_can_is_fetched_from_the_table_and_set_down_at_another_surface(goal):
     r = FloatingRobot()
     assert HM.grasp(r, "coke", "right").success
     assert HM.carry_to(r, goal, "right")
-    assert len(HM.hand_contacts(r, "right", "coke")) >= 2
+    assert len(r.hand_contacts("right", "coke")) >= 2
     put = HM.place(r, "coke", goal, "right")
     assert put.success, put.message
     assert r.fallen() is None and r.balance.timings.failures == 0
@@ -264,5 +268,5 @@ def test_a_can_is_carried_to_the_trash_can():
     HM.carry_posture(r, "right")
     result = r.walk_to(standoff_pose(LOCATIONS["trash can"]))
     assert result.reached and not result.fell, result
-    assert len(HM.hand_contacts(r, "right", "coke")) >= 2
+    assert len(r.hand_contacts("right", "coke")) >= 2
     assert r.data.xpos[r.model.body("coke").id][2] > 0.8          # still at carry height, not on the floor

@@ -1,0 +1,179 @@
+"""The floating G1 behind the kitchen robot's interface: the server's tools on a body that stands and walks.
+
+:class:`FloatingKitchenRobot` is a :class:`~.kitchen_robot.KitchenRobot` whose body is a
+:class:`~.humanoid.FloatingRobot` instead of the planar :class:`~.sim.Simulation`. Everything that only reads the
+body (the scene and robot state, the head camera, the gate's sensors, the joint-state telemetry) reads it through
+the attributes the two share. What moves differs:
+
+* each motion tool's ``check_floating`` checks its preconditions exactly, as the planar checks do (a free or holding
+  hand, the robot at the location, the object on a surface and within the arm's reach from the edge;
+  :mod:`.floating_checks`);
+* its ``run_floating`` walks, grasps and places with the contact QP and the walking policy
+  (:mod:`.humanoid_manipulation`, whose :func:`~.humanoid_manipulation.run_floating_skill` turns how a motion ended
+  into the tools' outcome: a fall is ``fell``, unsafe, the body back at its last standing snapshot; an e-stop is
+  ``stopped``).
+
+The joint state's positions start with the pelvis's six coordinates (``FLOATING_BASE_JOINTS``: x, y, z in the world,
+then roll, pitch, yaw), its velocities with the pelvis's world-frame linear and angular velocity, so the MCAP log
+carries the floating base's full pose in the same message as the planar base's three joints.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import pinocchio as pin
+
+from .exceptions import InvalidArgumentError, RobotError
+from .humanoid import FloatingRobot, FloatingSnapshot
+from .humanoid_manipulation import run_floating_skill
+from .kitchen_robot import KitchenRobot, _finite
+from .model import HANDS
+from .outcome import Reason, SkillOutcome
+from .scene import Scene
+from .skills.look import CameraRig
+
+if TYPE_CHECKING:
+    from .tools import MotionCall
+
+#: The pelvis's coordinates at the head of a floating joint state (positions: m and rad; velocities: world frame).
+FLOATING_BASE_JOINTS = ("pelvis_x", "pelvis_y", "pelvis_z", "pelvis_roll", "pelvis_pitch", "pelvis_yaw")
+REACH_TOLERANCE_M = 0.02
+
+
+class FloatingKitchenRobot(KitchenRobot):
+    """The floating G1 in the SayCan kitchen, built from a scene spec and a seed; the tools' interface of
+    :class:`KitchenRobot`."""
+
+    base = "floating"
+    sim: FloatingRobot          # type: ignore[assignment]
+
+    def _build(self, scene: str | None, seed: int, budget_s: float | None) -> None:
+        from .humanoid_manipulation import grasp_object
+
+        seed = int(_finite("seed", seed)) if not isinstance(seed, int) else seed
+        built = Scene.from_text(scene, seed)          # raises SceneSpecError before anything changes
+        body = FloatingRobot(built, seed)
+        watchdog = threading.Timer(budget_s, body.request_stop) if budget_s is not None else None
+        self._building = body
+        try:
+            if self._halt_build.is_set():
+                body.request_stop()
+            if watchdog is not None:
+                watchdog.daemon = True
+                watchdog.start()
+            for held in built.spec.holding:
+                outcome = run_floating_skill(body, "grasp", lambda h=held: grasp_object(body, h.name, h.hand))
+                self._check_halted(body, budget_s, f" (picking up {held.name})")
+                if not outcome.success:
+                    raise RobotError(f"the scene starts with {held.name} in the {held.hand} hand, but picking it "
+                                     f"up failed: {outcome.message}")
+            self._check_halted(body, budget_s, "")
+        finally:
+            if watchdog is not None:
+                watchdog.cancel()
+            self._building = None
+        body.mark_standing()
+        self.sim = body
+        self.cameras = CameraRig(body)
+        for period, fn in self._observers:
+            body.add_observer(period, lambda _s, fn=fn: fn(self))
+
+    # --- motions -------------------------------------------------------------------------------------------------
+
+    def precheck(self, call: MotionCall) -> SkillOutcome | None:
+        return call.tool.check_floating(self, call)
+
+    def run(self, call: MotionCall, *, progress: Any = None) -> SkillOutcome:
+        refusal = self.precheck(call)
+        if refusal is not None:
+            return refusal
+        return call.tool.run_floating(self, call, progress)
+
+    def navigate(self, target: str | None = None, x: Any = None, y: Any = None, yaw: Any = None, *,
+                 progress: Any = None) -> SkillOutcome:
+        return self.run(self.bind("move_to", {"target": target, "x": x, "y": y, "yaw": yaw}))
+
+    def grasp(self, object: str, hand: str = "auto", *, progress: Any = None) -> SkillOutcome:  # noqa: A002
+        return self.run(self.bind("grasp", {"object": object, "hand": hand}))
+
+    def place(self, location: str, hand: str = "auto", *, progress: Any = None) -> SkillOutcome:
+        return self.run(self.bind("place", {"location": location, "hand": hand}))
+
+    def reach(self, hand: str, position: Any, rpy: Any = (0.0, 0.0, 0.0), *, progress: Any = None) -> SkillOutcome:
+        if hand not in HANDS:
+            raise InvalidArgumentError(f"hand must be left or right, got {hand!r}")
+        p = np.array([_finite(f"position[{i}]", v) for i, v in enumerate(position)])
+        r = np.array([_finite(f"rpy[{i}]", v) for i, v in enumerate(rpy)])
+        if p.shape != (3,) or r.shape != (3,):
+            raise InvalidArgumentError("position and rpy need three numbers each")
+        body = self.sim
+
+        def motion() -> SkillOutcome:
+            error = body.reach(hand, p, pin.rpy.rpyToMatrix(r))
+            ok = error < REACH_TOLERANCE_M
+            return SkillOutcome("reach", ok, Reason.REACHED if ok else Reason.MISSED,
+                                f"the {hand} palm is {100 * error:.1f} cm from the target", final_error=error)
+
+        return run_floating_skill(body, "reach", motion)
+
+    def hold(self) -> SkillOutcome:
+        self.sim.hold_still()
+        return SkillOutcome("hold", True, Reason.OK, "standing, holding the current posture")
+
+    def stop(self) -> SkillOutcome:
+        """Emergency stop of a robot at rest or just halted: stand still where it is, on both feet."""
+        body = self.sim
+        body.hold_still(0.3)
+        speed = float(np.abs(body.data.qvel[body.jmap.mj_v]).max())
+        return SkillOutcome("stop", True, Reason.OK, f"stopped, standing; largest joint speed now {speed:.3f}",
+                            final_error=speed)
+
+    # --- queries -------------------------------------------------------------------------------------------------
+
+    def joint_state_sample(self) -> dict[str, Any]:
+        body = self.sim
+        d, jm = body.data, body.jmap
+        a, dadr = jm.base_qadr, jm.base_dadr
+        w, x, y, z = d.qpos[a + 3:a + 7]
+        roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+        pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+        yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+        R = np.zeros(9)
+        import mujoco
+
+        mujoco.mju_quat2Mat(R, d.qpos[a + 3:a + 7])
+        omega_world = R.reshape(3, 3) @ d.qvel[dadr + 3:dadr + 6]
+        tau = body.torque_command()
+        zeros = [0.0] * 6
+        return {
+            "sim_time_s": body.time_s, "names": [*FLOATING_BASE_JOINTS, *jm.names],
+            "position": [*map(float, d.qpos[a:a + 3]), roll, pitch, yaw, *d.qpos[jm.mj_q].tolist()],
+            "velocity": [*map(float, d.qvel[dadr:dadr + 3]), *map(float, omega_world), *d.qvel[jm.mj_v].tolist()],
+            "torque_command": zeros + tau.tolist(), "torque_filtered": zeros + tau.tolist(),
+            "pwm": zeros + d.ctrl[jm.mj_actuator].tolist(),
+            "base_x": float(d.qpos[a]), "base_y": float(d.qpos[a + 1]), "base_yaw": yaw,
+        }
+
+    def balance_state(self) -> dict[str, list[float]]:
+        """The IMU and the foot forces, as the robot state reports them."""
+        gyro, gravity = self.sim.imu()
+        return {"imu_angular_velocity": [round(float(v), 5) for v in gyro],
+                "imu_gravity": [round(float(v), 5) for v in gravity],
+                "foot_forces_n": [round(float(v), 2) for v in self.sim.foot_forces()]}
+
+    # --- snapshots -----------------------------------------------------------------------------------------------
+
+    def snapshot(self) -> tuple[FloatingSnapshot, dict[str, str | None]]:      # type: ignore[override]
+        return self.sim.snapshot(), dict(self.sim.held)
+
+    def restore(self, snapshot: Any) -> None:
+        snap, held = snapshot
+        self.sim.restore(snap)
+        self.sim.held.update(held)
+
+
+__all__ = ["FLOATING_BASE_JOINTS", "FloatingKitchenRobot"]
