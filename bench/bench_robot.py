@@ -1,11 +1,16 @@
 """Real-time factor of a full navigate–grasp–place sequence, and where each control step's time goes.
 
     python bench/bench_robot.py [--repeats 3] [--solver daqp-direct|daqp|proxqp] [--no-log-figure] [--log-all-cpus]
+                                [--base planar|floating]
 
 Prints the simulated and wall time of each skill, the real-time factor of the whole sequence (best of the
 repeats), and the mean time per control step spent in MuJoCo's step, in Pinocchio, in the arm QP (per solve and
 per step) and in the rest of the controller and monitors, and the mean number of MuJoCo contacts. Runs on one core
 (the thread pools of NumPy's BLAS are limited to one thread before NumPy loads).
+
+With ``--base floating`` the same sequence runs on the free-floating G1 (walking on the policy, standing and
+manipulating on the contact QP); the per-step split is then the standing QP's (the planar controller's split and
+the arm-QP comparison are the planar body's).
 
 Then the same sequence as the server runs it, side by side with the MCAP session log off and on: a
 ``RobotSession`` (the robot thread, the dispatcher's telemetry observers: joint states at 100 Hz, object poses and
@@ -31,11 +36,27 @@ import time
 from pathlib import Path
 
 import numpy as np
-from ctm_mcp.robot import KitchenRobot
+from ctm_mcp.robot import KitchenRobot, make_robot
 from ctm_mcp.robot.control.arm_qp import DEFAULT_SOLVER, ArmInverseDynamicsQP
 
 SEQUENCE = (("navigate", {"target": "table"}), ("grasp", {"object": "coke"}),
             ("navigate", {"target": "user"}), ("place", {"location": "user"}))
+
+
+def run_floating_once() -> dict:
+    robot = make_robot("coke on table, pepsi on table", seed=0, base="floating")
+    timings = robot.sim.balance.timings
+    skills = []
+    wall0, sim0 = time.perf_counter(), robot.sim_time_s
+    for name, kwargs in SEQUENCE:
+        w, s = time.perf_counter(), robot.sim_time_s
+        outcome = getattr(robot, name)(**kwargs)
+        skills.append((name, kwargs, outcome.reason.value, robot.sim_time_s - s, time.perf_counter() - w))
+    wall, sim = time.perf_counter() - wall0, robot.sim_time_s - sim0
+    return {"skills": skills, "wall_s": wall, "sim_s": sim, "qp_steps": timings.steps,
+            "qp_us": timings.qp_s / max(1, timings.steps) * 1e6,
+            "pinocchio_us": timings.pinocchio_s / max(1, timings.steps) * 1e6,
+            "steps": int(round(sim / robot.sim.model.opt.timestep))}
 
 
 def run_once(solver: str) -> dict:
@@ -60,13 +81,13 @@ def run_once(solver: str) -> dict:
     }
 
 
-def run_session(log_dir: Path | None) -> dict:
+def run_session(log_dir: Path | None, base: str = "planar") -> dict:
     """The sequence through a ``RobotSession`` (what the server runs): each skill a call on the robot thread, the
     telemetry observers installed; the MCAP session log written to ``log_dir`` (None: no log). The wall time is the
     motions' (the log is closed, and its tail flushed, after the clock stops)."""
     from ctm_mcp.server.session import RobotSession
 
-    session = RobotSession.open(scene="coke on table, pepsi on table", seed=0, log_dir=log_dir,
+    session = RobotSession.open(scene="coke on table, pepsi on table", seed=0, base=base, log_dir=log_dir,
                                 log_options={"idle_hz": 5.0})   # the server's default --log-idle-hz
     try:
         robot = session.robot
@@ -86,7 +107,7 @@ def run_session(log_dir: Path | None) -> dict:
             "dropped": log.dropped if log is not None else 0}
 
 
-def log_on_off(repeats: int, one_cpu: bool = True) -> tuple[dict, dict]:
+def log_on_off(repeats: int, one_cpu: bool = True, base: str = "planar") -> tuple[dict, dict]:
     """Best of ``repeats`` each, the log off and on interleaved (so that a slow stretch of the machine hits
     both); pinned to one CPU unless ``one_cpu`` is false. Each result also carries ``best_cpu_s``, the least process
     CPU time of its repeats (the robot thread and the log's writer thread together: what the log costs on one CPU,
@@ -98,8 +119,8 @@ def log_on_off(repeats: int, one_cpu: bool = True) -> tuple[dict, dict]:
         off, on = [], []
         with tempfile.TemporaryDirectory(prefix="bench_robot_log_") as tmp:
             for i in range(repeats):
-                off.append(run_session(None))
-                on.append(run_session(Path(tmp) / f"run{i}"))
+                off.append(run_session(None, base))
+                on.append(run_session(Path(tmp) / f"run{i}", base))
     finally:
         os.sched_setaffinity(0, cpus)
     best = []
@@ -134,16 +155,16 @@ def main() -> None:
     parser.add_argument("--no-log-figure", action="store_true", help="skip the session log on/off comparison")
     parser.add_argument("--log-all-cpus", action="store_true",
                         help="run the log on/off comparison on every CPU the process may use, not pinned to one")
+    parser.add_argument("--base", choices=("planar", "floating"), default="planar", help="the robot's body")
     args = parser.parse_args()
+    if args.base == "floating":
+        floating_main(args)
+        return
     runs = [run_once(args.solver) for _ in range(args.repeats)]
     best = min(runs, key=lambda r: r["wall_s"])
     print(f"navigate–grasp–place, QP solver {args.solver}, best of {args.repeats} (wall s: "
           + ", ".join(f"{r['wall_s']:.2f}" for r in runs) + ")")
-    print(f"{'skill':<10} {'argument':<22} {'outcome':<9} {'sim s':>7} {'wall s':>7} {'× real time':>11}")
-    for name, kwargs, reason, sim_s, wall_s in best["skills"]:
-        arg = ", ".join(f"{k}={v}" for k, v in kwargs.items())
-        print(f"{name:<10} {arg:<22} {reason:<9} {sim_s:7.2f} {wall_s:7.2f} {sim_s / wall_s:11.1f}")
-    print(f"{'total':<43}{best['sim_s']:7.2f} {best['wall_s']:7.2f} {best['sim_s'] / best['wall_s']:11.1f}")
+    _skill_table(best)
     print(f"\nper control step (500 Hz, {best['steps']} steps), µs:")
     print(f"  MuJoCo mj_step         {best['mujoco_us']:7.1f}")
     print(f"  Pinocchio dynamics     {best['pinocchio_us']:7.1f}")
@@ -158,9 +179,32 @@ def main() -> None:
     print("\none arm QP (14 variables), µs per solve:")
     for solver, us in qp_wrapper_cost().items():
         print(f"  {solver:<16} {us:6.1f}")
+    log_figure(args)
+
+
+def floating_main(args: argparse.Namespace) -> None:
+    runs = [run_floating_once() for _ in range(args.repeats)]
+    best = min(runs, key=lambda r: r["wall_s"])
+    print(f"navigate–grasp–place on the floating G1, best of {args.repeats} (wall s: "
+          + ", ".join(f"{r['wall_s']:.2f}" for r in runs) + ")")
+    _skill_table(best)
+    print(f"\nper 500 Hz step while standing ({best['qp_steps']} of {best['steps']} steps), µs: contact QP "
+          f"{best['qp_us']:.1f}, Pinocchio {best['pinocchio_us']:.1f}")
+    log_figure(args)
+
+
+def _skill_table(best: dict) -> None:
+    print(f"{'skill':<10} {'argument':<22} {'outcome':<9} {'sim s':>7} {'wall s':>7} {'× real time':>11}")
+    for name, kwargs, reason, sim_s, wall_s in best["skills"]:
+        arg = ", ".join(f"{k}={v}" for k, v in kwargs.items())
+        print(f"{name:<10} {arg:<22} {reason:<9} {sim_s:7.2f} {wall_s:7.2f} {sim_s / wall_s:11.1f}")
+    print(f"{'total':<43}{best['sim_s']:7.2f} {best['wall_s']:7.2f} {best['sim_s'] / best['wall_s']:11.1f}")
+
+
+def log_figure(args: argparse.Namespace) -> None:
     if args.no_log_figure:
         return
-    off, on = log_on_off(args.repeats, one_cpu=not args.log_all_cpus)
+    off, on = log_on_off(args.repeats, one_cpu=not args.log_all_cpus, base=args.base)
     cpus = f"{len(os.sched_getaffinity(0))} CPUs" if args.log_all_cpus else "one CPU"
     print(f"\nthrough a RobotSession (robot thread, telemetry observers), {cpus}, best of {args.repeats}:")
     print(f"  {'MCAP log':<10} {'sim s':>7} {'wall s':>7} {'× real time':>11} {'log MB':>7}")

@@ -126,6 +126,8 @@ class FloatingRobot:
         self.object_names = list(self.scene.objects)
         self.object_body = {n: int(self.model.body(n).id) for n in self.object_names}
         self.object_geom = {n: int(self.model.geom(n).id) for n in self.object_names}
+        self.object_qadr = {n: int(self.model.joint(n).qposadr[0]) for n in self.object_names}
+        self.object_dadr = {n: int(self.model.joint(n).dofadr[0]) for n in self.object_names}
         self.touch_adr = {link: int(self.model.sensor(f"{link}_touch").adr[0])
                           for h in HANDS for link in TOUCH_LINKS[h]}
         self._observers: list[list] = []     # [period_s, next_time_s, fn], as Simulation's
@@ -345,12 +347,22 @@ class FloatingRobot:
         tau = bal.finger_torques(d.qpos[self.jmap.mj_q[fi]], d.qvel[self.jmap.mj_v[fi]])
         d.ctrl[self.jmap.mj_actuator[fi]] = tau / self.effort[fi]
 
-    def settle(self, duration_s: float) -> None:
-        self.step(int(round(duration_s / self.model.opt.timestep)))
+    def settle(self, duration_s: float, monitor: bool = True) -> None:
+        """Step ``duration_s``; ``monitor=False`` (a scene being arranged) steps through a pending e-stop."""
+        if monitor:
+            self.step(int(round(duration_s / self.model.opt.timestep)))
+            return
+        self._halt_on_stop = False
+        try:
+            self.step(int(round(duration_s / self.model.opt.timestep)))
+        finally:
+            self._halt_on_stop = True
 
     def mark_standing(self) -> None:
         """Keep the current state as the one a fall restores."""
         self._last_standing = self.snapshot()
+
+    mark_good = mark_standing     # the name the kitchen's scene arranging uses (``Simulation.mark_good``)
 
     # --- motions -------------------------------------------------------------------------------------------------
 

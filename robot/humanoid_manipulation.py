@@ -146,6 +146,12 @@ def place_spot(robot: FloatingRobot, hand: str, loc, footprint_m: float) -> np.n
                          float(np.clip(at.lateral_m, -width / 2 + margin, width / 2 - margin)))
 
 
+def _slipped(robot: FloatingRobot, obj: str, hand: str) -> ManipulationResult:
+    """The carried object left the hand on the way (the set-down's reach would follow a hand that holds nothing)."""
+    robot.held[hand] = None
+    return ManipulationResult(False, f"{obj} slipped out of the {hand} hand on the way", reason=Reason.SLIPPED)
+
+
 def place(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> ManipulationResult:
     """Set the held ``obj`` down on ``where``, the surface the robot stands at with the hand over it, open the hand
     and withdraw it."""
@@ -155,6 +161,8 @@ def place(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> Ma
     kind = robot.scene.objects[obj].kind
     loc = LOCATIONS[where]
     R = palm.rotation.copy()
+    if not robot.hand_contacts(hand, obj):
+        return _slipped(robot, obj, hand)
     spot = place_spot(robot, hand, loc, kind.footprint_radius_m)
     if spot is None:
         return ManipulationResult(False, f"the robot stands too far from the {where} to set {obj} down on it",
@@ -186,6 +194,8 @@ def drop_in(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> 
     loc = LOCATIONS[where]
     palm = robot.balance.data.oMf[robot.balance.palm_ids[hand]]
     R = palm.rotation.copy()
+    if not robot.hand_contacts(hand, obj):
+        return _slipped(robot, obj, hand)
     spot = place_spot(robot, hand, loc, robot.scene.objects[obj].kind.footprint_radius_m)
     if spot is None:
         return ManipulationResult(False, f"the robot stands too far from the {where} to drop {obj} in",

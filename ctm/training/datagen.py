@@ -64,7 +64,7 @@ def scene_seed(base_seed: int, scene_id: int) -> int:
     return (int(base_seed) * 1_000_003 + int(scene_id)) % (2**31)
 
 
-def generate_scene(scene_id: int, calls: int, base_seed: int) -> SceneReport:
+def generate_scene(scene_id: int, calls: int, base_seed: int, base: str = "planar") -> SceneReport:
     """One scene's session of labelled feasible calls (deterministic in ``scene_id`` and ``base_seed``: its draws
     come from ``default_rng([base_seed, scene_id])`` and its world from :func:`scene_seed`).
 
@@ -72,9 +72,10 @@ def generate_scene(scene_id: int, calls: int, base_seed: int) -> SceneReport:
     proposed call is bound and checked by the robot's preconditions first; an infeasible one is counted and skipped
     (the gate never sees it). A feasible one is sensed, run in a fork (snapshot), labelled with its outcome class,
     and kept (a plan step: later calls see the robot holding things, elsewhere) or undone.
-    A ``diverged`` rollout is a simulator fault, counted apart and never labelled."""
+    A ``diverged`` rollout is a simulator fault, counted apart and never labelled. ``base`` is the robot's body
+    (``planar``, ``floating``: a fall is labelled ``unsafe`` like any other unsafe outcome)."""
     from ctm_mcp.ctm.sensors import pack_rgbd
-    from ctm_mcp.robot import KitchenRobot, RobotError
+    from ctm_mcp.robot import RobotError, make_robot
 
     from .hazards import apply_hazards, hazard_world, propose_feasible
 
@@ -83,7 +84,7 @@ def generate_scene(scene_id: int, calls: int, base_seed: int) -> SceneReport:
     world = hazard_world(rng)
     report = SceneReport(scene_id, world.spec)
     try:
-        robot = KitchenRobot(world.spec, seed=scene_seed(base_seed, scene_id))
+        robot = make_robot(world.spec, scene_seed(base_seed, scene_id), base)
     except (RobotError, ValueError):
         report.wall_s = time.perf_counter() - started
         return report
@@ -135,17 +136,17 @@ def generate_scene(scene_id: int, calls: int, base_seed: int) -> SceneReport:
     return report
 
 
-def _scene_job(scene_id: int, calls: int, base_seed: int) -> SceneReport:
+def _scene_job(scene_id: int, calls: int, base_seed: int, base: str = "planar") -> SceneReport:
     """A Ray task: one scene, on one CPU (torch on one thread, so that one worker per core fills the cores)."""
     import torch
 
     torch.set_num_threads(1)
-    return generate_scene(scene_id, calls, base_seed)
+    return generate_scene(scene_id, calls, base_seed, base)
 
 
 def generate_reports(n_scenes: int, calls_per_scene: int, seed: int, workers: int | None = None,
                      progress: bool = True, ray_address: str | None = None,
-                     first_scene: int = 0) -> tuple[list[SceneReport], int]:
+                     first_scene: int = 0, base: str = "planar") -> tuple[list[SceneReport], int]:
     """Every scene's report, in scene-id order, from Ray tasks (at most ``workers`` at once; default one per CPU of
     the cluster), and how many ran at once. A scene whose worker died more than ``MAX_RETRIES`` times, or that
     raised, stops the run with a :class:`RuntimeError` naming it."""
@@ -154,13 +155,13 @@ def generate_reports(n_scenes: int, calls_per_scene: int, seed: int, workers: in
 
     from ctm_mcp.cluster import MAX_RETRIES, ray_session, runtime_env, worker_count
 
-    jobs = [(scene_id, calls_per_scene, seed) for scene_id in range(first_scene, first_scene + n_scenes)]
+    jobs = [(scene_id, calls_per_scene, seed, base) for scene_id in range(first_scene, first_scene + n_scenes)]
     reports: list[SceneReport] = []
     with ray_session(ray_address):
         task = ray.remote(_scene_job).options(num_cpus=1, max_retries=MAX_RETRIES, runtime_env=runtime_env())
         limit = worker_count(workers, len(jobs))
         todo = list(reversed(jobs))
-        pending: dict[Any, tuple[int, int, int]] = {}
+        pending: dict[Any, tuple[int, int, int, str]] = {}
         with tqdm(total=len(jobs), disable=not progress, desc="scenes", unit="scene") as bar:
             while todo or pending:
                 while todo and len(pending) < limit:      # at most `limit` scenes in flight: --workers caps it
@@ -181,12 +182,14 @@ def generate_reports(n_scenes: int, calls_per_scene: int, seed: int, workers: in
 
 
 def generate(n_scenes: int, calls_per_scene: int, seed: int, workers: int | None, out: Path,
-             progress: bool = True, ray_address: str | None = None, first_scene: int = 0) -> dict[str, Any]:
+             progress: bool = True, ray_address: str | None = None, first_scene: int = 0,
+             base: str = "planar") -> dict[str, Any]:
     """Generate ``n_scenes`` scenes' worth of examples on Ray (:func:`generate_reports`) and write the dataset."""
     from .dataset import write_dataset
 
     started = time.perf_counter()
-    reports, used = generate_reports(n_scenes, calls_per_scene, seed, workers, progress, ray_address, first_scene)
+    reports, used = generate_reports(n_scenes, calls_per_scene, seed, workers, progress, ray_address, first_scene,
+                                     base)
     examples = [e for r in reports for e in r.examples]
     if not examples:
         raise RuntimeError("no examples were generated")
@@ -207,7 +210,8 @@ def generate(n_scenes: int, calls_per_scene: int, seed: int, workers: int | None
         hazards.update(set(r.hazards))
     labels = Counter(OUTCOMES[e.label] for e in examples)
     summary = {
-        "examples": len(examples), "scenes": n_scenes, "first_scene": first_scene, "seed": seed, "workers": used,
+        "examples": len(examples), "scenes": n_scenes, "first_scene": first_scene, "seed": seed, "base": base,
+        "workers": used,
         "wall_s": round(time.perf_counter() - started, 1),
         "labels": dict(labels),
         "not_success_fraction": round(1 - labels["success"] / len(examples), 4),
@@ -235,13 +239,15 @@ def main(argv: list[str] | None = None) -> int:
                    help="scenes at once (Ray workers); default one per CPU of the Ray cluster (locally: per core)")
     p.add_argument("--ray-address", default=None, metavar="ADDRESS",
                    help="join this Ray cluster (e.g. HEAD:6379) instead of starting Ray on this machine")
+    p.add_argument("--base", choices=("planar", "floating"), default="planar",
+                   help="the robot's body the calls run on (default planar, the server's default)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     if args.workers is not None and args.workers < 1:
         p.error("--workers must be at least 1")
     try:
         summary = generate(args.scenes, args.calls, args.seed, args.workers, args.out, not args.no_progress,
-                           args.ray_address, args.first_scene)
+                           args.ray_address, args.first_scene, args.base)
     except RuntimeError as exc:
         print(f"ctm-mcp-datagen: error: {exc}", file=sys.stderr)
         return 1

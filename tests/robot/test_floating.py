@@ -247,7 +247,9 @@ def test_an_object_is_picked_up_and_placed_at_every_surface_while_standing(scene
     assert r.fallen() is None and r.balance.timings.failures == 0 and r.balance.support_polygon_margin() > 0.03
 
 
-@pytest.mark.parametrize("goal", ["user", pytest.param("far counter", marks=pytest.mark.slow),
+# The fetch to the user's tray also runs over MCP in the default suite (tests/server/test_floating_server.py).
+@pytest.mark.parametrize("goal", [pytest.param("user", marks=pytest.mark.slow),
+                                  pytest.param("far counter", marks=pytest.mark.slow),
                                   pytest.param("close counter", marks=pytest.mark.slow)])
 def test_a_can_is_fetched_from_the_table_and_set_down_at_another_surface(goal):
     # Grasped at the table, carried (the carrying arm held, the free one the policy's), walked to the goal, stepped
