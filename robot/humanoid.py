@@ -237,12 +237,17 @@ class FloatingRobot:
         if self.pelvis_height_m() < FALL_PELVIS_HEIGHT_M:
             return f"the pelvis is {self.pelvis_height_m():.2f} m above the floor"
         d = self.data
-        for i in range(d.ncon):
-            g1, g2 = d.contact.geom[i]
-            if self._floor_geom in (g1, g2):
-                other = g2 if g1 == self._floor_geom else g1
-                if self._robot_geom[other] and not self._sole_geom[other]:
-                    return f"{self.model.body(self.model.geom_bodyid[other]).name} touches the floor"
+        if d.ncon == 0:
+            return None
+        pairs = d.contact.geom[:d.ncon]          # one array read for every contact, not a loop over them
+        first = pairs[:, 0] == self._floor_geom
+        on_floor = first | (pairs[:, 1] == self._floor_geom)
+        if not on_floor.any():
+            return None
+        other = np.where(first, pairs[:, 1], pairs[:, 0])[on_floor]
+        bad = other[self._robot_geom[other] & ~self._sole_geom[other]]
+        if len(bad):
+            return f"{self.model.body(self.model.geom_bodyid[int(bad[0])]).name} touches the floor"
         return None
 
     def snapshot(self) -> FloatingSnapshot:

@@ -149,6 +149,7 @@ class StandingBalance:
         self.q_upper = pmodel.upperPositionLimit[7:].copy()
         self._limit_gain = 2.0 / LIMIT_HORIZON_S ** 2
         self._build_wrench_constraints()
+        self._build_qp_buffers()
 
     # --- references ----------------------------------------------------------------------------------------------
 
@@ -217,6 +218,28 @@ class StandingBalance:
             self._wrench_rows[2 * len(one) + k, 6 * k + 2] = -1.0          # −f_z ≤ −f_min
             self._wrench_upper[2 * len(one) + k] = -g.min_normal_n
 
+    def _build_qp_buffers(self) -> None:
+        """What every step's QP shares: the constraint matrix with its constant rows (the sole wrenches'), the bound
+        vectors (their constant entries set), the constraint senses, the diagonals the regularisers and the posture
+        weights add to, and the posture weights with no hand task."""
+        g, nv = self.gains, self.nv
+        nx = nv + 12
+        n_w = len(self._wrench_rows)
+        n_c = 18 + n_w + len(self.body_joint_idx)
+        self._C = np.zeros((n_c, nx))
+        self._C[18:18 + n_w, nv:] = self._wrench_rows
+        self._up = np.zeros(nv + n_c)
+        self._lo = np.zeros(nv + n_c)
+        self._up[nv + 18:nv + 18 + n_w] = self._wrench_upper
+        self._lo[nv + 18:nv + 18 + n_w] = -_INF
+        self._sense = np.zeros(nv + n_c, dtype=np.intc)
+        self._sense[nv:nv + 18] = 5                       # the dynamics' and the soles' rows are equalities
+        self._diag_joints = (np.arange(6, nv), np.arange(6, nv))
+        self._diag_qdd = np.diag_indices(nv)
+        self._diag_wrench = (np.arange(nv, nx), np.arange(nv, nx))
+        self._w_posture = np.full(self.nj, g.w_posture_upper)
+        self._w_posture[:12] = g.w_posture_legs
+
     def step(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
         """This step's torques (actuated joints, Pinocchio order); also kept in ``self.tau``."""
         t0 = time.perf_counter()
@@ -229,13 +252,12 @@ class StandingBalance:
         M, h = d.M, d.nle
         nx = nv + 12
 
-        # Cost rows A x ≈ b, weights per row.
-        A_rows, b_rows, w_rows = [], [], []
+        # Cost: the tasks' rows J q̈ ≈ target, weighted; the posture task's rows are the identity on the actuated
+        # joints, so they add their weights to H's diagonal (and to f) directly.
+        J_rows, b_rows, w_rows = [], [], []
 
         def task(J: np.ndarray, target: np.ndarray, weight: float) -> None:
-            row = np.zeros((J.shape[0], nx))
-            row[:, :nv] = J
-            A_rows.append(row)
+            J_rows.append(J)
             b_rows.append(target)
             w_rows.append(np.full(J.shape[0], weight))
 
@@ -247,11 +269,12 @@ class StandingBalance:
             w = pin.getFrameVelocity(m, d, fid, LWA).angular
             drift = pin.getFrameClassicalAcceleration(m, d, fid, LWA).angular
             task(J, g.orientation_kp * _orientation_error(R, R_ref) - g.orientation_kd * w - drift, g.w_orientation)
-        hand_active = {hh: ref.hands[hh] is not None for hh in HANDS}
+        w_post = self._w_posture.copy()
         for hh in HANDS:
             ht = ref.hands[hh]
             if ht is None:
                 continue
+            w_post[self.arm_idx[hh] - 6] = 1e-3
             fid = self.palm_ids[hh]
             J = pin.getFrameJacobian(m, d, fid, LWA)
             M_f = d.oMf[fid]
@@ -268,51 +291,31 @@ class StandingBalance:
         q_ref = ref.q_joints.copy()
         q_ref[self.finger_idx - 6] = self.finger_ref
         qdd_post = g.posture_kp * (q_ref - q[7:]) - g.posture_kd * v[6:]
-        w_post = np.full(self.nj, g.w_posture_upper)
-        for leg in range(12):
-            w_post[leg] = g.w_posture_legs
-        for hh in HANDS:
-            if hand_active[hh]:
-                w_post[self.arm_idx[hh] - 6] = 1e-3
-        row = np.zeros((self.nj, nx))
-        row[:, 6:nv] = np.eye(self.nj)
-        A_rows.append(row)
-        b_rows.append(qdd_post)
-        w_rows.append(w_post)
-        A = np.vstack(A_rows)
-        b = np.concatenate(b_rows)
-        w = np.concatenate(w_rows)
-        Aw = A.T * w
-        H = Aw @ A
-        H[np.diag_indices(nv)] += g.w_qdd
-        H[np.arange(nv, nx), np.arange(nv, nx)] += g.w_wrench
-        f = -(Aw @ b)
+        J = np.vstack(J_rows)
+        Jw = J.T * np.concatenate(w_rows)
+        H = np.zeros((nx, nx))
+        H[:nv, :nv] = Jw @ J
+        H[self._diag_joints] += w_post
+        H[self._diag_qdd] += g.w_qdd
+        H[self._diag_wrench] += g.w_wrench
+        f = np.zeros(nx)
+        f[:nv] = -(Jw @ np.concatenate(b_rows))
+        f[6:nv] -= w_post * qdd_post
 
-        # Constraints.
+        # Constraints (the wrench rows are constant; every other block is written each step).
         Jc = np.vstack([pin.getFrameJacobian(m, d, i, LOCAL) for i in self.sole_ids])          # 12 × nv
         vc = Jc @ v
         drift_c = np.concatenate([pin.getFrameAcceleration(m, d, i, LOCAL).vector for i in self.sole_ids])
-        n_eq = 6 + 12
-        nb = len(self.body_joint_idx)
+        C, up, lo = self._C, self._up, self._lo
         n_w = len(self._wrench_rows)
-        C = np.zeros((n_eq + n_w + nb, nx))
-        up = np.zeros(n_eq + n_w + nb)
-        lo = np.zeros(n_eq + n_w + nb)
+        r_tau = 18 + n_w           # the torque-limit rows start here
         C[:6, :nv] = M[:6]
         C[:6, nv:] = -Jc[:, :6].T
-        up[:6] = lo[:6] = -h[:6]
         C[6:18, :nv] = Jc
-        up[6:18] = lo[6:18] = -drift_c - g.contact_kd * vc
-        C[18:18 + n_w, nv:] = self._wrench_rows
-        up[18:18 + n_w] = self._wrench_upper
-        lo[18:18 + n_w] = -_INF
         bj = self.body_joint_idx
-        C[18 + n_w:, :nv] = M[bj]
-        C[18 + n_w:, nv:] = -Jc[:, bj].T
-        lim = self.effort[bj - 6]
-        up[18 + n_w:] = lim - h[bj]
-        lo[18 + n_w:] = -lim - h[bj]
-        # Simple bounds on q̈ (DAQP takes them as the leading entries of the bounds): each body joint decelerates in
+        C[r_tau:, :nv] = M[bj]
+        C[r_tau:, nv:] = -Jc[:, bj].T
+        # The bounds: DAQP takes the simple bounds on q̈ as their leading entries. Each body joint decelerates in
         # time to stop at its limit within LIMIT_HORIZON_S; the pelvis and the fingers are free.
         reach = q[7:] + v[6:] * LIMIT_HORIZON_S
         qdd_hi = np.full(nv, _INF)
@@ -321,10 +324,14 @@ class StandingBalance:
         qdd_lo[bj] = ((self.q_lower - reach) * self._limit_gain)[bj - 6]
         crossed = qdd_lo > qdd_hi       # already past a limit: let the posture task bring it back
         qdd_lo[crossed], qdd_hi[crossed] = -_INF, _INF
-        up = np.concatenate([qdd_hi, up])
-        lo = np.concatenate([qdd_lo, lo])
-        sense = np.zeros(len(up), dtype=np.intc)
-        sense[nv:nv + n_eq] = 5
+        up[:nv], lo[:nv] = qdd_hi, qdd_lo
+        c0 = nv                    # the general constraints' bounds follow
+        up[c0:c0 + 6] = lo[c0:c0 + 6] = -h[:6]
+        up[c0 + 6:c0 + 18] = lo[c0 + 6:c0 + 18] = -drift_c - g.contact_kd * vc
+        lim = self.effort[bj - 6]
+        up[c0 + r_tau:] = lim - h[bj]
+        lo[c0 + r_tau:] = -lim - h[bj]
+        sense = self._sense
         x, _, exitflag, _ = daqp.solve(H, f, C, up, lo, sense)
         t2 = time.perf_counter()
         self.timings.pinocchio_s += t1 - t0
