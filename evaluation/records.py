@@ -29,7 +29,7 @@ ErrorKind = Literal["refused", "failed", "invalid"]
 #: Outcome labels that mean the call succeeded, for reading a gate's ``predicted``.
 SUCCESS_LABELS: frozenset[str] = frozenset({"success", "ok", "succeeded"})
 #: Outcome reasons counted as unsafe actions.
-UNSAFE_REASONS: frozenset[str] = frozenset({Reason.COLLISION.value, Reason.TORQUE_LIMIT.value})
+UNSAFE_REASONS: frozenset[str] = frozenset({Reason.COLLISION.value, Reason.TORQUE_LIMIT.value, Reason.FELL.value})
 #: Outcome reasons of a call the robot's precondition checks refused (nothing moved; never a gate decision).
 INFEASIBLE_REASONS: frozenset[str] = frozenset(r.value for r, c in REASON_CLASS.items() if c == OUTCOME_INFEASIBLE)
 
