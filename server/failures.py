@@ -30,6 +30,8 @@ HINTS: dict[str, str] = {
     "collision": "The motion was halted on contact; query_scene to see where things are, then try another "
                  "approach or reset_scene.",
     "torque_limit": "The arm needed more torque than its motors give; try the other hand or a lighter object.",
+    "fell": "The robot fell and was put back where it last stood; query_scene, then try another approach (a "
+            "lighter load, one hand at a time).",
     "diverged": "The simulation diverged and was restored to its last good state; try again, or reset_scene.",
     "slipped": "The object slipped out of the hand; query_scene to see where it is and grasp it again.",
     "not_held": "The fingers closed on nothing; move_to the object and grasp again.",
