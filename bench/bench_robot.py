@@ -43,16 +43,21 @@ SEQUENCE = (("navigate", {"target": "table"}), ("grasp", {"object": "coke"}),
             ("navigate", {"target": "user"}), ("place", {"location": "user"}))
 
 
-def run_floating_once() -> dict:
-    robot = make_robot("coke on table, pepsi on table", seed=0, base="floating")
-    timings = robot.sim.balance.timings
+def run_sequence(robot) -> tuple[list, float, float]:
+    """SEQUENCE on ``robot``: each skill's (name, arguments, reason, sim s, wall s), and the whole wall and sim s."""
     skills = []
     wall0, sim0 = time.perf_counter(), robot.sim_time_s
     for name, kwargs in SEQUENCE:
         w, s = time.perf_counter(), robot.sim_time_s
         outcome = getattr(robot, name)(**kwargs)
         skills.append((name, kwargs, outcome.reason.value, robot.sim_time_s - s, time.perf_counter() - w))
-    wall, sim = time.perf_counter() - wall0, robot.sim_time_s - sim0
+    return skills, time.perf_counter() - wall0, robot.sim_time_s - sim0
+
+
+def run_floating_once() -> dict:
+    robot = make_robot("coke on table, pepsi on table", seed=0, base="floating")
+    timings = robot.sim.balance.timings
+    skills, wall, sim = run_sequence(robot)
     return {"skills": skills, "wall_s": wall, "sim_s": sim, "qp_steps": timings.steps,
             "qp_us": timings.qp_s / max(1, timings.steps) * 1e6,
             "pinocchio_us": timings.pinocchio_s / max(1, timings.steps) * 1e6,
@@ -64,13 +69,7 @@ def run_once(solver: str) -> dict:
     for qp in robot.sim.controller.qp.values():
         qp.__init__(qp.tau_max, solver=solver)
     timings = robot.sim.controller.timings
-    skills = []
-    wall0, sim0 = time.perf_counter(), robot.sim_time_s
-    for name, kwargs in SEQUENCE:
-        w, s = time.perf_counter(), robot.sim_time_s
-        outcome = getattr(robot, name)(**kwargs)
-        skills.append((name, kwargs, outcome.reason.value, robot.sim_time_s - s, time.perf_counter() - w))
-    wall, sim = time.perf_counter() - wall0, robot.sim_time_s - sim0
+    skills, wall, sim = run_sequence(robot)
     steps = timings.steps
     return {
         "skills": skills, "wall_s": wall, "sim_s": sim, "steps": steps,

@@ -21,20 +21,16 @@ carries the floating base's full pose in the same message as the planar base's t
 from __future__ import annotations
 
 import math
-import threading
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pinocchio as pin
 
-from .exceptions import InvalidArgumentError, RobotError
 from .humanoid import FloatingRobot, FloatingSnapshot
 from .humanoid_manipulation import run_floating_skill
-from .kitchen_robot import KitchenRobot, _finite
-from .model import HANDS
+from .kitchen_robot import KitchenRobot, _reach_target
 from .outcome import Reason, SkillOutcome
 from .scene import Scene
-from .skills.look import CameraRig
 
 if TYPE_CHECKING:
     from .tools import MotionCall
@@ -51,36 +47,16 @@ class FloatingKitchenRobot(KitchenRobot):
     base = "floating"
     sim: FloatingRobot          # type: ignore[assignment]
 
-    def _build(self, scene: str | None, seed: int, budget_s: float | None) -> None:
+    def _new_body(self, built: Scene) -> FloatingRobot:           # type: ignore[override]
+        return FloatingRobot(built, built.seed)
+
+    def _settle_new(self, sim: FloatingRobot) -> None:            # type: ignore[override]
+        """Nothing to do: the body settled standing when it was built."""
+
+    def _pick_up(self, sim: FloatingRobot, obj: str, hand: str) -> SkillOutcome:   # type: ignore[override]
         from .humanoid_manipulation import grasp_object
 
-        seed = int(_finite("seed", seed)) if not isinstance(seed, int) else seed
-        built = Scene.from_text(scene, seed)          # raises SceneSpecError before anything changes
-        body = FloatingRobot(built, seed)
-        watchdog = threading.Timer(budget_s, body.request_stop) if budget_s is not None else None
-        self._building = body
-        try:
-            if self._halt_build.is_set():
-                body.request_stop()
-            if watchdog is not None:
-                watchdog.daemon = True
-                watchdog.start()
-            for held in built.spec.holding:
-                outcome = run_floating_skill(body, "grasp", lambda h=held: grasp_object(body, h.name, h.hand))
-                self._check_halted(body, budget_s, f" (picking up {held.name})")
-                if not outcome.success:
-                    raise RobotError(f"the scene starts with {held.name} in the {held.hand} hand, but picking it "
-                                     f"up failed: {outcome.message}")
-            self._check_halted(body, budget_s, "")
-        finally:
-            if watchdog is not None:
-                watchdog.cancel()
-            self._building = None
-        body.mark_standing()
-        self.sim = body
-        self.cameras = CameraRig(body)
-        for period, fn in self._observers:
-            body.add_observer(period, lambda _s, fn=fn: fn(self))
+        return grasp_object(sim, obj, hand)
 
     # --- motions -------------------------------------------------------------------------------------------------
 
@@ -104,12 +80,7 @@ class FloatingKitchenRobot(KitchenRobot):
         return self.run(self.bind("place", {"location": location, "hand": hand}))
 
     def reach(self, hand: str, position: Any, rpy: Any = (0.0, 0.0, 0.0), *, progress: Any = None) -> SkillOutcome:
-        if hand not in HANDS:
-            raise InvalidArgumentError(f"hand must be left or right, got {hand!r}")
-        p = np.array([_finite(f"position[{i}]", v) for i, v in enumerate(position)])
-        r = np.array([_finite(f"rpy[{i}]", v) for i, v in enumerate(rpy)])
-        if p.shape != (3,) or r.shape != (3,):
-            raise InvalidArgumentError("position and rpy need three numbers each")
+        p, r = _reach_target(hand, position, rpy)
         body = self.sim
 
         def motion() -> SkillOutcome:

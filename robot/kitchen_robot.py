@@ -65,6 +65,17 @@ def _finite(name: str, value: Any) -> float:
     return x
 
 
+def _reach_target(hand: Any, position: Any, rpy: Any) -> tuple[np.ndarray, np.ndarray]:
+    """A reach's hand, position and roll-pitch-yaw validated (:class:`InvalidArgumentError`)."""
+    if hand not in HANDS:
+        raise InvalidArgumentError(f"hand must be left or right, got {hand!r}")
+    p = np.array([_finite(f"position[{i}]", v) for i, v in enumerate(position)])
+    r = np.array([_finite(f"rpy[{i}]", v) for i, v in enumerate(rpy)])
+    if p.shape != (3,) or r.shape != (3,):
+        raise InvalidArgumentError("position and rpy need three numbers each")
+    return p, r
+
+
 class KitchenRobot:
     """The G1 in the SayCan kitchen, built from a scene spec and a seed, on the planar base (the floating body is
     :class:`~.floating_kitchen.FloatingKitchenRobot`; :func:`~.bodies.make_robot` builds either)."""
@@ -83,7 +94,7 @@ class KitchenRobot:
     def _build(self, scene: str | None, seed: int, budget_s: float | None) -> None:
         seed = int(_finite("seed", seed)) if not isinstance(seed, int) else seed
         built = Scene.from_text(scene, seed)          # raises SceneSpecError before anything changes
-        sim = Simulation(built)
+        sim = self._new_body(built)
         self._building = sim
         # A rebuild over its wall-clock budget is halted like a cancelled one: the watchdog asks the new world's
         # simulation to stop, and the held-at-start pick-up ends at its next control step.
@@ -94,10 +105,10 @@ class KitchenRobot:
             if watchdog is not None:
                 watchdog.daemon = True
                 watchdog.start()
-            sim.settle(0.4, monitor=False)                # objects come to rest on their surfaces
+            self._settle_new(sim)
             for held in built.spec.holding:
                 # Held-at-start objects are picked up for real, from the surface the robot stands at.
-                outcome = grasp_skill(sim, held.name, held.hand)
+                outcome = self._pick_up(sim, held.name, held.hand)
                 self._check_halted(sim, budget_s, f" (picking up {held.name})")
                 if not outcome.success:
                     raise RobotError(f"the scene starts with {held.name} in the {held.hand} hand, but picking it "
@@ -112,6 +123,17 @@ class KitchenRobot:
         self.cameras = CameraRig(sim)
         for period, fn in self._observers:
             sim.add_observer(period, lambda _s, fn=fn: fn(self))
+
+    # The body's part of a build (the floating robot overrides them).
+
+    def _new_body(self, built: Scene) -> Simulation:
+        return Simulation(built)
+
+    def _settle_new(self, sim: Simulation) -> None:
+        sim.settle(0.4, monitor=False)                # objects come to rest on their surfaces
+
+    def _pick_up(self, sim: Simulation, obj: str, hand: str) -> SkillOutcome:
+        return grasp_skill(sim, obj, hand)
 
     def _check_halted(self, sim: Simulation, budget_s: float | None, doing: str) -> None:
         if not sim.stop_requested:
@@ -233,12 +255,7 @@ class KitchenRobot:
 
     def reach(self, hand: str, position: Any, rpy: Any = (0.0, 0.0, 0.0), *,
               progress: Progress | None = None) -> SkillOutcome:
-        if hand not in HANDS:
-            raise InvalidArgumentError(f"hand must be left or right, got {hand!r}")
-        p = np.array([_finite(f"position[{i}]", v) for i, v in enumerate(position)])
-        r = np.array([_finite(f"rpy[{i}]", v) for i, v in enumerate(rpy)])
-        if p.shape != (3,) or r.shape != (3,):
-            raise InvalidArgumentError("position and rpy need three numbers each")
+        p, r = _reach_target(hand, position, rpy)
         return reach_skill(self.sim, hand, pin.SE3(pin.rpy.rpyToMatrix(r), p), progress)
 
     def look(self, camera: str = "head", width: int = 320, height: int = 240) -> LookResult:

@@ -63,11 +63,10 @@ def grasp_base_lateral(hand: str, object_lateral_m: float) -> float:
     return object_lateral_m - side(hand) * NOMINAL_OBJECT_IN_BASE_M[1]
 
 
-def plan_grasp(sim: Simulation, obj: str, hand: str = "auto"):
-    """The grasp's preconditions, checked before anything moves, and its plan: raises :class:`SkillFailed` with an
-    infeasible reason (``already_held``, ``hand_full``, ``unreachable``, ``not_at_location``, ``no_path``,
-    ``no_ik``) when the call cannot be made. Reads the world and changes nothing, so the robot layer checks a call
-    with it before the gate sees it (:func:`check_grasp`)."""
+def check_grasp_target(sim: Simulation, obj: str, hand: str) -> tuple[str, str, float]:
+    """What a grasp needs of the world on either body: the object not held, a free hand (``chosen``), the object on
+    a surface that is not the bin (``where``), the robot at that location, and a place to stand before it along the
+    surface (``base_lateral``, within the surface's end). Raises :class:`SkillFailed` with an infeasible reason."""
     if obj in sim.held.values():
         which = next(h for h, o in sim.held.items() if o == obj)
         raise SkillFailed(Reason.ALREADY_HELD, f"{obj} is already in the {which} hand")
@@ -87,11 +86,20 @@ def plan_grasp(sim: Simulation, obj: str, hand: str = "auto"):
                           f"{obj} is on the {where} but the robot is " + (f"at the {here}" if here else
                                                                        "not at any location")
                           + f"; call move_to with target '{where}' or '{obj}' first")
-    pos = sim.object_position(obj)
-    coords = surface_coords(loc, pos)
-    base_lateral = grasp_base_lateral(chosen, coords.lateral_m)
+    base_lateral = grasp_base_lateral(chosen, surface_coords(loc, sim.object_position(obj)).lateral_m)
     if abs(base_lateral) > lateral_limit(where) + 0.1:
         raise SkillFailed(Reason.UNREACHABLE, f"{obj} is too close to the end of the {where} to stand before")
+    return chosen, where, base_lateral
+
+
+def plan_grasp(sim: Simulation, obj: str, hand: str = "auto"):
+    """The grasp's preconditions, checked before anything moves, and its plan: raises :class:`SkillFailed` with an
+    infeasible reason (``already_held``, ``hand_full``, ``unreachable``, ``not_at_location``, ``no_path``,
+    ``no_ik``) when the call cannot be made. Reads the world and changes nothing, so the robot layer checks a call
+    with it before the gate sees it (:func:`check_grasp`)."""
+    chosen, where, base_lateral = check_grasp_target(sim, obj, hand)
+    loc = LOCATIONS[where]
+    pos = sim.object_position(obj)
     work = standoff_pose(loc, base_lateral, WORK_STANDOFF_M).as_array()
     aligned = standoff_pose(loc, base_lateral, STANDOFF_M).as_array()
     start = sim.base_pose()

@@ -37,22 +37,29 @@ PALM_DEPTHS_M = (0.03, 0.015, 0.045)   # where the palm ends, measured in from t
 SPOT_GAP_M = 0.06
 
 
-def plan_place(sim: Simulation, location: str, hand: str = "auto"):
-    """The place's preconditions, checked before anything moves, and its plan: raises :class:`SkillFailed` with an
-    infeasible reason (``hand_empty``, ``not_at_location``, ``unreachable``: no free spot within reach) when the
-    call cannot be made. Reads the world and changes nothing (:func:`check_place`)."""
+def check_place_target(sim: Simulation, location: str, hand: str) -> tuple[str, str]:
+    """What a place needs of the world on either body: a holding hand (``chosen``, and what it holds) and the robot
+    at the location. Raises :class:`SkillFailed` with an infeasible reason."""
     chosen = holding_hand(sim, hand)
     if chosen is None:
         raise SkillFailed(Reason.HAND_EMPTY, f"the {hand} hand holds nothing; grasp something first"
                           if hand != "auto" else "the robot holds nothing; grasp something first")
     obj = sim.held[chosen]
     assert obj is not None
-    loc = LOCATIONS[location]
     here = location_of_base(sim)
     if here != location:
         raise SkillFailed(Reason.NOT_AT_LOCATION,
                           f"the robot is {'at the ' + here if here else 'not at any location'}; "
                           f"call move_to with target '{location}' first")
+    return chosen, obj
+
+
+def plan_place(sim: Simulation, location: str, hand: str = "auto"):
+    """The place's preconditions, checked before anything moves, and its plan: raises :class:`SkillFailed` with an
+    infeasible reason (``hand_empty``, ``not_at_location``, ``unreachable``: no free spot within reach) when the
+    call cannot be made. Reads the world and changes nothing (:func:`check_place`)."""
+    chosen, obj = check_place_target(sim, location, hand)
+    loc = LOCATIONS[location]
     kind = sim.scene.objects[obj].kind
     # Where the object sits in the palm now (the grasp may have let it shift): keep that offset.
     palm = sim.palm_pose(chosen)
