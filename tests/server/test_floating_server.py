@@ -30,6 +30,7 @@ async def _drive(client: Any) -> dict[str, Any]:
 
     await call("scene", "query_scene", {})
     await call("refused", "place", {"location": "table"})           # nothing held: the checks refuse it
+    await call("assessed", "assess", {"tool": "grasp", "arguments": {"object": "coke"}})
     await call("grasp", "grasp", {"object": "coke"})
     await call("state", "get_robot_state", {})
     started = anyio.Event()
@@ -69,6 +70,8 @@ def test_the_floating_body_serves_the_tools(recorded):
     _, seen = recorded
     assert seen["scene"]["robot"]["location"] == "table"
     assert seen["refused"]["error"] == "infeasible" and seen["refused"]["motion"]["reason"] == "hand_empty"
+    assessed = seen["assessed"]                                      # feasible: the gate's verdict, nothing moved
+    assert assessed["source"] == "gate" and 0.0 <= assessed["p_success"] <= 1.0, assessed
     assert seen["grasp"]["reason"] == "grasped", seen["grasp"]
     state = seen["state"]
     assert state["joint_names"][:6] == list(FLOATING_BASE_JOINTS)
