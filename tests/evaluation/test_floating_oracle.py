@@ -8,6 +8,7 @@ from ctm_mcp.evaluation.floating_oracle import run_task, wilson
 from ctm_mcp.evaluation.tasks import get_task
 
 
+@pytest.mark.slow     # a fetch like it runs over MCP in the default suite (tests/server/test_floating_server.py)
 def test_a_fetch_task_succeeds_on_the_floating_body():
     # Task 1: "bring me an open can": the pepsi from the table to the user's tray, walked, carried and set down.
     episode = run_task(get_task(1))

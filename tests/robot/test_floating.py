@@ -228,10 +228,12 @@ def test_the_imu_reads_gravity_and_the_pelvis_rate(robot):
 
 
 @pytest.mark.parametrize(("scene", "obj", "hand"), [
-    ("robot at user, coke on table", "coke", "right"),
+    # The table and the tray are also grasped from and placed on over MCP in the default suite
+    # (tests/server/test_floating_server.py); here with -m slow.
+    pytest.param("robot at user, coke on table", "coke", "right", marks=pytest.mark.slow),
     ("robot at table, apple on close counter", "apple", "right"),
     ("robot at table, sponge on far counter", "sponge", "right"),
-    ("robot at table, pepsi on user", "pepsi", "left"),
+    pytest.param("robot at table, pepsi on user", "pepsi", "left", marks=pytest.mark.slow),
 ])
 def test_an_object_is_picked_up_and_placed_at_every_surface_while_standing(scene, obj, hand):
     # The robot walks there, steps in, grasps by friction alone (two hand links touching, the object rising with
