@@ -20,7 +20,6 @@ carries the floating base's full pose in the same message as the planar base's t
 
 from __future__ import annotations
 
-import math
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -109,15 +108,8 @@ class FloatingKitchenRobot(KitchenRobot):
         body = self.sim
         d, jm = body.data, body.jmap
         a, dadr = jm.base_qadr, jm.base_dadr
-        w, x, y, z = d.qpos[a + 3:a + 7]
-        roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-        pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
-        yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-        R = np.zeros(9)
-        import mujoco
-
-        mujoco.mju_quat2Mat(R, d.qpos[a + 3:a + 7])
-        omega_world = R.reshape(3, 3) @ d.qvel[dadr + 3:dadr + 6]
+        roll, pitch, yaw = body.pelvis_rpy()
+        omega_world = body.pelvis_angular_velocity_world()
         tau = body.torque_command()
         zeros = [0.0] * 6
         return {

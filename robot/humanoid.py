@@ -20,7 +20,8 @@ Grasp, carry and place are :mod:`.humanoid_manipulation`; the motion tools reach
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 
 import mujoco
@@ -43,9 +44,10 @@ from .model import (
     build_pinocchio,
     standing_pelvis_height_m,
 )
+from .observers import Observers
 from .planner import FloorMap
 from .scene import Scene
-from .sim import MotionStopped
+from .sim import MotionStopped, contact_partners
 from .walking import Fell, WalkingMixin, WalkResult  # noqa: F401  (Fell and WalkResult: part of this module's API)
 
 FALL_PELVIS_HEIGHT_M = 0.55
@@ -105,10 +107,9 @@ class FloatingRobot(WalkingMixin):
         self.object_dadr = {n: int(self.model.joint(n).dofadr[0]) for n in self.object_names}
         self.touch_adr = {link: int(self.model.sensor(f"{link}_touch").adr[0])
                           for h in HANDS for link in TOUCH_LINKS[h]}
-        self._observers: list[list] = []     # [period_s, next_time_s, fn], as Simulation's
-        self._next_observer_s = float("inf")
+        self._observers = Observers()
         self.halted_at_s: float | None = None       # when a stop halted the last standing motion
-        self._halt_on_stop = True                   # False while a stopped walk comes to stand
+        self._halt_on_stop = True                   # False inside through_stop()
         self._index_contacts()
         self.ik = {h: ArmIK(self.pmodel, PALM_BODY[h], self.jmap.pin_q[self.balance.arm_idx[h] - 6],
                             self.balance.arm_idx[h]) for h in HANDS}
@@ -149,9 +150,22 @@ class FloatingRobot(WalkingMixin):
     def base_pose(self) -> np.ndarray:
         """Pelvis (x, y, yaw) in the world."""
         a = self.jmap.base_qadr
+        return np.array([self.data.qpos[a], self.data.qpos[a + 1], self.pelvis_rpy()[2]])
+
+    def pelvis_rpy(self) -> tuple[float, float, float]:
+        """The pelvis's roll, pitch and yaw in the world (rad)."""
+        a = self.jmap.base_qadr
         w, x, y, z = self.data.qpos[a + 3:a + 7]
-        return np.array([self.data.qpos[a], self.data.qpos[a + 1], math.atan2(2 * (w * z + x * y),
-                                                                               1 - 2 * (y * y + z * z))])
+        return (math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)),
+                math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x)))),
+                math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+
+    def pelvis_angular_velocity_world(self) -> np.ndarray:
+        """The pelvis's angular velocity in the world frame (rad/s; MuJoCo's free joint gives it in the pelvis's)."""
+        a, dadr = self.jmap.base_qadr, self.jmap.base_dadr
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, self.data.qpos[a + 3:a + 7])
+        return R.reshape(3, 3) @ self.data.qvel[dadr + 3:dadr + 6]
 
     def object_position(self, name: str) -> np.ndarray:
         return self.data.xpos[self.object_body[name]].copy()
@@ -163,18 +177,10 @@ class FloatingRobot(WalkingMixin):
         return float(self.data.sensordata[self.touch_adr[link]])
 
     def hand_contacts(self, hand: str, obj: str) -> set[str]:
-        """The hand links touching ``obj`` now."""
-        m, d = self.model, self.data
-        body = m.body(obj).id
-        links = set()
-        for i in range(d.ncon):
-            b1, b2 = (int(m.geom_bodyid[g]) for g in d.contact.geom[i])
-            other = b2 if b1 == body else b1 if b2 == body else None
-            if other is not None:
-                name = m.body(other).name
-                if name.startswith(f"{hand}_hand_") or name == f"{hand}_wrist_yaw_link":
-                    links.add(name)
-        return links
+        """The hand links touching ``obj`` now (the wrist's last link carries the palm)."""
+        m = self.model
+        links = {m.body(int(m.geom_bodyid[g])).name for g in contact_partners(self.data, self.object_geom[obj])}
+        return {n for n in links if n.startswith(f"{hand}_hand_") or n == f"{hand}_wrist_yaw_link"}
 
     def torque_command(self) -> np.ndarray:
         """The torque each actuated joint is commanded now (N m, Pinocchio's joint order)."""
@@ -211,16 +217,8 @@ class FloatingRobot(WalkingMixin):
         """Why the robot counts as fallen, or None."""
         if self.pelvis_height_m() < FALL_PELVIS_HEIGHT_M:
             return f"the pelvis is {self.pelvis_height_m():.2f} m above the floor"
-        d = self.data
-        if d.ncon == 0:
-            return None
-        pairs = d.contact.geom[:d.ncon]          # one array read for every contact, not a loop over them
-        first = pairs[:, 0] == self._floor_geom
-        on_floor = first | (pairs[:, 1] == self._floor_geom)
-        if not on_floor.any():
-            return None
-        other = np.where(first, pairs[:, 1], pairs[:, 0])[on_floor]
-        bad = other[self._robot_geom[other] & ~self._sole_geom[other]]
+        others = contact_partners(self.data, self._floor_geom)
+        bad = others[self._robot_geom[others] & ~self._sole_geom[others]]
         if len(bad):
             return f"{self.model.body(self.model.geom_bodyid[int(bad[0])]).name} touches the floor"
         return None
@@ -241,23 +239,13 @@ class FloatingRobot(WalkingMixin):
         self.walker.set_state(snap.walking)
         self.balance.reference = _copy_reference(snap.reference)
         self.balance.finger_ref = snap.finger_ref.copy()
+        self._observers.rewind(self.time_s)     # time went back: the telemetry fires again from here
 
     # --- stepping ------------------------------------------------------------------------------------------------
 
     def add_observer(self, period_s: float, fn) -> None:
         """Call ``fn(self)`` every ``period_s`` of simulated time while the body steps (as Simulation's)."""
-        self._observers.append([period_s, self.time_s, fn])
-        self._next_observer_s = min(self._next_observer_s, self.time_s)
-
-    def _run_observers(self) -> None:
-        t = self.data.time
-        for obs in self._observers:
-            if t >= obs[1]:
-                obs[1] += obs[0]
-                if obs[1] < t:
-                    obs[1] = t + obs[0]
-                obs[2](self)
-        self._next_observer_s = min((obs[1] for obs in self._observers), default=float("inf"))
+        self._observers.add(period_s, fn, self.time_s)
 
     def request_stop(self) -> None:
         """The e-stop (thread-safe): a walk commands zero velocity from the next control step and ends standing;
@@ -307,8 +295,8 @@ class FloatingRobot(WalkingMixin):
             if why is not None:
                 self.restore(self._last_standing)
                 raise Fell(why)
-            if d.time >= self._next_observer_s:
-                self._run_observers()
+            if d.time >= self._observers.next_s:
+                self._observers.run(self, d.time)
 
     def _arm_gravity(self) -> dict[str, np.ndarray] | None:
         """Gravity's torques at each arm's joints now, from Pinocchio's model of the robot (what the hand holds is
@@ -327,16 +315,20 @@ class FloatingRobot(WalkingMixin):
         tau = bal.finger_torques(d.qpos[self.jmap.mj_q[fi]], d.qvel[self.jmap.mj_v[fi]])
         d.ctrl[self.jmap.mj_actuator[fi]] = tau / self.effort[fi]
 
+    @contextmanager
+    def through_stop(self) -> Iterator[None]:
+        """Standing steps inside run through a pending e-stop instead of raising :class:`~.sim.MotionStopped` (a
+        stopped walk comes to stand, the robot holds still, a scene is arranged)."""
+        before, self._halt_on_stop = self._halt_on_stop, False
+        try:
+            yield
+        finally:
+            self._halt_on_stop = before
+
     def settle(self, duration_s: float, monitor: bool = True) -> None:
         """Step ``duration_s``; ``monitor=False`` (a scene being arranged) steps through a pending e-stop."""
-        if monitor:
+        with self.through_stop() if not monitor else nullcontext():
             self.step(int(round(duration_s / self.model.opt.timestep)))
-            return
-        self._halt_on_stop = False
-        try:
-            self.step(int(round(duration_s / self.model.opt.timestep)))
-        finally:
-            self._halt_on_stop = True
 
     def mark_standing(self) -> None:
         """Keep the current state as the one a fall restores."""
@@ -371,13 +363,10 @@ class FloatingRobot(WalkingMixin):
 
     def hold_still(self, settle_s: float = 0.0) -> None:
         """Stand where the robot is now (the fingers keep their targets), through a pending e-stop."""
-        self._halt_on_stop = False
-        try:
+        with self.through_stop():
             self.stand()
             if settle_s > 0.0:
                 self.settle(settle_s)
-        finally:
-            self._halt_on_stop = True
 
     def move_arm(self, hand: str, q_arm: np.ndarray, duration_s: float = 1.5) -> None:
         """Move one arm to joint angles (``ARM_JOINTS`` order) along a smooth joint path while standing, by the

@@ -23,7 +23,6 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-import mujoco
 import numpy as np
 
 from ctm_mcp.schemas.vocabulary import GATED_TOOLS
@@ -105,16 +104,9 @@ def _floating_proprioception(body) -> np.ndarray:
     tau = body.torque_command() / body.effort
     x, y, yaw = body.base_pose()
     dadr = jm.base_dadr
-    base = np.array([x, y, math.cos(yaw), math.sin(yaw), d.qvel[dadr], d.qvel[dadr + 1], _yaw_rate(body)])
+    yaw_rate = float(body.pelvis_angular_velocity_world()[2])      # the turn rate about the world's vertical
+    base = np.array([x, y, math.cos(yaw), math.sin(yaw), d.qvel[dadr], d.qvel[dadr + 1], yaw_rate])
     return np.concatenate([q, v, tau, base]).astype(np.float32)
-
-
-def _yaw_rate(body) -> float:
-    """The pelvis's turn rate about the world's vertical (rad/s)."""
-    d, a = body.data, body.jmap.base_qadr
-    R = np.zeros(9)
-    mujoco.mju_quat2Mat(R, d.qpos[a + 3:a + 7])
-    return float(R.reshape(3, 3)[2] @ d.qvel[body.jmap.base_dadr + 3:body.jmap.base_dadr + 6])
 
 
 def balance(sim: Simulation) -> np.ndarray:

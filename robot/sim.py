@@ -40,6 +40,7 @@ from .model import (  # noqa: E402
     build_joint_map,
     build_pinocchio,
 )
+from .observers import Observers  # noqa: E402
 from .planner import FloorMap  # noqa: E402
 from .scene import Scene  # noqa: E402
 
@@ -108,6 +109,13 @@ class ContactPolicy:
     place_surface: str | None = None
 
 
+def contact_partners(data: mujoco.MjData, geom: int) -> np.ndarray:
+    """The geoms in contact with ``geom`` now, in contact order."""
+    pairs = data.contact.geom[: data.ncon]
+    first = pairs[:, 0] == geom
+    return np.where(first, pairs[:, 1], pairs[:, 0])[first | (pairs[:, 1] == geom)]
+
+
 @cache
 def _floor_maps() -> tuple[FloorMap, FloorMap]:
     # The planning map keeps the whole robot clear; the close-work map only keeps the legs out of the furniture.
@@ -135,8 +143,7 @@ class Simulation:
         #: The sim time at which a monitor last halted a motion (a stop request, unsafe contact, a dropped object,
         #: the torque limit, divergence); ``run_skill`` clears it before each skill and reports it.
         self.halted_at_s: float | None = None
-        self._observers: list[list] = []     # [period_s, next_time_s, fn]
-        self._next_observer_s = float("inf")  # the earliest next_time_s of any observer: one comparison a step
+        self._observers = Observers()
         self._saturated_steps = 0
         self._step_count = 0
         self._last_good: Snapshot | None = None
@@ -252,11 +259,7 @@ class Simulation:
         return float(self.data.sensordata[self.touch_adr[link]])
 
     def _contacts_of(self, geom: int) -> np.ndarray:
-        """The geoms in contact with ``geom`` now, in contact order."""
-        d = self.data
-        pairs = d.contact.geom[: d.ncon]
-        first = pairs[:, 0] == geom
-        return np.where(first, pairs[:, 1], pairs[:, 0])[first | (pairs[:, 1] == geom)]
+        return contact_partners(self.data, geom)
 
     def hand_contacts(self, hand: str, obj: str) -> set[str]:
         """The hand links touching ``obj`` now."""
@@ -278,19 +281,7 @@ class Simulation:
     # --- stepping ------------------------------------------------------------------------------------------------
 
     def add_observer(self, period_s: float, fn: Callable[["Simulation"], None]) -> None:
-        self._observers.append([period_s, self.time_s, fn])
-        self._next_observer_s = min(self._next_observer_s, self.time_s)
-
-    def _run_observers(self) -> None:
-        """Call the observers that are due (each at most once a step), and note when the next one is."""
-        d = self.data
-        for obs in self._observers:
-            if d.time >= obs[1]:
-                obs[1] += obs[0]
-                if obs[1] < d.time:
-                    obs[1] = d.time + obs[0]
-                obs[2](self)
-        self._next_observer_s = min((obs[1] for obs in self._observers), default=float("inf"))
+        self._observers.add(period_s, fn, self.time_s)
 
     def request_stop(self) -> None:
         """Thread-safe: the running motion raises :class:`MotionStopped` at its next control step."""
@@ -320,7 +311,7 @@ class Simulation:
         """Advance ``n`` control steps; with ``monitor`` the safety monitors may raise."""
         m, d, c = self.model, self.data, self.controller
         timings = c.timings
-        stop = self._stop
+        stop, observers = self._stop, self._observers
         step_fn, clock = mujoco.mj_step, time.perf_counter
         for _ in range(n):
             if monitor:
@@ -343,8 +334,8 @@ class Simulation:
                 self.halted_at_s = float(max(d.time, t))
                 self._diverged()
             # One comparison a step while no observer is due (they fire at tens of Hz, the loop runs at 500).
-            if d.time >= self._next_observer_s:
-                self._run_observers()
+            if d.time >= observers.next_s:
+                observers.run(self, d.time)
             if not monitor:
                 continue
             try:
@@ -529,10 +520,7 @@ class Simulation:
         self.held = dict(snap.held)
         self._step_count = snap.step_count
         self._saturated_steps = 0
-        # Time went back: an observer due later than one period from now would stay silent until time caught up.
-        for obs in self._observers:
-            obs[1] = min(obs[1], self.time_s + obs[0])
-        self._next_observer_s = min((obs[1] for obs in self._observers), default=float("inf"))
+        self._observers.rewind(self.time_s)
 
     def mark_good(self) -> None:
         """Remember the current state as the one to go back to if the physics diverges."""

@@ -152,8 +152,7 @@ class WalkingMixin:
         self.walker.set_command(0.0, 0.0, 0.0)
         if stopped:
             self.stopped_at_s = self.time_s
-        self._halt_on_stop = False          # a stopped walk still comes to stand before anything halts
-        try:
+        with self.through_stop():           # a stopped walk still comes to stand before anything halts
             for _ in range(300):
                 self.step(10)
                 if np.linalg.norm(self.data.qvel[self.jmap.base_dadr:self.jmap.base_dadr + 3]) < SETTLE_SPEED_M_S \
@@ -161,8 +160,6 @@ class WalkingMixin:
                     break
             self.stand(rise_s=1.0)
             self.settle(0.2)
-        finally:
-            self._halt_on_stop = True
         self.mark_standing()
 
     def com_margin_walking(self) -> float:
