@@ -219,13 +219,23 @@ class StandingBalance:
             self._wrench_upper[2 * len(one) + k] = -g.min_normal_n
 
     def _build_qp_buffers(self) -> None:
-        """What every step's QP shares: the constraint matrix with its constant rows (the sole wrenches'), the bound
-        vectors (their constant entries set), the constraint senses, the diagonals the regularisers and the posture
-        weights add to, and the posture weights with no hand task."""
+        """What every step's QP shares, allocated once: the cost matrix (its wrench diagonal constant, its q̈ block
+        rewritten each step), the cost vector, the task rows' stack, the constraint matrix with its constant rows
+        (the sole wrenches'), the bound vectors (their constant entries set), the constraint senses, and the
+        posture weights for each combination of hand tasks."""
         g, nv = self.gains, self.nv
         nx = nv + 12
         n_w = len(self._wrench_rows)
         n_c = 18 + n_w + len(self.body_joint_idx)
+        self._H = np.zeros((nx, nx))
+        self._H[np.arange(nv, nx), np.arange(nv, nx)] = 0.0 + g.w_wrench
+        self._H_qdd = self._H[:nv, :nv]
+        self._f = np.zeros(nx)
+        n_rows = 3 + 3 + 3 + 6 * len(HANDS)                 # CoM, pelvis, torso, the hands
+        self._J_rows = np.zeros((n_rows, nv))
+        self._b_rows = np.zeros(n_rows)
+        self._w_rows = np.zeros(n_rows)
+        self._w_rows[:3], self._w_rows[3:9] = g.w_com, g.w_orientation
         self._C = np.zeros((n_c, nx))
         self._C[18:18 + n_w, nv:] = self._wrench_rows
         self._up = np.zeros(nv + n_c)
@@ -236,9 +246,23 @@ class StandingBalance:
         self._sense[nv:nv + 18] = 5                       # the dynamics' and the soles' rows are equalities
         self._diag_joints = (np.arange(6, nv), np.arange(6, nv))
         self._diag_qdd = np.diag_indices(nv)
-        self._diag_wrench = (np.arange(nv, nx), np.arange(nv, nx))
-        self._w_posture = np.full(self.nj, g.w_posture_upper)
-        self._w_posture[:12] = g.w_posture_legs
+        w_posture = np.full(self.nj, g.w_posture_upper)
+        w_posture[:12] = g.w_posture_legs
+        # Per set of hands with a task: their arms' posture weight drops to 1e-3 (the hand task moves them).
+        self._w_posture = {}
+        for tasks in ((), ("left",), ("right",), tuple(HANDS)):
+            w = w_posture.copy()
+            for hh in tasks:
+                w[self.arm_idx[hh] - 6] = 1e-3
+            self._w_posture[tasks] = w
+        bj = self.body_joint_idx
+        self._bj_runs = _runs(bj)                         # the body joints as runs of consecutive dofs
+        self._bj_limit = self.effort[bj - 6]
+        self._r_tau = 18 + n_w                            # the torque-limit rows start here
+        self._qdd_hi = np.full(nv, _INF)                  # the pelvis and the fingers are free
+        self._qdd_lo = np.full(nv, -_INF)
+        self._q_ref = np.zeros(self.nj)
+        self._fi = self.finger_idx - 6
 
     def step(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
         """This step's torques (actuated joints, Pinocchio order); also kept in ``self.tau``."""
@@ -250,33 +274,29 @@ class StandingBalance:
         m, d, g = self.model, self.data, self.gains
         nv, q, v = self.nv, self.q, self.v
         M, h = d.M, d.nle
-        nx = nv + 12
 
-        # Cost: the tasks' rows J q̈ ≈ target, weighted; the posture task's rows are the identity on the actuated
-        # joints, so they add their weights to H's diagonal (and to f) directly.
-        J_rows, b_rows, w_rows = [], [], []
-
-        def task(J: np.ndarray, target: np.ndarray, weight: float) -> None:
-            J_rows.append(J)
-            b_rows.append(target)
-            w_rows.append(np.full(J.shape[0], weight))
-
-        com, vcom = d.com[0], d.vcom[0]
-        task(d.Jcom, g.com_kp * (ref.com - com) - g.com_kd * vcom - d.acom[0], g.w_com)
+        # Cost: the tasks' rows J q̈ ≈ target, weighted (stacked in one buffer: CoM, pelvis, torso, then each hand
+        # with a task); the posture task's rows are the identity on the actuated joints, so they add their weights
+        # to H's diagonal (and to f) directly.
+        J_rows, b_rows, w_rows = self._J_rows, self._b_rows, self._w_rows
+        J_rows[:3] = d.Jcom
+        b_rows[:3] = g.com_kp * (ref.com - d.com[0]) - g.com_kd * d.vcom[0] - d.acom[0]
+        r = 3
         for fid, R_ref in ((self.pelvis_id, ref.pelvis_rotation), (self.torso_id, ref.torso_rotation)):
-            J = pin.getFrameJacobian(m, d, fid, LWA)[3:]
+            J_rows[r:r + 3] = pin.getFrameJacobian(m, d, fid, LWA)[3:]
             R = d.oMf[fid].rotation
             w = pin.getFrameVelocity(m, d, fid, LWA).angular
             drift = pin.getFrameClassicalAcceleration(m, d, fid, LWA).angular
-            task(J, g.orientation_kp * _orientation_error(R, R_ref) - g.orientation_kd * w - drift, g.w_orientation)
-        w_post = self._w_posture.copy()
+            b_rows[r:r + 3] = g.orientation_kp * _orientation_error(R, R_ref) - g.orientation_kd * w - drift
+            r += 3
+        tasks = []
         for hh in HANDS:
             ht = ref.hands[hh]
             if ht is None:
                 continue
-            w_post[self.arm_idx[hh] - 6] = 1e-3
+            tasks.append(hh)
             fid = self.palm_ids[hh]
-            J = pin.getFrameJacobian(m, d, fid, LWA)
+            J_rows[r:r + 6] = pin.getFrameJacobian(m, d, fid, LWA)
             M_f = d.oMf[fid]
             vel = pin.getFrameVelocity(m, d, fid, LWA).vector
             drift = pin.getFrameClassicalAcceleration(m, d, fid, LWA).vector
@@ -286,20 +306,22 @@ class StandingBalance:
             np.clip(integral, -g.hand_integral_limit, g.hand_integral_limit, out=integral)
             target = g.hand_kp * err - g.hand_kd * vel - drift
             target[:3] += g.hand_ki * integral
-            task(J, target, g.w_hand)
+            b_rows[r:r + 6] = target
+            w_rows[r:r + 6] = g.w_hand
+            r += 6
+        w_post = self._w_posture[tuple(tasks)]
         # Posture: every actuated joint toward its reference (the fingers toward their targets).
-        q_ref = ref.q_joints.copy()
-        q_ref[self.finger_idx - 6] = self.finger_ref
+        q_ref = self._q_ref
+        q_ref[:] = ref.q_joints
+        q_ref[self._fi] = self.finger_ref
         qdd_post = g.posture_kp * (q_ref - q[7:]) - g.posture_kd * v[6:]
-        J = np.vstack(J_rows)
-        Jw = J.T * np.concatenate(w_rows)
-        H = np.zeros((nx, nx))
-        H[:nv, :nv] = Jw @ J
+        J = J_rows[:r]
+        Jw = J.T * w_rows[:r]
+        H, f = self._H, self._f
+        np.matmul(Jw, J, out=self._H_qdd)
         H[self._diag_joints] += w_post
         H[self._diag_qdd] += g.w_qdd
-        H[self._diag_wrench] += g.w_wrench
-        f = np.zeros(nx)
-        f[:nv] = -(Jw @ np.concatenate(b_rows))
+        f[:nv] = -(Jw @ b_rows[:r])
         f[6:nv] -= w_post * qdd_post
 
         # Constraints (the wrench rows are constant; every other block is written each step).
@@ -307,32 +329,36 @@ class StandingBalance:
         vc = Jc @ v
         drift_c = np.concatenate([pin.getFrameAcceleration(m, d, i, LOCAL).vector for i in self.sole_ids])
         C, up, lo = self._C, self._up, self._lo
-        n_w = len(self._wrench_rows)
-        r_tau = 18 + n_w           # the torque-limit rows start here
+        r_tau = self._r_tau
         C[:6, :nv] = M[:6]
         C[:6, nv:] = -Jc[:, :6].T
         C[6:18, :nv] = Jc
-        bj = self.body_joint_idx
-        C[r_tau:, :nv] = M[bj]
-        C[r_tau:, nv:] = -Jc[:, bj].T
         # The bounds: DAQP takes the simple bounds on q̈ as their leading entries. Each body joint decelerates in
         # time to stop at its limit within LIMIT_HORIZON_S; the pelvis and the fingers are free.
         reach = q[7:] + v[6:] * LIMIT_HORIZON_S
-        qdd_hi = np.full(nv, _INF)
-        qdd_lo = np.full(nv, -_INF)
-        qdd_hi[bj] = ((self.q_upper - reach) * self._limit_gain)[bj - 6]
-        qdd_lo[bj] = ((self.q_lower - reach) * self._limit_gain)[bj - 6]
+        hi_all = (self.q_upper - reach) * self._limit_gain
+        lo_all = (self.q_lower - reach) * self._limit_gain
+        qdd_hi, qdd_lo = self._qdd_hi, self._qdd_lo
+        row = r_tau
+        for a, b in self._bj_runs:
+            n = b - a
+            C[row:row + n, :nv] = M[a:b]
+            C[row:row + n, nv:] = -Jc[:, a:b].T
+            qdd_hi[a:b] = hi_all[a - 6:b - 6]
+            qdd_lo[a:b] = lo_all[a - 6:b - 6]
+            row += n
         crossed = qdd_lo > qdd_hi       # already past a limit: let the posture task bring it back
-        qdd_lo[crossed], qdd_hi[crossed] = -_INF, _INF
+        if crossed.any():
+            qdd_lo[crossed], qdd_hi[crossed] = -_INF, _INF
         up[:nv], lo[:nv] = qdd_hi, qdd_lo
         c0 = nv                    # the general constraints' bounds follow
         up[c0:c0 + 6] = lo[c0:c0 + 6] = -h[:6]
         up[c0 + 6:c0 + 18] = lo[c0 + 6:c0 + 18] = -drift_c - g.contact_kd * vc
-        lim = self.effort[bj - 6]
-        up[c0 + r_tau:] = lim - h[bj]
-        lo[c0 + r_tau:] = -lim - h[bj]
-        sense = self._sense
-        x, _, exitflag, _ = daqp.solve(H, f, C, up, lo, sense)
+        lim = self._bj_limit
+        h_b = self._h_body(h)
+        np.subtract(lim, h_b, out=up[c0 + r_tau:])
+        np.subtract(-lim, h_b, out=lo[c0 + r_tau:])
+        x, _, exitflag, _ = daqp.solve(H, f, C, up, lo, self._sense)
         t2 = time.perf_counter()
         self.timings.pinocchio_s += t1 - t0
         self.timings.qp_s += t2 - t1
@@ -348,9 +374,13 @@ class StandingBalance:
             self.wrench[:] = lam
             self.tau[:] = M[6:] @ qdd + h[6:] - Jc[:, 6:].T @ lam
         # The fingers: force control, a PD on their targets plus gravity, clipped at the grip limit.
-        fi = self.finger_idx - 6
+        fi = self._fi
         self.tau[fi] = self.finger_torques(q[7:][fi], v[6:][fi], h[6:][fi])
         return self.tau
+
+    def _h_body(self, h: np.ndarray) -> np.ndarray:
+        """h at the body joints (``body_joint_idx``), from its runs of consecutive dofs."""
+        return np.concatenate([h[a:b] for a, b in self._bj_runs])
 
     def finger_torques(self, q_f: np.ndarray, v_f: np.ndarray, bias: np.ndarray | None = None) -> np.ndarray:
         """The grip's force control: a PD on the finger targets (plus ``bias``, the fingers' bias forces, when
@@ -359,7 +389,8 @@ class StandingBalance:
         tau = g.finger_kp * (self.finger_ref - q_f) - g.finger_kd * v_f
         if bias is not None:
             tau += bias
-        return np.clip(tau, -self.grip_limit, self.grip_limit)
+        # np.minimum/np.maximum: np.clip's result without its Python-level dispatch (a fifth of a step's cost)
+        return np.minimum(np.maximum(tau, -self.grip_limit, out=tau), self.grip_limit, out=tau)
 
 
 def _level(R: np.ndarray) -> np.ndarray:
@@ -367,6 +398,17 @@ def _level(R: np.ndarray) -> np.ndarray:
     yaw = float(np.arctan2(R[1, 0], R[0, 0]))
     c, s = np.cos(yaw), np.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _runs(idx: np.ndarray) -> list[tuple[int, int]]:
+    """Sorted indices as (start, stop) runs of consecutive values."""
+    runs: list[tuple[int, int]] = []
+    for i in idx.tolist():
+        if runs and runs[-1][1] == i:
+            runs[-1] = (runs[-1][0], i + 1)
+        else:
+            runs.append((i, i + 1))
+    return runs
 
 
 def _hull_margin(points: np.ndarray, p: np.ndarray) -> float:
