@@ -146,9 +146,9 @@ class FloatingJointMap:
 
     def mj_to_pin_v(self, qpos: np.ndarray, qvel: np.ndarray, out: np.ndarray) -> np.ndarray:
         a, d = self.base_qadr, self.base_dadr
-        rot = np.zeros(9)
+        rot = np.empty(9)
         mujoco.mju_quat2Mat(rot, qpos[a + 3:a + 7])
-        out[0:3] = rot.reshape(3, 3).T @ qvel[d:d + 3]
+        mujoco.mju_mulMatTVec3(out[0:3], rot, qvel[d:d + 3])   # Rᵀ v: the world velocity in the pelvis frame
         out[3:6] = qvel[d + 3:d + 6]
         out[self.pin_v] = qvel[self.mj_v]
         return out

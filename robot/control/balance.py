@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import daqp
 import numpy as np
 import pinocchio as pin
+from scipy.linalg.lapack import dposv
 
 from ..model import ARM_JOINTS, FINGER_JOINTS, FOOT_BODIES, HANDS, PALM_BODY, TIMESTEP_S, FloatingJointMap
 
@@ -222,47 +223,57 @@ class StandingBalance:
         """What every step's QP shares, allocated once: the cost matrix (its wrench diagonal constant, its q̈ block
         rewritten each step), the cost vector, the task rows' stack, the constraint matrix with its constant rows
         (the sole wrenches'), the bound vectors (their constant entries set), the constraint senses, and the
-        posture weights for each combination of hand tasks."""
+        posture weights for each combination of hand tasks. Everything is in the reduced coordinates: the dofs
+        but the fingers' (``self._n``), then the two wrenches."""
         g, nv = self.gains, self.nv
-        nx = nv + 12
+        n = self._n = np.setdiff1d(np.arange(nv), self.finger_idx)       # pelvis, then the body joints
+        self._f = self.finger_idx
+        nn = self.nn = len(n)
+        nx = nn + 12
         n_w = len(self._wrench_rows)
-        n_c = 18 + n_w + len(self.body_joint_idx)
+        n_c = 18 + n_w + (nn - 6)
         self._H = np.zeros((nx, nx))
-        self._H[np.arange(nv, nx), np.arange(nv, nx)] = 0.0 + g.w_wrench
-        self._H_qdd = self._H[:nv, :nv]
-        self._f = np.zeros(nx)
+        self._H[np.arange(nn, nx), np.arange(nn, nx)] = 0.0 + g.w_wrench
+        self._H_qdd = self._H[:nn, :nn]
+        self._f_cost = np.zeros(nx)
         n_rows = 3 + 3 + 3 + 6 * len(HANDS)                 # CoM, pelvis, torso, the hands
         self._J_rows = np.zeros((n_rows, nv))
         self._b_rows = np.zeros(n_rows)
         self._w_rows = np.zeros(n_rows)
         self._w_rows[:3], self._w_rows[3:9] = g.w_com, g.w_orientation
         self._C = np.zeros((n_c, nx))
-        self._C[18:18 + n_w, nv:] = self._wrench_rows
-        self._up = np.zeros(nv + n_c)
-        self._lo = np.zeros(nv + n_c)
-        self._up[nv + 18:nv + 18 + n_w] = self._wrench_upper
-        self._lo[nv + 18:nv + 18 + n_w] = -_INF
-        self._sense = np.zeros(nv + n_c, dtype=np.intc)
-        self._sense[nv:nv + 18] = 5                       # the dynamics' and the soles' rows are equalities
-        self._diag_joints = (np.arange(6, nv), np.arange(6, nv))
-        self._diag_qdd = np.diag_indices(nv)
-        w_posture = np.full(self.nj, g.w_posture_upper)
+        self._C[18:18 + n_w, nn:] = self._wrench_rows
+        self._up = np.zeros(nn + n_c)
+        self._lo = np.zeros(nn + n_c)
+        self._up[nn + 18:nn + 18 + n_w] = self._wrench_upper
+        self._lo[nn + 18:nn + 18 + n_w] = -_INF
+        self._sense = np.zeros(nn + n_c, dtype=np.intc)
+        self._sense[nn:nn + 18] = 5                       # the dynamics' and the soles' rows are equalities
+        self._diag_joints = (np.arange(6, nn), np.arange(6, nn))
+        self._diag_qdd = np.diag_indices(nn)
+        # The body joints' posture weights (Pinocchio's actuated order without the fingers; the legs first), per
+        # set of hands with a task: their arms' weight drops to 1e-3 (the hand task moves them).
+        bj = self.body_joint_idx
+        w_posture = np.full(len(bj), g.w_posture_upper)
         w_posture[:12] = g.w_posture_legs
-        # Per set of hands with a task: their arms' posture weight drops to 1e-3 (the hand task moves them).
         self._w_posture = {}
         for tasks in ((), ("left",), ("right",), tuple(HANDS)):
             w = w_posture.copy()
             for hh in tasks:
-                w[self.arm_idx[hh] - 6] = 1e-3
+                w[np.isin(bj, self.arm_idx[hh])] = 1e-3
             self._w_posture[tasks] = w
-        bj = self.body_joint_idx
-        self._bj_runs = _runs(bj)                         # the body joints as runs of consecutive dofs
         self._bj_limit = self.effort[bj - 6]
+        self._bj_lower, self._bj_upper = self.q_lower[bj - 6], self.q_upper[bj - 6]
         self._r_tau = 18 + n_w                            # the torque-limit rows start here
-        self._qdd_hi = np.full(nv, _INF)                  # the pelvis and the fingers are free
-        self._qdd_lo = np.full(nv, -_INF)
-        self._q_ref = np.zeros(self.nj)
+        self._qdd_hi = np.full(nn, _INF)                  # the pelvis is free
+        self._qdd_lo = np.full(nn, -_INF)
         self._fi = self.finger_idx - 6
+        self._bi = bj - 6
+        self._ix_nn = np.ix_(n, n)
+        self._ix_fn = np.ix_(self._f, n)
+        self._ix_ff = np.ix_(self._f, self._f)
+        self._finger_rhs = np.zeros((len(self._f), 1 + len(n)))
+        self._Jc = np.zeros((12, nv))
 
     def step(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
         """This step's torques (actuated joints, Pinocchio order); also kept in ``self.tau``."""
@@ -272,11 +283,32 @@ class StandingBalance:
         ref = self.reference
         assert ref is not None, "hold_here() first"
         m, d, g = self.model, self.data, self.gains
-        nv, q, v = self.nv, self.q, self.v
+        nn, q, v = self.nn, self.q, self.v
         M, h = d.M, d.nle
+        n, fidx, fi, bi = self._n, self._f, self._fi, self._bi
+
+        # The fingers first: their torques are the grip's force control (a PD on their targets plus their bias
+        # forces, clipped at the grip limit), so their accelerations follow from the rest of the body's,
+        #   q̈_f = a_f + B q̈_n,  a_f = M_ff⁻¹ (τ_f − h_f),  B = −M_ff⁻¹ M_fn,
+        # and the QP solves the reduced dynamics of the other dofs: M̃ q̈_n + h̃ = Sᵀτ + J_cᵀλ with
+        # M̃ = M_nn + M_nf B (the Schur complement) and h̃ = h_n + M_nf a_f. The soles', the pelvis's, the torso's
+        # and the palms' Jacobians have no finger columns; the CoM's has (the fingers' mass), and its rows are
+        # reduced the same way.
+        tau_f = self.finger_torques(q[7:][fi], v[6:][fi], h[fidx])
+        rhs = self._finger_rhs
+        np.subtract(tau_f, h[fidx], out=rhs[:, 0])
+        M_fn = rhs[:, 1:]
+        M_fn[:] = M[self._ix_fn]
+        _, sol, info = dposv(M[self._ix_ff], rhs)    # M_ff is positive definite (LAPACK: a tenth of np.linalg's cost)
+        if info != 0:
+            sol = np.linalg.solve(M[self._ix_ff], rhs)
+        a_f, B = sol[:, 0], -sol[:, 1:]
+        M_nf = M_fn.T
+        M_red = M[self._ix_nn] + M_nf @ B
+        h_red = h[n] + M_nf @ a_f
 
         # Cost: the tasks' rows J q̈ ≈ target, weighted (stacked in one buffer: CoM, pelvis, torso, then each hand
-        # with a task); the posture task's rows are the identity on the actuated joints, so they add their weights
+        # with a task); the posture task's rows are the identity on the body joints, so they add their weights
         # to H's diagonal (and to f) directly.
         J_rows, b_rows, w_rows = self._J_rows, self._b_rows, self._w_rows
         J_rows[:3] = d.Jcom
@@ -310,52 +342,52 @@ class StandingBalance:
             w_rows[r:r + 6] = g.w_hand
             r += 6
         w_post = self._w_posture[tuple(tasks)]
-        # Posture: every actuated joint toward its reference (the fingers toward their targets).
-        q_ref = self._q_ref
-        q_ref[:] = ref.q_joints
-        q_ref[self._fi] = self.finger_ref
-        qdd_post = g.posture_kp * (q_ref - q[7:]) - g.posture_kd * v[6:]
-        J = J_rows[:r]
+        # The CoM rows in the reduced coordinates (the other tasks' finger columns are zero).
+        Jcom_f = d.Jcom[:, fidx]
+        J = J_rows[:r][:, n]
+        J[:3] += Jcom_f @ B
+        b = b_rows[:r].copy()
+        b[:3] -= Jcom_f @ a_f
+        # Posture: every body joint toward its reference.
+        qdd_post = g.posture_kp * (ref.q_joints[bi] - q[7:][bi]) - g.posture_kd * v[6:][bi]
         Jw = J.T * w_rows[:r]
-        H, f = self._H, self._f
+        H, f = self._H, self._f_cost
         np.matmul(Jw, J, out=self._H_qdd)
         H[self._diag_joints] += w_post
         H[self._diag_qdd] += g.w_qdd
-        f[:nv] = -(Jw @ b_rows[:r])
-        f[6:nv] -= w_post * qdd_post
+        f[:nn] = -(Jw @ b)
+        f[6:nn] -= w_post * qdd_post
 
         # Constraints (the wrench rows are constant; every other block is written each step).
-        Jc = np.vstack([pin.getFrameJacobian(m, d, i, LOCAL) for i in self.sole_ids])          # 12 × nv
-        vc = Jc @ v
+        Jc_full = self._Jc
+        Jc_full[:6] = pin.getFrameJacobian(m, d, self.sole_ids[0], LOCAL)
+        Jc_full[6:] = pin.getFrameJacobian(m, d, self.sole_ids[1], LOCAL)
+        vc = Jc_full @ v
+        Jc = Jc_full[:, n]
         drift_c = np.concatenate([pin.getFrameAcceleration(m, d, i, LOCAL).vector for i in self.sole_ids])
         C, up, lo = self._C, self._up, self._lo
         r_tau = self._r_tau
-        C[:6, :nv] = M[:6]
-        C[:6, nv:] = -Jc[:, :6].T
-        C[6:18, :nv] = Jc
+        Jc_T = Jc.T
+        C[:6, :nn] = M_red[:6]
+        C[:6, nn:] = -Jc_T[:6]
+        C[6:18, :nn] = Jc
+        C[r_tau:, :nn] = M_red[6:]
+        C[r_tau:, nn:] = -Jc_T[6:]
         # The bounds: DAQP takes the simple bounds on q̈ as their leading entries. Each body joint decelerates in
-        # time to stop at its limit within LIMIT_HORIZON_S; the pelvis and the fingers are free.
-        reach = q[7:] + v[6:] * LIMIT_HORIZON_S
-        hi_all = (self.q_upper - reach) * self._limit_gain
-        lo_all = (self.q_lower - reach) * self._limit_gain
+        # time to stop at its limit within LIMIT_HORIZON_S; the pelvis is free.
+        reach = q[7:][bi] + v[6:][bi] * LIMIT_HORIZON_S
         qdd_hi, qdd_lo = self._qdd_hi, self._qdd_lo
-        row = r_tau
-        for a, b in self._bj_runs:
-            n = b - a
-            C[row:row + n, :nv] = M[a:b]
-            C[row:row + n, nv:] = -Jc[:, a:b].T
-            qdd_hi[a:b] = hi_all[a - 6:b - 6]
-            qdd_lo[a:b] = lo_all[a - 6:b - 6]
-            row += n
+        qdd_hi[6:] = (self._bj_upper - reach) * self._limit_gain
+        qdd_lo[6:] = (self._bj_lower - reach) * self._limit_gain
         crossed = qdd_lo > qdd_hi       # already past a limit: let the posture task bring it back
         if crossed.any():
             qdd_lo[crossed], qdd_hi[crossed] = -_INF, _INF
-        up[:nv], lo[:nv] = qdd_hi, qdd_lo
-        c0 = nv                    # the general constraints' bounds follow
-        up[c0:c0 + 6] = lo[c0:c0 + 6] = -h[:6]
+        up[:nn], lo[:nn] = qdd_hi, qdd_lo
+        c0 = nn                    # the general constraints' bounds follow
+        up[c0:c0 + 6] = lo[c0:c0 + 6] = -h_red[:6]
         up[c0 + 6:c0 + 18] = lo[c0 + 6:c0 + 18] = -drift_c - g.contact_kd * vc
+        h_b = h_red[6:]
         lim = self._bj_limit
-        h_b = self._h_body(h)
         np.subtract(lim, h_b, out=up[c0 + r_tau:])
         np.subtract(-lim, h_b, out=lo[c0 + r_tau:])
         x, _, exitflag, _ = daqp.solve(H, f, C, up, lo, self._sense)
@@ -368,19 +400,13 @@ class StandingBalance:
             # No admissible wrench: the CoM has left the soles or a torque limit binds. Keep the posture PD on the
             # joints (what a real robot's safety controller does) and report it: the caller decides it is a fall.
             self.timings.failures += 1
-            self.tau[:] = np.clip(M[6:, 6:] @ qdd_post + h[6:], -self.effort, self.effort)
+            self.tau[bi] = np.clip(M[6:, 6:][bi][:, bi] @ qdd_post + h[6:][bi], -self._bj_limit, self._bj_limit)
         else:
-            qdd, lam = x[:nv], x[nv:]
+            qdd, lam = x[:nn], x[nn:]
             self.wrench[:] = lam
-            self.tau[:] = M[6:] @ qdd + h[6:] - Jc[:, 6:].T @ lam
-        # The fingers: force control, a PD on their targets plus gravity, clipped at the grip limit.
-        fi = self._fi
-        self.tau[fi] = self.finger_torques(q[7:][fi], v[6:][fi], h[6:][fi])
+            self.tau[bi] = M_red[6:] @ qdd + h_b - Jc_T[6:] @ lam
+        self.tau[fi] = tau_f
         return self.tau
-
-    def _h_body(self, h: np.ndarray) -> np.ndarray:
-        """h at the body joints (``body_joint_idx``), from its runs of consecutive dofs."""
-        return np.concatenate([h[a:b] for a, b in self._bj_runs])
 
     def finger_torques(self, q_f: np.ndarray, v_f: np.ndarray, bias: np.ndarray | None = None) -> np.ndarray:
         """The grip's force control: a PD on the finger targets (plus ``bias``, the fingers' bias forces, when
