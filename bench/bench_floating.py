@@ -33,6 +33,7 @@ def main() -> None:
     args = parser.parse_args()
 
     robot = FloatingRobot(at="table")
+    robot.track_com_margin = True   # the figure below; a walk skips it unless asked (see WalkingMixin)
     robot.stand()
     b = robot.balance.timings
     steps0, qp0, pin0 = b.steps, b.qp_s, b.pinocchio_s

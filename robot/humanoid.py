@@ -87,6 +87,10 @@ class FloatingRobot(WalkingMixin):
         self.weight_n = float(pin.computeTotalMass(self.pmodel)) * 9.81
         self.balance = StandingBalance(self.pmodel, self.jmap, self.effort)
         self.walker = WalkingPolicy(self.jmap, self.effort)
+        self._walker_act = self.jmap.mj_actuator[self.walker.joint_idx]
+        self._walker_effort = self.effort[self.walker.joint_idx]
+        fi = self.balance.finger_idx - 6      # the fingers' MuJoCo addresses, actuators and ratings, once
+        self._finger_adr = (self.jmap.mj_q[fi], self.jmap.mj_v[fi], self.jmap.mj_actuator[fi], self.effort[fi])
         self._gravity_data = self.pmodel.createData()
         self._q_pin = pin.neutral(self.pmodel)
         self.floor = FloorMap()
@@ -129,6 +133,9 @@ class FloatingRobot(WalkingMixin):
         self._sole_geom = np.array([m.geom_bodyid[g] in feet for g in range(m.ngeom)])
         self._floor_geom = int(m.geom("floor").id)
         self._foot_body = [m.body(name).id for name in FOOT_BODIES]
+        # Per geom: would its touching the floor be a fall (a robot link that is not a sole)? As Python bools: the
+        # fall test runs every step over a handful of contacts, where a loop beats NumPy's per-call cost.
+        self._falls_on_floor = (self._robot_geom & ~self._sole_geom).tolist()
 
     def _place(self, pose: Pose2D) -> None:
         m, d = self.model, self.data
@@ -217,10 +224,13 @@ class FloatingRobot(WalkingMixin):
         """Why the robot counts as fallen, or None."""
         if self.pelvis_height_m() < FALL_PELVIS_HEIGHT_M:
             return f"the pelvis is {self.pelvis_height_m():.2f} m above the floor"
-        others = contact_partners(self.data, self._floor_geom)
-        bad = others[self._robot_geom[others] & ~self._sole_geom[others]]
-        if len(bad):
-            return f"{self.model.body(self.model.geom_bodyid[int(bad[0])]).name} touches the floor"
+        d = self.data
+        if d.ncon:
+            floor, falls = self._floor_geom, self._falls_on_floor
+            for g1, g2 in d.contact.geom[:d.ncon].tolist():
+                other = g2 if g1 == floor else g1 if g2 == floor else None
+                if other is not None and falls[other]:
+                    return f"{self.model.body(self.model.geom_bodyid[other]).name} touches the floor"
         return None
 
     def snapshot(self) -> FloatingSnapshot:
@@ -280,11 +290,11 @@ class FloatingRobot(WalkingMixin):
                 self.halted_at_s = float(d.time)
                 raise MotionStopped()
             if self.mode == "standing":
-                tau = self.balance.step(d.qpos, d.qvel)
-                d.ctrl[act] = np.clip(tau / self.effort, -1.0, 1.0)
+                duty = self.balance.step(d.qpos, d.qvel) / self.effort
+                d.ctrl[act] = np.minimum(np.maximum(duty, -1.0, out=duty), 1.0, out=duty)   # np.clip's result
             else:
                 tau = self.walker.step(d.qpos, d.qvel, self._arm_gravity())
-                d.ctrl[act[self.walker.joint_idx]] = tau / self.effort[self.walker.joint_idx]
+                d.ctrl[self._walker_act] = tau / self._walker_effort
                 self._finger_torques()
             if push_n is not None:
                 d.xfrc_applied[self.pelvis, :3] = push_n
@@ -310,10 +320,9 @@ class FloatingRobot(WalkingMixin):
     def _finger_torques(self) -> None:
         """While walking the fingers keep the grip's force control: the standing QP's law, without the bias forces
         (no dynamics are computed while walking)."""
-        bal, d = self.balance, self.data
-        fi = bal.finger_idx - 6
-        tau = bal.finger_torques(d.qpos[self.jmap.mj_q[fi]], d.qvel[self.jmap.mj_v[fi]])
-        d.ctrl[self.jmap.mj_actuator[fi]] = tau / self.effort[fi]
+        d = self.data
+        q_adr, v_adr, act, effort = self._finger_adr
+        d.ctrl[act] = self.balance.finger_torques(d.qpos[q_adr], d.qvel[v_adr]) / effort
 
     @contextmanager
     def through_stop(self) -> Iterator[None]:

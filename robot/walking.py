@@ -42,12 +42,17 @@ class WalkResult:
     duration_s: float
     final_error_m: float
     final_yaw_error_rad: float
-    min_com_margin_m: float
+    min_com_margin_m: float | None  # None unless the robot's ``track_com_margin`` is set
     fall: str | None = None        # why it fell, if it did
 
 
 class WalkingMixin:
     """The walking half of :class:`~.humanoid.FloatingRobot` (its state, stepping and standing are there)."""
+
+    #: Track how far the CoM strays from the support polygon while walking (``WalkResult.min_com_margin_m``), at
+    #: every policy step: a figure for the benchmark, which costs the walk a full dynamics update and a hull each
+    #: time (it was 40 % of a walk's time), so off unless asked for.
+    track_com_margin: bool = False
 
     def walk_to(self, goal: Pose2D, max_s: float = WALK_TIMEOUT_S, direct: bool = False,
                 tolerance_m: float = FINAL_TOLERANCE_M, attempts: int = 2) -> WalkResult:
@@ -81,7 +86,7 @@ class WalkingMixin:
             w.hold_arms(h, self.data.qpos[self.jmap.mj_q[idx - 6]] if self.held[h] else None)
         t0 = self.time_s
         self._walked_m, self._last_xy = 0.0, start[:2].copy()
-        self._min_margin = float("inf")
+        self._min_margin = float("inf") if self.track_com_margin else None
         reached = fell = stopped = False
         why = None
         try:
@@ -144,7 +149,8 @@ class WalkingMixin:
                     w.set_command(max(forward, 0.1 if abs(heading) < 0.6 else 0.0), 0.0,
                                   float(np.clip(1.5 * heading, -0.8, 0.8)))
             self.step(10)
-            self._min_margin = min(self._min_margin, self.com_margin_walking())
+            if self.track_com_margin:
+                self._min_margin = min(self._min_margin, self.com_margin_walking())
         return False
 
     def _stand_still(self, stopped: bool) -> None:

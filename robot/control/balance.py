@@ -21,6 +21,7 @@ Solved with DAQP (dense, 61 variables). Gains and weights are in :class:`Balance
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -438,9 +439,32 @@ def _runs(idx: np.ndarray) -> list[tuple[int, int]]:
 
 
 def _hull_margin(points: np.ndarray, p: np.ndarray) -> float:
-    """Signed distance from p to the boundary of the convex hull of ``points`` (positive inside)."""
-    from scipy.spatial import ConvexHull
+    """Signed distance from p to the boundary of the convex hull of ``points`` (positive inside; outside, the
+    largest excess over an edge's line): the hull by Andrew's monotone chain, for the few corners of two soles
+    (SciPy's Qhull took a millisecond for eight points)."""
+    pts = sorted(set(map(tuple, np.asarray(points, dtype=float).tolist())))
+    if len(pts) < 3:
+        return float("-inf")
 
-    hull = ConvexHull(points)
-    # Each facet: n·x + c ≤ 0 inside, n a unit outward normal.
-    return float(-np.max(hull.equations[:, :2] @ p + hull.equations[:, 2]))
+    def cross(o: tuple, a: tuple, b: tuple) -> float:
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+    lower: list[tuple] = []
+    for q in pts:
+        while len(lower) >= 2 and cross(lower[-2], lower[-1], q) <= 0:
+            lower.pop()
+        lower.append(q)
+    upper: list[tuple] = []
+    for q in reversed(pts):
+        while len(upper) >= 2 and cross(upper[-2], upper[-1], q) <= 0:
+            upper.pop()
+        upper.append(q)
+    hull = lower[:-1] + upper[:-1]          # counter-clockwise
+    px, py = float(p[0]), float(p[1])
+    worst = -math.inf
+    for (ax, ay), (bx, by) in zip(hull, hull[1:] + hull[:1]):
+        dx, dy = bx - ax, by - ay
+        length = math.hypot(dx, dy)
+        # the outward normal of a counter-clockwise edge is (dy, -dx) / length
+        worst = max(worst, ((px - ax) * dy - (py - ay) * dx) / length)
+    return float(-worst)

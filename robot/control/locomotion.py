@@ -78,6 +78,7 @@ class WalkingPolicy:
         self.mj_v = jmap.mj_v[self.joint_idx]
         self.base_qadr, self.base_dadr = jmap.base_qadr, jmap.base_dadr
         self.effort = np.asarray(effort, dtype=float)[self.joint_idx]
+        self._neg_effort = -self.effort
         self.arm_slots = {h: np.array([self.names.index(n) for n in ARM_JOINTS[h]]) for h in HANDS}
         self._phase_dt = 2 * np.pi * POLICY_PERIOD_STEPS * 0.002 / GAIT_PERIOD_S
         self.reset()
@@ -146,7 +147,7 @@ class WalkingPolicy:
                 tau[s] = CARRY_KP * (hold - q[s]) - CARRY_KD * v[s]
                 if arm_gravity is not None:
                     tau[s] += arm_gravity[h]
-        return np.clip(tau, -self.effort, self.effort)
+        return np.minimum(np.maximum(tau, self._neg_effort, out=tau), self.effort, out=tau)   # np.clip's result
 
     def _advance_phase(self) -> None:
         if not self.command.any():
