@@ -266,13 +266,15 @@ class StandingBalance:
         self._bj_limit = self.effort[bj - 6]
         self._bj_lower, self._bj_upper = self.q_lower[bj - 6], self.q_upper[bj - 6]
         self._r_tau = 18 + n_w                            # the torque-limit rows start here
-        self._qdd_hi = np.full(nn, _INF)                  # the pelvis is free
-        self._qdd_lo = np.full(nn, -_INF)
+        self._up[:6], self._lo[:6] = _INF, -_INF         # the pelvis is free
+        self._drift_c = np.zeros(12)
         self._fi = self.finger_idx - 6
         self._bi = bj - 6
-        self._ix_nn = np.ix_(n, n)
-        self._ix_fn = np.ix_(self._f, n)
-        self._ix_ff = np.ix_(self._f, self._f)
+        # M with the reduced dofs first, then the fingers: one gather per step, its blocks are views.
+        perm = np.concatenate([n, self._f])
+        self._ix_perm = np.ix_(perm, perm)
+        self._fq, self._fv = self.finger_idx + 1, self.finger_idx    # the fingers in q (a quaternion) and in v
+        self._bq, self._bv = bj + 1, bj
         self._finger_rhs = np.zeros((len(self._f), 1 + len(n)))
         self._Jc = np.zeros((12, nv))
 
@@ -295,17 +297,18 @@ class StandingBalance:
         # M̃ = M_nn + M_nf B (the Schur complement) and h̃ = h_n + M_nf a_f. The soles', the pelvis's, the torso's
         # and the palms' Jacobians have no finger columns; the CoM's has (the fingers' mass), and its rows are
         # reduced the same way.
-        tau_f = self.finger_torques(q[7:][fi], v[6:][fi], h[fidx])
+        h_f = h[fidx]
+        tau_f = self.finger_torques(q[self._fq], v[self._fv], h_f)
+        Mp = M[self._ix_perm]
+        M_ff, M_nf = Mp[nn:, nn:], Mp[:nn, nn:]
         rhs = self._finger_rhs
-        np.subtract(tau_f, h[fidx], out=rhs[:, 0])
-        M_fn = rhs[:, 1:]
-        M_fn[:] = M[self._ix_fn]
-        _, sol, info = dposv(M[self._ix_ff], rhs)    # M_ff is positive definite (LAPACK: a tenth of np.linalg's cost)
+        np.subtract(tau_f, h_f, out=rhs[:, 0])
+        rhs[:, 1:] = Mp[nn:, :nn]
+        _, sol, info = dposv(M_ff, rhs)    # M_ff is positive definite (LAPACK: a tenth of np.linalg's cost)
         if info != 0:
-            sol = np.linalg.solve(M[self._ix_ff], rhs)
+            sol = np.linalg.solve(M_ff, rhs)
         a_f, B = sol[:, 0], -sol[:, 1:]
-        M_nf = M_fn.T
-        M_red = M[self._ix_nn] + M_nf @ B
+        M_red = Mp[:nn, :nn] + M_nf @ B
         h_red = h[n] + M_nf @ a_f
 
         # Cost: the tasks' rows J q̈ ≈ target, weighted (stacked in one buffer: CoM, pelvis, torso, then each hand
@@ -350,7 +353,8 @@ class StandingBalance:
         b = b_rows[:r].copy()
         b[:3] -= Jcom_f @ a_f
         # Posture: every body joint toward its reference.
-        qdd_post = g.posture_kp * (ref.q_joints[bi] - q[7:][bi]) - g.posture_kd * v[6:][bi]
+        q_b, v_b = q[self._bq], v[self._bv]
+        qdd_post = g.posture_kp * (ref.q_joints[bi] - q_b) - g.posture_kd * v_b
         Jw = J.T * w_rows[:r]
         H, f = self._H, self._f_cost
         np.matmul(Jw, J, out=self._H_qdd)
@@ -365,7 +369,9 @@ class StandingBalance:
         Jc_full[6:] = pin.getFrameJacobian(m, d, self.sole_ids[1], LOCAL)
         vc = Jc_full @ v
         Jc = Jc_full[:, n]
-        drift_c = np.concatenate([pin.getFrameAcceleration(m, d, i, LOCAL).vector for i in self.sole_ids])
+        drift_c = self._drift_c
+        drift_c[:6] = pin.getFrameAcceleration(m, d, self.sole_ids[0], LOCAL).vector
+        drift_c[6:] = pin.getFrameAcceleration(m, d, self.sole_ids[1], LOCAL).vector
         C, up, lo = self._C, self._up, self._lo
         r_tau = self._r_tau
         Jc_T = Jc.T
@@ -376,14 +382,10 @@ class StandingBalance:
         C[r_tau:, nn:] = -Jc_T[6:]
         # The bounds: DAQP takes the simple bounds on q̈ as their leading entries. Each body joint decelerates in
         # time to stop at its limit within LIMIT_HORIZON_S; the pelvis is free.
-        reach = q[7:][bi] + v[6:][bi] * LIMIT_HORIZON_S
-        qdd_hi, qdd_lo = self._qdd_hi, self._qdd_lo
-        qdd_hi[6:] = (self._bj_upper - reach) * self._limit_gain
-        qdd_lo[6:] = (self._bj_lower - reach) * self._limit_gain
-        crossed = qdd_lo > qdd_hi       # already past a limit: let the posture task bring it back
-        if crossed.any():
-            qdd_lo[crossed], qdd_hi[crossed] = -_INF, _INF
-        up[:nn], lo[:nn] = qdd_hi, qdd_lo
+        # (A joint already past a limit gets a bound that brings it back: upper > lower keeps the two apart.)
+        reach = q_b + v_b * LIMIT_HORIZON_S
+        up[6:nn] = (self._bj_upper - reach) * self._limit_gain
+        lo[6:nn] = (self._bj_lower - reach) * self._limit_gain
         c0 = nn                    # the general constraints' bounds follow
         up[c0:c0 + 6] = lo[c0:c0 + 6] = -h_red[:6]
         up[c0 + 6:c0 + 18] = lo[c0 + 6:c0 + 18] = -drift_c - g.contact_kd * vc
