@@ -227,6 +227,16 @@ def _robot_geometry(files: G1Files) -> tuple[dict[str, tuple[np.ndarray, np.ndar
     return sites, float(-foot_bottom + 0.001)
 
 
+#: The floating body's friction is ten times harder than ``set_physics_options``'s (MuJoCo's ratio of frictional to
+#: normal constraint impedance, elliptic cones). Under its soft friction a held object creeps through the fingers
+#: under any tangential load, however far inside its friction cone: the apple, every contact within half of it, crept
+#: 1.5 mm/s down the hand and was out of it in 20 s, held still or carried (a can rides out a walk, the apple did
+#: not). At 100 it creeps about 0.1 mm/s. Normal stiffness is unchanged, and a grip that exceeds its friction still
+#: slips. (The noslip pass stops the creep altogether, but holds light objects in the opened hand: a sponge pinched
+#: between the thumb's first two links was dragged off the surface.)
+FLOATING_IMPRATIO = 100.0
+
+
 def robot_spec(files: G1Files | None = None, base: str = "planar") -> mujoco.MjSpec:
     """The G1 as an ``MjSpec``: its base (see ``BASES``), motors, armature, touch sensors and the head camera.
 
@@ -244,6 +254,7 @@ def robot_spec(files: G1Files | None = None, base: str = "planar") -> mujoco.MjS
     pelvis.pos = [0.0, 0.0, pelvis_height_m]
     if base == "floating":
         pelvis.add_freejoint(name=FLOATING_JOINT)
+        robot.option.impratio = FLOATING_IMPRATIO
     else:
         for name, axis, kind in (
             ("base_x", (1, 0, 0), mujoco.mjtJoint.mjJNT_SLIDE),

@@ -249,6 +249,24 @@ def test_an_object_is_picked_up_and_placed_at_every_surface_while_standing(scene
     assert r.fallen() is None and r.balance.timings.failures == 0 and r.balance.support_polygon_margin() > 0.03
 
 
+@pytest.mark.slow
+def test_a_held_apple_does_not_creep_out_of_the_hand():
+    # A ball held by friction, every contact well inside its friction cone: held still for 25 s it stays where the
+    # hand closed on it (with the planar body's softer friction it crept 1.5 mm/s through the fingers, out in 20 s).
+    r = FloatingRobot("robot at table, apple on close counter")
+    assert HM.grasp(r, "apple", "right").success
+    palm = r.model.body(M.PALM_BODY["right"]).id
+    apple = r.model.body("apple").id
+
+    def in_palm() -> np.ndarray:
+        return r.data.xmat[palm].reshape(3, 3).T @ (r.data.xpos[apple] - r.data.xpos[palm])
+
+    before = in_palm()
+    r.settle(25.0)
+    assert len(r.hand_contacts("right", "apple")) >= 2
+    assert np.linalg.norm(in_palm() - before) < 0.01
+
+
 # The fetch to the user's tray also runs over MCP in the default suite (tests/server/test_floating_server.py).
 @pytest.mark.parametrize("goal", [pytest.param("user", marks=pytest.mark.slow),
                                   pytest.param("far counter", marks=pytest.mark.slow),
