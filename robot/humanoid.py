@@ -128,14 +128,13 @@ class FloatingRobot(WalkingMixin):
     def _index_contacts(self) -> None:
         m = self.model
         root = m.body_rootid[self.pelvis]
-        self._robot_geom = np.array([m.body_rootid[m.geom_bodyid[g]] == root for g in range(m.ngeom)])
         feet = {m.body(name).id for name in FOOT_BODIES}
-        self._sole_geom = np.array([m.geom_bodyid[g] in feet for g in range(m.ngeom)])
         self._floor_geom = int(m.geom("floor").id)
         self._foot_body = [m.body(name).id for name in FOOT_BODIES]
         # Per geom: would its touching the floor be a fall (a robot link that is not a sole)? As Python bools: the
         # fall test runs every step over a handful of contacts, where a loop beats NumPy's per-call cost.
-        self._falls_on_floor = (self._robot_geom & ~self._sole_geom).tolist()
+        self._falls_on_floor = [bool(m.body_rootid[m.geom_bodyid[g]] == root) and int(m.geom_bodyid[g]) not in feet
+                                for g in range(m.ngeom)]
 
     def _place(self, pose: Pose2D) -> None:
         m, d = self.model, self.data

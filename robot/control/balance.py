@@ -1,27 +1,28 @@
 """Whole-body inverse dynamics of the floating G1 standing on both feet: one QP per control step.
 
-Decision vector x = [q̈ (nv); λ (12)], λ the two soles' contact wrenches (force; moment) in each sole's own frame:
+The fingers are not in the QP: their torques are the grip's force control, a PD on their targets plus their bias
+forces, clipped at the grip limit (as on the planar body), so their accelerations follow from the other dofs',
+q̈_f = M_ff⁻¹ (τ_f − h_f − M_fn q̈_n). The QP solves the dynamics reduced by them, M̃ = M_nn − M_nf M_ff⁻¹ M_fn and
+h̃ = h_n + M_nf M_ff⁻¹ (τ_f − h_f) (exact; it knows nothing of what the fingers press against).
+
+Decision vector x = [q̈_n (the pelvis and the body joints); λ (12)], λ the two soles' contact wrenches (force;
+moment) in each sole's own frame:
 
     min   Σ_k w_k ‖J_k q̈ + J̇_k q̇ − ẍ*_k‖²                      CoM, pelvis and torso orientation, hand poses,
-                                                                 joint posture (every actuated joint)
-    s.t.  M_b q̈ + h_b = J_c,bᵀ λ                                the six unactuated rows of M q̈ + h = Sᵀτ + J_cᵀλ
-          J_c q̈ + J̇_c q̇ = −K_c J_c q̇                            the soles stay where they are
+                                                                 joint posture (every body joint)
+    s.t.  M̃_b q̈_n + h̃_b = J_c,bᵀ λ                              the six unactuated rows of M̃ q̈_n + h̃ = Sᵀτ + J_cᵀλ
+          J_c q̈_n + J̇_c q̇ = −K_c J_c q̇                          the soles stay where they are
           f_z ≥ f_min,  |f_x|, |f_y| ≤ μ f_z                     unilateral contact, friction pyramid
           |m_x| ≤ Y f_z,  |m_y| ≤ X f_z,  |m_z| ≤ μ_z f_z        centre of pressure inside each sole
-          −τ_max ≤ M_j q̈ + h_j − J_c,jᵀ λ ≤ τ_max                 the body joints' torque limits
+          −τ_max ≤ M̃_j q̈_n + h̃_j − J_c,jᵀ λ ≤ τ_max              the body joints' torque limits
           q̈_min ≤ q̈_j ≤ q̈_max                                   stop at the joint limits within 50 ms
 
-The joint torques follow from the actuated rows, τ = M_j q̈ + h_j − J_c,jᵀ λ. The fingers are in the dynamics
-(their accelerations are decision variables that follow a posture task), but their torques come from the grip's
-force control, a PD clipped at the grip limit (as on the planar body): the QP knows nothing of what the fingers
-press against.
-
-Solved with DAQP (dense, 61 variables). Gains and weights are in :class:`BalanceGains`.
+The body joints' torques follow from their rows, τ = M̃_j q̈_n + h̃_j − J_c,jᵀ λ. Solved with DAQP (dense, 47
+variables). Gains and weights are in :class:`BalanceGains`.
 """
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 
@@ -30,7 +31,16 @@ import numpy as np
 import pinocchio as pin
 from scipy.linalg.lapack import dposv
 
-from ..model import ARM_JOINTS, FINGER_JOINTS, FOOT_BODIES, HANDS, PALM_BODY, TIMESTEP_S, FloatingJointMap
+from ..model import (
+    ARM_JOINTS,
+    FINGER_JOINTS,
+    FOOT_BODIES,
+    HANDS,
+    PALM_BODY,
+    TIMESTEP_S,
+    FloatingJointMap,
+)
+from .support_polygon import hull_margin
 
 LOCAL = pin.ReferenceFrame.LOCAL
 LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
@@ -198,7 +208,7 @@ class StandingBalance:
             for sx in (-1, 1):
                 for sy in (-1, 1):
                     corners.append((M.act(np.array([sx * SOLE_HALF_LENGTH_M, sy * SOLE_HALF_WIDTH_M, 0.0])))[:2])
-        return _hull_margin(np.array(corners), c)
+        return hull_margin(np.array(corners), c)
 
     # --- the QP --------------------------------------------------------------------------------------------------
 
@@ -228,7 +238,6 @@ class StandingBalance:
         but the fingers' (``self._n``), then the two wrenches."""
         g, nv = self.gains, self.nv
         n = self._n = np.setdiff1d(np.arange(nv), self.finger_idx)       # pelvis, then the body joints
-        self._f = self.finger_idx
         nn = self.nn = len(n)
         nx = nn + 12
         n_w = len(self._wrench_rows)
@@ -271,11 +280,10 @@ class StandingBalance:
         self._fi = self.finger_idx - 6
         self._bi = bj - 6
         # M with the reduced dofs first, then the fingers: one gather per step, its blocks are views.
-        perm = np.concatenate([n, self._f])
+        perm = np.concatenate([n, self.finger_idx])
         self._ix_perm = np.ix_(perm, perm)
-        self._fq, self._fv = self.finger_idx + 1, self.finger_idx    # the fingers in q (a quaternion) and in v
-        self._bq, self._bv = bj + 1, bj
-        self._finger_rhs = np.zeros((len(self._f), 1 + len(n)))
+        self._fq, self._bq = self.finger_idx + 1, bj + 1     # the fingers and body joints in q (a quaternion)
+        self._finger_rhs = np.zeros((len(self.finger_idx), 1 + len(n)))
         self._Jc = np.zeros((12, nv))
 
     def step(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
@@ -288,7 +296,7 @@ class StandingBalance:
         m, d, g = self.model, self.data, self.gains
         nn, q, v = self.nn, self.q, self.v
         M, h = d.M, d.nle
-        n, fidx, fi, bi = self._n, self._f, self._fi, self._bi
+        n, fidx, fi, bi = self._n, self.finger_idx, self._fi, self._bi
 
         # The fingers first: their torques are the grip's force control (a PD on their targets plus their bias
         # forces, clipped at the grip limit), so their accelerations follow from the rest of the body's,
@@ -298,7 +306,7 @@ class StandingBalance:
         # and the palms' Jacobians have no finger columns; the CoM's has (the fingers' mass), and its rows are
         # reduced the same way.
         h_f = h[fidx]
-        tau_f = self.finger_torques(q[self._fq], v[self._fv], h_f)
+        tau_f = self.finger_torques(q[self._fq], v[fidx], h_f)
         Mp = M[self._ix_perm]
         M_ff, M_nf = Mp[nn:, nn:], Mp[:nn, nn:]
         rhs = self._finger_rhs
@@ -353,7 +361,7 @@ class StandingBalance:
         b = b_rows[:r].copy()
         b[:3] -= Jcom_f @ a_f
         # Posture: every body joint toward its reference.
-        q_b, v_b = q[self._bq], v[self._bv]
+        q_b, v_b = q[self._bq], v[self.body_joint_idx]
         qdd_post = g.posture_kp * (ref.q_joints[bi] - q_b) - g.posture_kd * v_b
         Jw = J.T * w_rows[:r]
         H, f = self._H, self._f_cost
@@ -427,46 +435,3 @@ def _level(R: np.ndarray) -> np.ndarray:
     yaw = float(np.arctan2(R[1, 0], R[0, 0]))
     c, s = np.cos(yaw), np.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _runs(idx: np.ndarray) -> list[tuple[int, int]]:
-    """Sorted indices as (start, stop) runs of consecutive values."""
-    runs: list[tuple[int, int]] = []
-    for i in idx.tolist():
-        if runs and runs[-1][1] == i:
-            runs[-1] = (runs[-1][0], i + 1)
-        else:
-            runs.append((i, i + 1))
-    return runs
-
-
-def _hull_margin(points: np.ndarray, p: np.ndarray) -> float:
-    """Signed distance from p to the boundary of the convex hull of ``points`` (positive inside; outside, the
-    largest excess over an edge's line): the hull by Andrew's monotone chain, for the few corners of two soles
-    (SciPy's Qhull took a millisecond for eight points)."""
-    pts = sorted(set(map(tuple, np.asarray(points, dtype=float).tolist())))
-    if len(pts) < 3:
-        return float("-inf")
-
-    def cross(o: tuple, a: tuple, b: tuple) -> float:
-        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
-
-    lower: list[tuple] = []
-    for q in pts:
-        while len(lower) >= 2 and cross(lower[-2], lower[-1], q) <= 0:
-            lower.pop()
-        lower.append(q)
-    upper: list[tuple] = []
-    for q in reversed(pts):
-        while len(upper) >= 2 and cross(upper[-2], upper[-1], q) <= 0:
-            upper.pop()
-        upper.append(q)
-    hull = lower[:-1] + upper[:-1]          # counter-clockwise
-    px, py = float(p[0]), float(p[1])
-    worst = -math.inf
-    for (ax, ay), (bx, by) in zip(hull, hull[1:] + hull[:1]):
-        dx, dy = bx - ax, by - ay
-        length = math.hypot(dx, dy)
-        # the outward normal of a counter-clockwise edge is (dy, -dx) / length
-        worst = max(worst, ((px - ax) * dy - (py - ay) * dx) / length)
-    return float(-worst)
