@@ -10,8 +10,9 @@ and version, so that the ``_meta`` the SDK stamps on every result is the same si
 logs at WARNING, as ours does by default.
 
 * ``query_scene``, ``get_robot_state``: the captured result (``--schema``: with our output model in the tool's
-  ``FuncMetadata``, as our server builds it, so it publishes our ``outputSchema``, the SDK re-validates the structured
-  content against it on the server and the client checks it with jsonschema, as for ours);
+  ``FuncMetadata`` and our listed ``outputSchema`` (:func:`~ctm_mcp.schemas.tools.output_schema`), as our server
+  builds it, so it publishes the same schema, the SDK re-validates the structured content against the model on the
+  server and the client checks it with jsonschema, as for ours);
 * ``grasp(object: str, hand: str = "auto")``: a typed argument, so ``{"object": 1}`` fails the SDK's argument
   validation (the SDK's own error result: text only);
 * ``move_to(target: str)``: returns the captured ``estop_latched`` error result (``isError``), same size as ours;
@@ -59,11 +60,12 @@ def build(payloads: dict[str, Any], schema: bool) -> MCPServer:
     if schema:
         # Our output models ("the report or a ToolFailure"), published and validated as our server does: the SDK
         # would wrap a union return annotation as {"result": ...}, so the metadata is set as ours sets it.
-        from ctm_mcp.schemas.tools import TOOL_OUTPUTS
+        from ctm_mcp.schemas.tools import TOOL_OUTPUTS, output_schema
 
         for tool in tools[:2]:
             tool.fn_metadata = FuncMetadata(arg_model=tool.fn_metadata.arg_model,
-                                            output_model=TOOL_OUTPUTS[tool.name])
+                                            output_model=TOOL_OUTPUTS[tool.name],
+                                            output_schema=output_schema(tool.name))
     # WARNING, as ours runs by default: at the SDK's INFO every rejected call would log a line to stderr.
     return MCPServer(info.get("name", "bare"), title=info.get("title"), version=info.get("version", ""), tools=tools,
                      log_level="WARNING")

@@ -70,11 +70,9 @@ Encoding rules (:func:`encode_message`)
 
 from __future__ import annotations
 
-import copy
 import json
-from typing import Any, NoReturn
+from typing import Any
 
-import jsonref
 from pydantic import BaseModel
 
 from ctm_mcp.schemas.foxglove import (
@@ -103,6 +101,7 @@ from ctm_mcp.schemas.foxglove import (
     TriangleListPrimitive,
     Vector3,
 )
+from ctm_mcp.schemas.json_schema import inline_refs
 from ctm_mcp.schemas.jsonable import _safe_repr, dumps, encode_message, to_jsonable  # noqa: F401
 from ctm_mcp.schemas.log_messages import (
     GATE_DECISIONS,
@@ -171,17 +170,10 @@ def schema_name(model: type[BaseModel]) -> str:
     return str(model.model_config.get("title") or model.__name__)
 
 
-def _no_remote(uri: str) -> NoReturn:
-    raise ValueError(f"{uri}: a model's JSON Schema refers only into its own $defs")
-
-
 def json_schema(model: type[BaseModel]) -> dict[str, Any]:
     """The JSON Schema of a model's messages as written (serialisation mode), with every ``$ref`` inlined (each
     reference replaced by a copy of its definition, its sibling keys merged over it) and no ``$defs``."""
-    raw = model.model_json_schema(mode="serialization")
-    inlined = jsonref.replace_refs(raw, merge_props=True, proxies=False, lazy_load=False, loader=_no_remote)
-    out = copy.deepcopy(inlined)  # jsonref puts one object wherever a definition is used: give each place its own
-    out.pop("$defs", None)
+    out = inline_refs(model.model_json_schema(mode="serialization"))
     out["title"] = schema_name(model)
     return out
 

@@ -459,6 +459,17 @@ def _report_or_failure(report: type[_Report]) -> Any:
 TOOL_OUTPUTS: dict[str, Any] = {name: _report_or_failure(model) for name, model in TOOL_RESULTS.items()}
 
 
+def output_schema(name: str) -> dict[str, Any]:
+    """Tool ``name``'s ``outputSchema`` as listed: pydantic's schema of :data:`TOOL_OUTPUTS` (an ``anyOf`` of the
+    report and :class:`ToolFailure`, each branch titled with its model's name), references inlined and optional
+    fields as type lists (:func:`~ctm_mcp.schemas.json_schema.published`: the same schema, cheaper to check)."""
+    from pydantic import TypeAdapter
+
+    from ctm_mcp.schemas.json_schema import published
+
+    return published(TypeAdapter(TOOL_OUTPUTS[name]).json_schema())
+
+
 class LogStatus(_Report):
     """``log://current``: the session's MCAP file and what it holds so far."""
 
@@ -473,7 +484,7 @@ class LogStatus(_Report):
 __all__ = [
     "TOOL_QUERY_SCENE", "TOOL_MOVE_TO", "TOOL_GRASP", "TOOL_PLACE", "TOOL_LOOK", "TOOL_GET_ROBOT_STATE", "TOOL_STOP",
     "TOOL_RESUME", "TOOL_RESET_SCENE", "TOOL_ASSESS", "TOOL_NAMES", "MOTION_TOOLS", "EXCLUSIVE_TOOLS", "TOOL_ARGS",
-    "TOOL_RESULTS", "TOOL_OUTPUTS",
+    "TOOL_RESULTS", "TOOL_OUTPUTS", "output_schema",
     "RESOURCE_ROBOT_STATE", "RESOURCE_SCENE_OBJECTS", "RESOURCE_LOG_CURRENT",
     "Hand", "HeldBy", "OutcomeClass", "FiniteFloat", "FailureCode",
     "QuerySceneArgs", "MoveToArgs", "GraspArgs", "PlaceArgs", "LookArgs", "RobotStateArgs", "StopArgs", "ResumeArgs",

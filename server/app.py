@@ -256,7 +256,8 @@ def _make_tool(dispatcher: Dispatcher, name: str, handler: Any) -> RobotTool:
     return RobotTool(
         fn=handler, name=name, title=title, description=description,
         parameters=args_model.model_json_schema(),
-        fn_metadata=_OwnResults(arg_model=_arg_model(name, args_model), output_model=output_model),
+        fn_metadata=_OwnResults(arg_model=_arg_model(name, args_model), output_model=output_model,
+                                 output_schema=T.output_schema(name)),
         is_async=True, context_kwarg="ctx", annotations=annotations, dispatcher=dispatcher,
     )
 

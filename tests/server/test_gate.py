@@ -45,7 +45,7 @@ def _object(scene: dict, name: str) -> dict:
 def test_assess_is_listed_as_read_only(gated):
     tools = {t.name: t for t in gated.list_tools().tools}
     assert tools["assess"].annotations.read_only_hint is True
-    assert "p_success" in tools["assess"].output_schema["$defs"]["AssessReport"]["properties"]
+    assert "p_success" in tools["assess"].output_schema["anyOf"][0]["properties"]
 
 
 def test_a_reachable_call_executes_with_its_verdict_in_the_result(gated):

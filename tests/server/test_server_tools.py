@@ -104,9 +104,9 @@ def test_tools_are_listed_with_their_schemas(remote: Remote):
     for name, tool in tools.items():
         assert tool.input_schema == T.TOOL_ARGS[name].model_json_schema(), name
         assert tool.output_schema is not None and tool.output_schema["type"] == "object", name
-        report = tool.output_schema["$defs"][T.TOOL_RESULTS[name].__name__]  # the report, or a ToolFailure
-        assert tool.output_schema["anyOf"] == [{"$ref": f"#/$defs/{T.TOOL_RESULTS[name].__name__}"},
-                                               {"$ref": "#/$defs/ToolFailure"}], name
+        assert tool.output_schema == T.output_schema(name), name
+        report, failure = tool.output_schema["anyOf"]                      # the report, or a ToolFailure
+        assert (report["title"], failure["title"]) == (T.TOOL_RESULTS[name].__name__, "ToolFailure"), name
         assert set(report["properties"]) == set(T.TOOL_RESULTS[name].model_fields), name
         assert tool.description and tool.annotations is not None and tool.annotations.open_world_hint is False
     for name in ("query_scene", "look", "get_robot_state"):

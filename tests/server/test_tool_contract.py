@@ -103,10 +103,10 @@ def test_output_schemas_take_the_report_or_the_failure():
                               motion=motion, gate={"mode": "on", "decision": "refuse"}).model_dump(mode="json")]
     reports = _sample_reports()
     for name in T.TOOL_NAMES:
-        schema = TypeAdapter(T.TOOL_OUTPUTS[name]).json_schema()
+        schema = T.output_schema(name)
         assert schema["type"] == "object", name
-        assert schema["anyOf"] == [{"$ref": f"#/$defs/{T.TOOL_RESULTS[name].__name__}"},
-                                   {"$ref": "#/$defs/ToolFailure"}], name
+        assert [b["title"] for b in schema["anyOf"]] == [T.TOOL_RESULTS[name].__name__, "ToolFailure"], name
+        assert "$ref" not in json.dumps(schema) and "$defs" not in schema, name          # inlined
         validator = jsonschema.validators.validator_for(schema)(schema)
         validator.check_schema(schema)
         assert not list(validator.iter_errors(reports[name])), name
@@ -116,6 +116,38 @@ def test_output_schemas_take_the_report_or_the_failure():
         assert list(validator.iter_errors({**failures[0], "error": "nonsense"})), name
         other = reports[T.TOOL_RESUME if name == T.TOOL_STOP else T.TOOL_STOP]           # another tool's report
         assert list(validator.iter_errors(other)), name
+
+
+def _mutations(doc: dict) -> list[dict]:
+    """``doc`` with each field, at the top and one level down, set to each of a few values of other types."""
+    out = []
+    for key, value in doc.items():
+        for other in (None, "x", 1.5, 3, True, [], {}, [1.0, None]):
+            out.append({**doc, key: other})
+        if isinstance(value, dict):
+            for sub in value:
+                for other in (None, "x", 1.5, []):
+                    out.append({**doc, key: {**value, sub: other}})
+    return out
+
+
+def test_the_listed_output_schemas_accept_exactly_what_pydantics_accept():
+    """The listed ``outputSchema`` (references inlined, optional fields as type lists) is the same schema as
+    pydantic's: over each report and failure, and every mutation of one field to another type, the two agree."""
+    reports = _sample_reports()
+    motion = reports[T.TOOL_MOVE_TO]
+    failure = T.ToolFailure(tool="grasp", error="refused_by_gate", message="refused", hint="try", motion=motion,
+                            gate={"mode": "on", "decision": "refuse", "certainty": 0.5}).model_dump(mode="json")
+    for name in T.TOOL_NAMES:
+        raw = TypeAdapter(T.TOOL_OUTPUTS[name]).json_schema()
+        listed = T.output_schema(name)
+        a = jsonschema.validators.validator_for(raw)(raw)
+        b = jsonschema.validators.validator_for(listed)(listed)
+        b.check_schema(listed)
+        docs = [reports[name], failure, *_mutations(reports[name]), *_mutations(failure)]
+        verdicts = [(a.is_valid(doc), b.is_valid(doc)) for doc in docs]
+        assert all(x == y for x, y in verdicts), (name, [d for d, (x, y) in zip(docs, verdicts) if x != y][:3])
+        assert any(x for x, _ in verdicts) and not all(x for x, _ in verdicts), name     # both kinds were seen
 
 
 def test_reports_write_no_nan():

@@ -92,7 +92,7 @@ def test_every_tool_publishes_report_or_failure(run):
     assert list(tools) == list(T.TOOL_NAMES)
     for name, tool in tools.items():
         assert tool["outputType"] == "object", name
-        assert tool["outputAnyOf"] == [f"#/$defs/{T.TOOL_RESULTS[name].__name__}", "#/$defs/ToolFailure"], name
+        assert tool["outputAnyOf"] == [T.TOOL_RESULTS[name].__name__, "ToolFailure"], name
 
 
 def test_the_coke_task_succeeds(run):

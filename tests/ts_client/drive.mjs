@@ -99,7 +99,7 @@ async function main() {
     out.tools = tools.map((t) => ({
       name: t.name,
       outputType: t.outputSchema?.type ?? null,
-      outputAnyOf: (t.outputSchema?.anyOf ?? []).map((s) => s.$ref ?? null),
+      outputAnyOf: (t.outputSchema?.anyOf ?? []).map((s) => s.title ?? null),
     }));
 
     // The coke task, as examples/coke_task.py runs it.
