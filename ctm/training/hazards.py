@@ -31,7 +31,16 @@ from ctm_mcp.schemas.vocabulary import HAND_AUTO, HANDS, TOOL_GRASP, TOOL_MOVE_T
 SURFACES = ("table", "close counter", "far counter", "user")
 SURFACE_WEIGHTS = np.array([0.35, 0.25, 0.25, 0.15])
 #: The gap (m) between the footprints of a target and the neighbour moved beside it.
-CLUTTER_GAP_M = (0.002, 0.05)
+CLUTTER_GAP_M = (0.002, 0.025)
+#: How hard a world is: the chance of each perturbation, how many clutter pairs, how deep an edge object stands.
+#: With these, 32 % of the feasible calls of 24 scenes did not succeed (387 calls; seed 5, scenes 0-23); with the
+#: first mix (clutter 0.8 with 1-3 pairs 2-50 mm apart, tipped 0.45, edge 0.35 at 0-3 cm, 2-6 objects at the start
+#: and fewer at the destination), which the shipped gate's data came from, 16-24 % in each part of 50 scenes.
+P_CLUTTER, CLUTTER_PAIRS = 0.95, (2, 6)
+P_TIPPED = 0.7
+P_EDGE, EDGE_DEPTH_M = 0.6, (0.0, 0.015)
+START_OBJECTS = (3, 7)
+DEST_OBJECTS_P = (0.1, 0.1, 0.15, 0.2, 0.2, 0.25)    # 0-5 objects already on the destination
 TIP_SHAPES = ("cylinder", "box")
 
 
@@ -51,16 +60,16 @@ def _pick(rng: np.random.Generator, items: tuple[str, ...], weights: np.ndarray)
 
 
 def hazard_world(rng: np.random.Generator) -> HazardWorld:
-    """A start surface with 2–6 objects (the grasp targets and their neighbours), a destination with 0–5 more, and
-    the perturbations: clutter, tipped objects, edges."""
+    """A start surface with 3–6 objects (the grasp targets and their neighbours), a destination with 0–5 more, and
+    the perturbations: clutter, tipped objects, edges (their chances: ``P_CLUTTER``, ``P_TIPPED``, ``P_EDGE``)."""
     from ctm_mcp.robot.catalog import OBJECT_KINDS
 
     kinds = list(OBJECT_KINDS)
     start = _pick(rng, SURFACES[:3], SURFACE_WEIGHTS[:3])       # the user's tray fits one object: no clutter there
     others = tuple(s for s in SURFACES if s != start)
     dest = _pick(rng, others, np.array([SURFACE_WEIGHTS[SURFACES.index(s)] for s in others]))
-    n_start = int(rng.integers(2, 7))
-    n_dest = int(rng.choice([0, 1, 2, 3, 4, 5], p=[0.2, 0.15, 0.15, 0.2, 0.15, 0.15]))
+    n_start = int(rng.integers(*START_OBJECTS))
+    n_dest = int(rng.choice(len(DEST_OBJECTS_P), p=DEST_OBJECTS_P))
     n_dest = min(n_dest, 1) if dest == "user" else n_dest
     parts = [f"robot at {start}"]
     placed: list[str] = []
@@ -72,17 +81,17 @@ def hazard_world(rng: np.random.Generator) -> HazardWorld:
         parts.append(f"{kinds[int(rng.integers(len(kinds)))]} on {dest}")
     world = HazardWorld(", ".join(parts), start)
     idx = list(range(n_start))
-    if rng.random() < 0.8:
-        for _ in range(int(rng.integers(1, 4))):
+    if rng.random() < P_CLUTTER:
+        for _ in range(int(rng.integers(*CLUTTER_PAIRS))):
             a, b = rng.choice(idx, size=2, replace=False)
             world.clutter.append((int(a), int(b), float(rng.uniform(*CLUTTER_GAP_M)),
                                   float(rng.uniform(-math.pi, math.pi))))
-    if rng.random() < 0.45:
+    if rng.random() < P_TIPPED:
         tippable = [i for i in idx if OBJECT_KINDS[placed[i]].shape in TIP_SHAPES]
         if tippable:
             world.tipped.append((int(rng.choice(tippable)), float(rng.uniform(-0.4, 0.4))))
-    if rng.random() < 0.35:
-        world.edge.append((int(rng.choice(idx)), float(rng.uniform(0.0, 0.03))))
+    if rng.random() < P_EDGE:
+        world.edge.append((int(rng.choice(idx)), float(rng.uniform(*EDGE_DEPTH_M))))
     return world
 
 
