@@ -130,13 +130,11 @@ class FloatingKitchenRobot(KitchenRobot):
 
     # --- snapshots -----------------------------------------------------------------------------------------------
 
-    def snapshot(self) -> tuple[FloatingSnapshot, dict[str, str | None]]:      # type: ignore[override]
-        return self.sim.snapshot(), dict(self.sim.held)
+    def snapshot(self) -> FloatingSnapshot:      # type: ignore[override]
+        return self.sim.snapshot()                # the body's state, what the hands hold included
 
     def restore(self, snapshot: Any) -> None:
-        snap, held = snapshot
-        self.sim.restore(snap)
-        self.sim.held.update(held)
+        self.sim.restore(snapshot)
 
 
 __all__ = ["FLOATING_BASE_JOINTS", "FloatingKitchenRobot"]

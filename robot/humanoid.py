@@ -47,7 +47,7 @@ from .model import (
 from .observers import Observers
 from .planner import FloorMap
 from .scene import Scene
-from .sim import MotionStopped, contact_partners
+from .sim import MotionStopped, contact_partners, restore_physics, sleep_state
 from .walking import Fell, WalkingMixin, WalkResult  # noqa: F401  (Fell and WalkResult: part of this module's API)
 
 FALL_PELVIS_HEIGHT_M = 0.55
@@ -65,6 +65,9 @@ class FloatingSnapshot:
     walking: WalkingState
     reference: object
     finger_ref: np.ndarray
+    grip_limit: np.ndarray       # the fingers' torque limits (a grasp lowers them to its grip)
+    sleep: tuple                 # MuJoCo's sleep state (robot.sim.sleep_state)
+    held: dict[str, str | None]  # what each hand holds
 
 
 class FloatingRobot(WalkingMixin):
@@ -237,17 +240,19 @@ class FloatingRobot(WalkingMixin):
         ref = self.balance.reference
         state = np.zeros(mujoco.mj_stateSize(self.model, _STATE))
         mujoco.mj_getState(self.model, d, state, _STATE)
-        return FloatingSnapshot(float(d.time), state, self.mode,
-                                self.walker.state(), _copy_reference(ref), self.balance.finger_ref.copy())
+        return FloatingSnapshot(float(d.time), state, self.mode, self.walker.state(), _copy_reference(ref),
+                                self.balance.finger_ref.copy(), self.balance.grip_limit.copy(), sleep_state(d),
+                                dict(self.held))
 
     def restore(self, snap: FloatingSnapshot) -> None:
-        d = self.data
-        mujoco.mj_setState(self.model, d, snap.state, _STATE)
-        mujoco.mj_forward(self.model, d)
+        restore_physics(self.model, self.data, snap.state, snap.sleep)
         self.mode = snap.mode
         self.walker.set_state(snap.walking)
         self.balance.reference = _copy_reference(snap.reference)
         self.balance.finger_ref = snap.finger_ref.copy()
+        self.balance.grip_limit[:] = snap.grip_limit
+        self.held.clear()
+        self.held.update(snap.held)
         self._observers.rewind(self.time_s)     # time went back: the telemetry fires again from here
 
     # --- stepping ------------------------------------------------------------------------------------------------

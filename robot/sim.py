@@ -85,6 +85,28 @@ _SLEEP_ARRAYS = ("tree_asleep", "tree_awake", "body_awake", "body_awake_ind", "d
 _SLEEP_COUNTS = ("ntree_awake", "nbody_awake", "nparent_awake", "nv_awake")
 
 
+def sleep_state(data: mujoco.MjData) -> tuple[tuple[np.ndarray, ...], tuple[int, ...]]:
+    """MuJoCo's sleep state (copies of :data:`_SLEEP_ARRAYS`, the values of :data:`_SLEEP_COUNTS`), for a snapshot."""
+    return (tuple(getattr(data, a).copy() for a in _SLEEP_ARRAYS), tuple(int(getattr(data, c)) for c in _SLEEP_COUNTS))
+
+
+def restore_physics(model: mujoco.MjModel, data: mujoco.MjData, state: np.ndarray,
+                    sleep: tuple[tuple[np.ndarray, ...], tuple[int, ...]]) -> None:
+    """Put MuJoCo back at a snapshot: its integration state, no warnings, and the sleep state (:func:`sleep_state`)
+    set after a forward pass has made the bodies' poses match the restored qpos (a sleeping body whose pose is
+    stale is woken by ``mj_forward``), then a second pass."""
+    mujoco.mj_setState(model, data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+    for w in range(len(data.warning)):
+        data.warning[w].number = 0
+    mujoco.mj_forward(model, data)
+    arrays, counts = sleep
+    for name, saved in zip(_SLEEP_ARRAYS, arrays, strict=True):
+        getattr(data, name)[:] = saved
+    for name, count in zip(_SLEEP_COUNTS, counts, strict=True):
+        setattr(data, name, count)
+    mujoco.mj_forward(model, data)
+
+
 @dataclass
 class Snapshot:
     """Everything needed to put the simulation back exactly where it was."""
@@ -498,23 +520,11 @@ class Simulation:
         size = mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_INTEGRATION)
         state = np.empty(size)
         mujoco.mj_getState(self.model, self.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
-        sleep = (tuple(getattr(self.data, a).copy() for a in _SLEEP_ARRAYS),
-                 tuple(int(getattr(self.data, c)) for c in _SLEEP_COUNTS))
-        return Snapshot(state, self.controller.state(), dict(self.held), self.time_s, self._step_count, sleep)
+        return Snapshot(state, self.controller.state(), dict(self.held), self.time_s, self._step_count,
+                        sleep_state(self.data))
 
     def restore(self, snap: Snapshot) -> None:
-        mujoco.mj_setState(self.model, self.data, snap.physics, mujoco.mjtState.mjSTATE_INTEGRATION)
-        for w in range(len(self.data.warning)):
-            self.data.warning[w].number = 0
-        mujoco.mj_forward(self.model, self.data)
-        # After that pass the bodies' poses match the restored qpos; only then may the sleep state go back (a
-        # sleeping body whose pose is stale is woken by mj_forward).
-        arrays, counts = snap.sleep
-        for name, saved in zip(_SLEEP_ARRAYS, arrays, strict=True):
-            getattr(self.data, name)[:] = saved
-        for name, count in zip(_SLEEP_COUNTS, counts, strict=True):
-            setattr(self.data, name, count)
-        mujoco.mj_forward(self.model, self.data)
+        restore_physics(self.model, self.data, snap.physics, snap.sleep)
         self.controller.set_state(snap.controller)
         self.controller.dyn.update(self.data.qpos, self.data.qvel)
         self.held = dict(snap.held)

@@ -222,6 +222,23 @@ def test_walking_is_deterministic_and_repeats_from_a_snapshot():
     assert first == second and np.array_equal(q_first, r.data.qpos)
 
 
+def test_a_grasp_repeats_bit_for_bit_from_a_snapshot():
+    # The snapshot holds what a grasp changes besides MuJoCo's state: what the hands hold, the fingers' grip limits
+    # (the grasp lowers them to its grip) and which bodies MuJoCo has put to sleep (the objects, at rest). With the
+    # holding not restored, the repeated grasp ended with the pelvis 3 cm elsewhere; with the sleep state not
+    # restored, the state vectors differed too.
+    r = FloatingRobot("robot at table, coke on table, pepsi on table")
+    r.settle(1.0)
+    snap = r.snapshot()
+    ends = []
+    for _ in range(2):
+        assert HM.grasp(r, "coke", "right").success
+        ends.append((r.data.qpos.copy(), r.data.qvel.copy(), r.balance.grip_limit.copy()))
+        r.restore(snap)
+    for a, b in zip(*ends, strict=True):
+        assert np.array_equal(a, b)
+
+
 def test_the_imu_reads_gravity_and_the_pelvis_rate(robot):
     rate, gravity = robot.imu()
     assert gravity[2] == pytest.approx(-1.0, abs=0.01) and np.abs(rate).max() < 0.05
