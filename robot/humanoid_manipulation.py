@@ -42,17 +42,14 @@ BIN_DROP_HEIGHT_M = 0.85
 MAX_EXTRA_REACH_M = 0.06  # how much further than its usual grasp the hand reaches in to set an object down
 BESIDE_IN_BASE_M = 0.30   # the arm first rises beside the body, this far out to the side
 
-#: A light object (below ``LIGHT_KG``: the sponge, the chip bags, the energy bar) is set down pressed this far into the
-#: surface, so the hand opens pushing it onto the surface (about 4 N); anything heavier is let go ``HOVER_M`` above
-#: it, as before. Opened above the surface, the sponge (15 g) could stay wedged in the corner between the thumb's
-#: base and middle link: at friction 1.2 on both faces each contact's friction can hold the other's normal force,
-#: and under the floating body's hard friction (``FLOATING_IMPRATIO``) nothing let it slip, so the opened hand held
-#: it (0.5-1 N each side against its 0.15 N weight) and the withdrawal dragged it off its spot or kept it; a heavier
-#: object's own weight pulls it out of an opened hand. The press is not for everything: a can pressed down at the
-#: user's tray while the other hand held one made the robot fall more often (SayCan's two-handed tasks).
+#: The set-down aims the object this far into the surface (it aimed 5 mm above it), so the hand opens pressing it onto
+#: the surface (about 4 N). Opened above the surface, the sponge (15 g) could stay wedged in the corner between the
+#: thumb's base and middle link: at friction 1.2 on both faces each contact's friction can hold the other's normal force,
+#: and under the floating body's hard friction (``FLOATING_IMPRATIO``) nothing lets it slip, so the opened hand held it
+#: (0.5-1 N each side against its 0.15 N weight) and the withdrawal dragged it off its spot or kept it. The planar
+#: body's softer friction let it creep out. Pressed down, the thumb's friction pushes the sponge onto the surface as the
+#: hand opens (1.2 N there, 0.2 and 1.1 N left at the thumb) instead of holding it up in the corner.
 PRESS_M = 0.003
-HOVER_M = 0.005
-LIGHT_KG = 0.1
 
 #: The fingers' targets for letting go: ``OPEN_FINGERS`` but for the thumb's middle joint (thumb_1), at its open limit
 #: (0.6 of 0.61 rad; the right hand's closes toward negative angles, the left's mirrors). Its zero is not open: the
@@ -173,7 +170,7 @@ def _slipped(robot: FloatingRobot, obj: str, hand: str) -> ManipulationResult:
 
 def place(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> ManipulationResult:
     """Set the held ``obj`` down on ``where``, the surface the robot stands at with the hand over it, open the hand
-    (``RELEASE_FINGERS``; a light object pressed onto the surface: ``PRESS_M``) and withdraw it."""
+    (``RELEASE_FINGERS``, pressing the object onto the surface: ``PRESS_M``) and withdraw it."""
     d, m = robot.data, robot.model
     body = m.body(obj).id
     palm = robot.balance.data.oMf[robot.balance.palm_ids[hand]]
@@ -190,8 +187,7 @@ def place(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> Ma
     over = palm.translation + np.array([spot[0] - d.xpos[body][0], spot[1] - d.xpos[body][1], 0.0])
     robot.reach(hand, over, R, duration_s=1.0)
     down = robot.balance.data.oMf[robot.balance.palm_ids[hand]].translation.copy()
-    clearance = -PRESS_M if kind.mass_kg < LIGHT_KG else HOVER_M
-    down[2] -= float(d.xpos[body][2]) - (loc.height_m + kind.half_height_m) - clearance
+    down[2] -= float(d.xpos[body][2]) - (loc.height_m + kind.half_height_m) + PRESS_M
     robot.reach(hand, down, R, duration_s=1.2)
     _fingers(robot, hand, RELEASE_FINGERS[hand], GRIP_TORQUE_NM)
     robot.settle(0.6)
