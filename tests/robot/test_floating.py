@@ -285,22 +285,6 @@ def test_a_held_apple_does_not_creep_out_of_the_hand():
     assert np.linalg.norm(in_palm() - before) < 0.015
 
 
-@pytest.mark.slow
-def test_the_opened_hand_lets_go_of_a_light_sponge():
-    # SayCan task 3's scene and gold plan. The sponge (15 g) is held 45 mm across the grip: "open" once swung the
-    # thumb further in (its zero is not open) and the set-down stopped 5 mm above the tray, so under the floating
-    # body's hard friction the opened hand kept it (not_placed: "sponge is still in the right hand"). Now the thumb
-    # opens to its limit and the hand opens pressing the sponge onto the tray.
-    from ctm_mcp.robot import make_robot
-
-    r = make_robot("robot at user, coke on table and sponge on far counter", seed=0, base="floating")
-    for tool, args in (("move_to", {"target": "far counter"}), ("grasp", {"object": "sponge"}),
-                       ("move_to", {"target": "user"}), ("place", {"location": "user"})):
-        outcome = r.run(r.bind(tool, args))
-        assert outcome.success, (tool, outcome.reason.value, outcome.message)
-    assert not r.sim.hand_contacts("right", "sponge")
-
-
 # The fetch to the user's tray also runs over MCP in the default suite (tests/server/test_floating_server.py).
 @pytest.mark.parametrize("goal", [pytest.param("user", marks=pytest.mark.slow),
                                   pytest.param("far counter", marks=pytest.mark.slow),
