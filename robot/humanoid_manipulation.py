@@ -42,22 +42,6 @@ BIN_DROP_HEIGHT_M = 0.85
 MAX_EXTRA_REACH_M = 0.06  # how much further than its usual grasp the hand reaches in to set an object down
 BESIDE_IN_BASE_M = 0.30   # the arm first rises beside the body, this far out to the side
 
-#: The set-down aims the object this far into the surface (it aimed 5 mm above it), so the hand opens pressing it onto
-#: the surface (about 4 N). Opened above the surface, the sponge (15 g) could stay wedged in the corner between the
-#: thumb's base and middle link: at friction 1.2 on both faces each contact's friction can hold the other's normal force,
-#: and under the floating body's hard friction (``FLOATING_IMPRATIO``) nothing lets it slip, so the opened hand held it
-#: (0.5-1 N each side against its 0.15 N weight) and the withdrawal dragged it off its spot or kept it. The planar
-#: body's softer friction let it creep out. Pressed down, the thumb's friction pushes the sponge onto the surface as the
-#: hand opens (1.2 N there, 0.2 and 1.1 N left at the thumb) instead of holding it up in the corner.
-PRESS_M = 0.003
-
-#: The fingers' targets for letting go: ``OPEN_FINGERS`` but for the thumb's middle joint (thumb_1), at its open limit
-#: (0.6 of 0.61 rad; the right hand's closes toward negative angles, the left's mirrors). Its zero is not open: the
-#: sponge, 45 mm across the grip, holds it at +0.45 rad, so opening to zero swung the thumb 0.45 rad further in, and it
-#: pressed the sponge into the corner of the thumb's base with about 4 N.
-_RELEASE_RIGHT = np.array([0.0, 0.6, 0.0, 0.0, 0.0, 0.0, 0.0])
-RELEASE_FINGERS = {"right": _RELEASE_RIGHT, "left": -_RELEASE_RIGHT}
-
 
 @dataclass
 class ManipulationResult:
@@ -170,7 +154,7 @@ def _slipped(robot: FloatingRobot, obj: str, hand: str) -> ManipulationResult:
 
 def place(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> ManipulationResult:
     """Set the held ``obj`` down on ``where``, the surface the robot stands at with the hand over it, open the hand
-    (``RELEASE_FINGERS``, pressing the object onto the surface: ``PRESS_M``) and withdraw it."""
+    and withdraw it."""
     d, m = robot.data, robot.model
     body = m.body(obj).id
     palm = robot.balance.data.oMf[robot.balance.palm_ids[hand]]
@@ -187,13 +171,12 @@ def place(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> Ma
     over = palm.translation + np.array([spot[0] - d.xpos[body][0], spot[1] - d.xpos[body][1], 0.0])
     robot.reach(hand, over, R, duration_s=1.0)
     down = robot.balance.data.oMf[robot.balance.palm_ids[hand]].translation.copy()
-    down[2] -= float(d.xpos[body][2]) - (loc.height_m + kind.half_height_m) + PRESS_M
+    down[2] -= float(d.xpos[body][2]) - (loc.height_m + kind.half_height_m) - 0.005
     robot.reach(hand, down, R, duration_s=1.2)
-    _fingers(robot, hand, RELEASE_FINGERS[hand], GRIP_TORQUE_NM)
+    _fingers(robot, hand, OPEN_FINGERS[hand], GRIP_TORQUE_NM)
     robot.settle(0.6)
-    _fingers(robot, hand, RELEASE_FINGERS[hand], None)
+    _fingers(robot, hand, OPEN_FINGERS[hand], None)
     robot.reach(hand, down - R @ np.array([APPROACH_M, 0.0, 0.0]), R, duration_s=1.0)
-    _fingers(robot, hand, OPEN_FINGERS[hand], None)     # clear of the object: the hand as a grasp expects it
     robot.settle(0.5)
     if robot.hand_contacts(hand, obj):
         return ManipulationResult(False, f"{obj} is still in the {hand} hand", reason=Reason.NOT_PLACED)
@@ -222,11 +205,10 @@ def drop_in(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> 
     spot = surface_point(loc, surface_coords(loc, spot).depth_m, 0.0)
     over = palm.translation + np.array([spot[0] - d.xpos[body][0], spot[1] - d.xpos[body][1], 0.0])
     robot.reach(hand, over, R, duration_s=1.0)
-    _fingers(robot, hand, RELEASE_FINGERS[hand], None)
+    _fingers(robot, hand, OPEN_FINGERS[hand], None)
     robot.settle(0.8)
     robot.held[hand] = None
     robot.reach(hand, over - R @ np.array([APPROACH_M, 0.0, 0.0]), R, duration_s=0.8)
-    _fingers(robot, hand, OPEN_FINGERS[hand], None)
     robot.settle(0.5)
     pos = d.xpos[body]
     hx, hy = loc.half_extents_m
