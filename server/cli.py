@@ -15,7 +15,9 @@ import argparse
 import contextlib
 import logging
 import os
+import signal
 import sys
+import threading
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -177,6 +179,26 @@ def main(argv: Sequence[str] | None = None) -> int:
             live.close()
 
 
+#: After a SIGINT, the stdio server exits within this long whatever it was doing (the log is finalised first).
+INTERRUPT_GRACE_S = 10.0
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    """SIGINT on the stdio server: ``KeyboardInterrupt``, which unwinds to :func:`_run` (the session closed, then
+    ``os._exit(130)``), and a daemon timer that exits with 130 after :data:`INTERRUPT_GRACE_S` in case the
+    interrupt landed where the event loop's shutdown then waits for the thread blocked reading stdin (a test saw the
+    server still running 30 s after a SIGINT, once in a full suite)."""
+    timer = threading.Timer(INTERRUPT_GRACE_S, _exit_now, args=(130,))
+    timer.daemon = True
+    timer.start()
+    raise KeyboardInterrupt
+
+
+def _exit_now(status: int) -> None:
+    sys.stderr.flush()
+    os._exit(status)
+
+
 def _run(config: Any, gate: Any, sock: Any, live: Any = None) -> int:
     import anyio
 
@@ -207,6 +229,8 @@ def _run(config: Any, gate: Any, sock: Any, live: Any = None) -> int:
         where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
         return _fail(f"cannot start: {exc.strerror or exc}{where}", 1)
 
+    if not config.http:
+        signal.signal(signal.SIGINT, _interrupt)    # the log's handler (next) finalises the log, then calls this
     uninstall = install_signal_handlers(session.log) if session.log is not None else (lambda: None)
     log_path = session.log.path if session.log is not None else None
     if live is not None:
