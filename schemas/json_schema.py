@@ -5,11 +5,13 @@ Both forms say exactly what pydantic's schema says; they only spare the reader w
 
 * :func:`inline_refs` replaces each reference by a copy of its definition (its sibling keys merged over it) and
   drops ``$defs``. Foxglove's JSON-schema reader does not follow references, and a validator that does resolves one
-  at every use (the Python SDK's client, jsonschema with ``referencing``: a tenth of its time on our results).
+  at every use (the Python SDK's client, jsonschema with ``referencing``: about a fifth of its time on our results).
 * :func:`nullable_as_type_list` turns pydantic's ``{"anyOf": [X, {"type": "null"}]}`` of an optional field, where
   ``X`` is one plain type, into ``X`` with ``"type": [X's type, "null"]`` (and ``null`` added to an ``enum``). A
-  validator then checks one schema instead of trying two branches: the Python client validates a
-  ``query_scene`` result in 1.0 ms instead of 1.9 (``get_robot_state``, 280 numbers: 3.1 ms instead of 6.2).
+  validator then checks one schema instead of trying two branches.
+
+Together they take the Python client's check of a ``query_scene`` result from 1.9 to 1.0 ms (``get_robot_state``,
+280 numbers: 6.2 to 4.1 ms).
 """
 
 from __future__ import annotations
