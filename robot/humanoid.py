@@ -45,16 +45,14 @@ from .model import (
     standing_pelvis_height_m,
 )
 from .observers import Observers
+from .physics_state import physics_state, restore_physics, sleep_state
 from .planner import FloorMap
 from .scene import Scene
-from .sim import MotionStopped, contact_partners, restore_physics, sleep_state
+from .sim import MotionStopped, contact_partners
 from .walking import Fell, WalkingMixin, WalkResult  # noqa: F401  (Fell and WalkResult: part of this module's API)
 
 FALL_PELVIS_HEIGHT_M = 0.55
 _LEGS_AND_WAIST = 15             # the first actuated joints in Pinocchio's order: both legs, then the waist
-
-
-_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 
 
 @dataclass
@@ -66,7 +64,7 @@ class FloatingSnapshot:
     reference: object
     finger_ref: np.ndarray
     grip_limit: np.ndarray       # the fingers' torque limits (a grasp lowers them to its grip)
-    sleep: tuple                 # MuJoCo's sleep state (robot.sim.sleep_state)
+    sleep: tuple                 # MuJoCo's sleep state (physics_state.sleep_state)
     held: dict[str, str | None]  # what each hand holds
 
 
@@ -238,11 +236,9 @@ class FloatingRobot(WalkingMixin):
     def snapshot(self) -> FloatingSnapshot:
         d = self.data
         ref = self.balance.reference
-        state = np.zeros(mujoco.mj_stateSize(self.model, _STATE))
-        mujoco.mj_getState(self.model, d, state, _STATE)
-        return FloatingSnapshot(float(d.time), state, self.mode, self.walker.state(), _copy_reference(ref),
-                                self.balance.finger_ref.copy(), self.balance.grip_limit.copy(), sleep_state(d),
-                                dict(self.held))
+        return FloatingSnapshot(float(d.time), physics_state(self.model, d), self.mode, self.walker.state(),
+                                _copy_reference(ref), self.balance.finger_ref.copy(), self.balance.grip_limit.copy(),
+                                sleep_state(d), dict(self.held))
 
     def restore(self, snap: FloatingSnapshot) -> None:
         restore_physics(self.model, self.data, snap.state, snap.sleep)

@@ -41,6 +41,7 @@ from .model import (  # noqa: E402
     build_pinocchio,
 )
 from .observers import Observers  # noqa: E402
+from .physics_state import physics_state, restore_physics, sleep_state  # noqa: E402
 from .planner import FloorMap  # noqa: E402
 from .scene import Scene  # noqa: E402
 
@@ -78,35 +79,6 @@ class TorqueLimitExceeded(Exception):
     """An arm needed more torque than its motors are rated for, for longer than a transient."""
 
 
-# MuJoCo's sleep state is not part of any mjtState: ``tree_asleep`` and the awake lists derived from it. Restored
-# from the state vector alone, an object that was asleep at the snapshot stays awake (mj_forward keeps the stale
-# lists and wakes it), and the same grasp from the same snapshot ended 0.07 apart in the state vector.
-_SLEEP_ARRAYS = ("tree_asleep", "tree_awake", "body_awake", "body_awake_ind", "dof_awake_ind", "parent_awake_ind")
-_SLEEP_COUNTS = ("ntree_awake", "nbody_awake", "nparent_awake", "nv_awake")
-
-
-def sleep_state(data: mujoco.MjData) -> tuple[tuple[np.ndarray, ...], tuple[int, ...]]:
-    """MuJoCo's sleep state (copies of :data:`_SLEEP_ARRAYS`, the values of :data:`_SLEEP_COUNTS`), for a snapshot."""
-    return (tuple(getattr(data, a).copy() for a in _SLEEP_ARRAYS), tuple(int(getattr(data, c)) for c in _SLEEP_COUNTS))
-
-
-def restore_physics(model: mujoco.MjModel, data: mujoco.MjData, state: np.ndarray,
-                    sleep: tuple[tuple[np.ndarray, ...], tuple[int, ...]]) -> None:
-    """Put MuJoCo back at a snapshot: its integration state, no warnings, and the sleep state (:func:`sleep_state`)
-    set after a forward pass has made the bodies' poses match the restored qpos (a sleeping body whose pose is
-    stale is woken by ``mj_forward``), then a second pass."""
-    mujoco.mj_setState(model, data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
-    for w in range(len(data.warning)):
-        data.warning[w].number = 0
-    mujoco.mj_forward(model, data)
-    arrays, counts = sleep
-    for name, saved in zip(_SLEEP_ARRAYS, arrays, strict=True):
-        getattr(data, name)[:] = saved
-    for name, count in zip(_SLEEP_COUNTS, counts, strict=True):
-        setattr(data, name, count)
-    mujoco.mj_forward(model, data)
-
-
 @dataclass
 class Snapshot:
     """Everything needed to put the simulation back exactly where it was."""
@@ -116,7 +88,7 @@ class Snapshot:
     held: dict[str, str | None]
     time_s: float
     step_count: int
-    sleep: tuple[tuple[np.ndarray, ...], tuple[int, ...]]    # _SLEEP_ARRAYS' copies, _SLEEP_COUNTS' values
+    sleep: tuple[tuple[np.ndarray, ...], tuple[int, ...]]    # physics_state.sleep_state's
 
 
 @dataclass
@@ -517,11 +489,8 @@ class Simulation:
     # --- snapshots -----------------------------------------------------------------------------------------------
 
     def snapshot(self) -> Snapshot:
-        size = mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_INTEGRATION)
-        state = np.empty(size)
-        mujoco.mj_getState(self.model, self.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
-        return Snapshot(state, self.controller.state(), dict(self.held), self.time_s, self._step_count,
-                        sleep_state(self.data))
+        return Snapshot(physics_state(self.model, self.data), self.controller.state(), dict(self.held), self.time_s,
+                        self._step_count, sleep_state(self.data))
 
     def restore(self, snap: Snapshot) -> None:
         restore_physics(self.model, self.data, snap.physics, snap.sleep)

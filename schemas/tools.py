@@ -26,6 +26,8 @@ check the structured content of error results against it too.
 
 from __future__ import annotations
 
+import copy
+import functools
 import math
 from typing import Annotated, Any, Literal
 
@@ -462,7 +464,13 @@ TOOL_OUTPUTS: dict[str, Any] = {name: _report_or_failure(model) for name, model 
 def output_schema(name: str) -> dict[str, Any]:
     """Tool ``name``'s ``outputSchema`` as listed: pydantic's schema of :data:`TOOL_OUTPUTS` (an ``anyOf`` of the
     report and :class:`ToolFailure`, each branch titled with its model's name), references inlined and optional
-    fields as type lists (:func:`~ctm_mcp.schemas.json_schema.published`: the same schema, cheaper to check)."""
+    fields as type lists (:func:`~ctm_mcp.schemas.json_schema.published`: the same schema, cheaper to check).
+    Built once per process (the ten take 80 ms) and handed out as a copy of its own to each caller."""
+    return copy.deepcopy(_output_schema(name))
+
+
+@functools.cache
+def _output_schema(name: str) -> dict[str, Any]:
     from pydantic import TypeAdapter
 
     from ctm_mcp.schemas.json_schema import published

@@ -263,8 +263,7 @@ def _run(config: Any, gate: Any, sock: Any, live: Any = None) -> int:
     if status == 130 and not config.http:
         # The SDK reads stdin in a worker thread blocked in read(), which no signal interrupts; the interpreter
         # would wait for it forever at exit. Everything is closed and flushed by now.
-        sys.stderr.flush()
-        os._exit(status)
+        _exit_now(status)
     return status
 
 
