@@ -68,6 +68,10 @@ class ContinuousThoughtMachine(nn.Module):
             # ε for the model's own config; a CTMGate builds its own from its runtime config (ε0, α, cap may differ)
             self.modulator = CertaintyModulator(config)
             self.starts = BranchStarts(config)
+        # T of the reported probabilities, softmax(logits / T): fitted after training on the validation split
+        # (``training.calibrate``), 1 until then. It changes neither the predicted class nor the certainty that
+        # halting and γ read, only how far P(success) and its siblings trust the logits.
+        self.register_buffer("output_temperature", torch.ones(()))
 
     # --- one decision, step by step (used by the runtime) ---------------------------------------------------------
     def encode(self, inputs: GateInputs) -> torch.Tensor:

@@ -94,8 +94,11 @@ def load_weights(path: str | Path, config: CTMConfig | None = None) -> Continuou
             raise WeightsError(f"CTM weights file {path} was trained for another configuration ({detail}); retrain "
                                "with the requested config or request the file's")
     model = ContinuousThoughtMachine(config or trained)
+    state_dict = dict(payload["state_dict"])
+    # A file written before the output temperature existed was never calibrated: T = 1 is what it meant.
+    state_dict.setdefault("output_temperature", torch.ones(()))
     try:
-        model.load_state_dict(payload["state_dict"], strict=True)
+        model.load_state_dict(state_dict, strict=True)
     except RuntimeError as exc:
         raise WeightsError(f"CTM weights file {path} does not fit the model built from its config: {exc}") from exc
     return model.eval()

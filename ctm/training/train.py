@@ -402,6 +402,31 @@ def split_train_val_test(scene_id: np.ndarray, val_fraction: float, test_fractio
     return train_idx, val_idx, test
 
 
+def calibrate_on(model: ContinuousThoughtMachine, data: GateDataset, index: np.ndarray) -> dict[str, float]:
+    """Fit the output temperature on ``data[index]`` (the validation scenes) in session mode and set it in the
+    model; returns T and the validation NLL and ECE of P(success) before and after (``calibrate.py``)."""
+    from ..runtime import CTMGate
+    from .calibrate import fit_temperature, temperature_nll
+    from .evaluate import gate_verdicts
+    from .metrics import expected_calibration_error
+
+    model.output_temperature.fill_(1.0)
+    verdicts = gate_verdicts(CTMGate(model), data, index, mode="session")
+    probs = np.array([[v.probabilities[o] for o in OUTCOMES] for v in verdicts], dtype=np.float64)
+    y = data.label[index].astype(np.int64)
+    t = fit_temperature(probs, y)
+    log_p = np.log(np.clip(probs, 1e-12, 1.0))
+    scaled = np.exp(log_p / t - (log_p / t).max(1, keepdims=True))
+    scaled /= scaled.sum(1, keepdims=True)
+    success = y == SUCCESS
+    with torch.no_grad():
+        model.output_temperature.fill_(t)
+    return {"temperature": t, "val_calls": len(index),
+            "val_nll_before": temperature_nll(log_p, y, 1.0), "val_nll_after": temperature_nll(log_p, y, t),
+            "val_ece_p_success_before": expected_calibration_error(probs[:, SUCCESS], success),
+            "val_ece_p_success_after": expected_calibration_error(scaled[:, SUCCESS], success)}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``ctm-mcp-train``: train on the training files' scenes, select the epoch on a validation split of them, write
     weights and report. The held-out test file is never read here (``ctm-mcp-gate-table`` reads it)."""
@@ -447,6 +472,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="fraction of the scenes of --data held out as an internal test split, evaluated after "
                         "training (default 0: the held-out test set is a separate file, see ctm-mcp-gate-table)")
     p.add_argument("--split-seed", type=int, default=0)
+    p.add_argument("--no-calibrate", dest="calibrate", action="store_false",
+                   help="leave the output temperature at 1 (default: fit it on the validation split, see "
+                        "ctm.training.calibrate)")
     p.add_argument("--report-dir", type=Path, help="where the evaluation JSON and PNG go (default: beside --out)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
@@ -487,10 +515,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         metadata["heldout_scene_ids"] = scenes(test_idx)
     print(f"scenes: {len(scenes(train_idx))} train ({len(train_idx)} calls), {len(scenes(val_idx))} validation "
           f"({len(val_idx)}), {len(scenes(test_idx))} internal test ({len(test_idx)})", file=sys.stderr)
-    model, report = train(data, config, settings, train_index=train_idx, val_index=val_idx, out_path=args.out,
-                          metadata=metadata)
-    print(json.dumps(report.model_dump(mode="json"), indent=2))
+    write_now = not (args.calibrate and len(val_idx))
+    model, report = train(data, config, settings, train_index=train_idx, val_index=val_idx,
+                          out_path=args.out if write_now else None, metadata=metadata)
     torch.set_num_threads(args.threads)
+    if not write_now:
+        metadata["calibration"] = calibrate_on(model, data, val_idx)
+        meta = {"train_settings": settings.model_dump(mode="json"), "train_report": report.model_dump(mode="json"),
+                "dataset_sha256": data.sha256, **metadata}
+        report.sha256, report.weights_path = save_weights(model, args.out, meta), str(args.out)
+        print(f"calibration on the validation scenes: {json.dumps(metadata['calibration'])}", file=sys.stderr)
+    print(json.dumps(report.model_dump(mode="json"), indent=2))
     out_dir = args.report_dir or args.out.parent
     if len(val_idx):
         result = evaluate(CTMGate(model), data, val_idx, mode="session", out_dir=out_dir,

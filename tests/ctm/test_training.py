@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from ctm_mcp.ctm import CTMGate, DatasetError
+from ctm_mcp.ctm import CTMGate, DatasetError, load_weights, weights_metadata
 from ctm_mcp.ctm.training import (
     GateDataset,
     TrainSettings,
@@ -116,6 +116,11 @@ def test_train_cli(config, make_dataset, tmp_path, capsys) -> None:
     assert rc == 0 and (tmp_path / "w.pt").is_file() and (tmp_path / "w_val.json").is_file()
     assert not (tmp_path / "w_heldout.json").exists()
     assert "balanced accuracy" in capsys.readouterr().out
+    meta = weights_metadata(tmp_path / "w.pt")       # the output temperature, fitted on the validation scenes
+    calibration = meta["calibration"]
+    assert calibration["temperature"] == pytest.approx(float(load_weights(tmp_path / "w.pt").output_temperature))
+    assert calibration["val_nll_after"] <= calibration["val_nll_before"] + 1e-9
+    assert calibration["val_calls"] == int(np.isin(data.scene_id, meta["val_scene_ids"]).sum()) > 0
     rc = train_main(["--data", str(tmp_path / "d.npz"), "--out", str(tmp_path / "w2.pt"), "--config",
                      str(tmp_path / "c.json"), "--epochs", "1", "--no-progress", "--test-fraction", "0.2"])
     assert rc == 0 and (tmp_path / "w2_heldout.json").is_file()

@@ -1,0 +1,52 @@
+"""Temperature scaling of the gate's reported probabilities, fitted on the validation split (Guo et al. 2017).
+
+A network trained to its lowest validation loss still reports probabilities that are too sure or not sure enough
+(on the hardest held-out worlds the first shipped gate's P(success) was off by 0.11 on average). One scalar T, fitted
+after training on the validation scenes' verdicts in the server's session mode, rescales every verdict's logits:
+
+    p = softmax(l / T),    T = argmin_T  Σ_val −log softmax(l_i / T)[y_i]
+
+It moves neither the predicted class (argmax is unchanged) nor the certainty that halting and the policy's γ read
+(``runtime.py`` divides only the reported probabilities), so the gate refuses exactly the calls it refused before;
+what changes is how far P(success), the SayCan planner's "can" and ``assess``'s answer can be taken at their word.
+The held-out test set is never read here: T is a model choice, made on validation like the epoch.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+#: The range T is searched in (log-spaced golden-section search on the NLL, which is unimodal in log T).
+T_MIN, T_MAX = 0.05, 20.0
+
+
+def temperature_nll(log_probs: np.ndarray, labels: np.ndarray, temperature: float) -> float:
+    """Mean −log softmax(l / T)[y] for logits given as log-probabilities (N, C) (softmax is shift-invariant)."""
+    z = log_probs / temperature
+    z = z - z.max(axis=1, keepdims=True)
+    log_norm = np.log(np.exp(z).sum(axis=1))
+    return float(np.mean(log_norm - z[np.arange(len(labels)), labels]))
+
+
+def fit_temperature(probs: np.ndarray, labels: np.ndarray, tol: float = 1e-4) -> float:
+    """The T in [T_MIN, T_MAX] of least NLL on (probabilities (N, C) at T = 1, labels (N,)); 1 for no examples."""
+    if len(labels) == 0:
+        return 1.0
+    log_probs = np.log(np.clip(np.asarray(probs, dtype=np.float64), 1e-12, 1.0))
+    labels = np.asarray(labels, dtype=np.int64)
+    lo, hi = math.log(T_MIN), math.log(T_MAX)
+    g = (math.sqrt(5.0) - 1.0) / 2.0
+    a, b = hi - g * (hi - lo), lo + g * (hi - lo)
+    fa, fb = (temperature_nll(log_probs, labels, math.exp(x)) for x in (a, b))
+    while hi - lo > tol:
+        if fa <= fb:
+            hi, b, fb = b, a, fa
+            a = hi - g * (hi - lo)
+            fa = temperature_nll(log_probs, labels, math.exp(a))
+        else:
+            lo, a, fa = a, b, fb
+            b = lo + g * (hi - lo)
+            fb = temperature_nll(log_probs, labels, math.exp(b))
+    return math.exp((lo + hi) / 2.0)
