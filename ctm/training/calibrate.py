@@ -17,6 +17,16 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import torch
+
+from ..config import OUTCOMES
+from ..model import ContinuousThoughtMachine
+from ..runtime import CTMGate
+from .dataset import GateDataset
+from .evaluate import gate_verdicts
+from .metrics import expected_calibration_error
+
+SUCCESS = OUTCOMES.index("success")
 
 #: The range T is searched in (log-spaced golden-section search on the NLL, which is unimodal in log T).
 T_MIN, T_MAX = 0.05, 20.0
@@ -50,3 +60,23 @@ def fit_temperature(probs: np.ndarray, labels: np.ndarray, tol: float = 1e-4) ->
             b = lo + g * (hi - lo)
             fb = temperature_nll(log_probs, labels, math.exp(b))
     return math.exp((lo + hi) / 2.0)
+
+
+def calibrate_on(model: ContinuousThoughtMachine, data: GateDataset, index: np.ndarray) -> dict[str, float]:
+    """Fit the output temperature on ``data[index]`` (the validation scenes) in session mode and set it in the
+    model; returns T and the validation NLL and ECE of P(success) before and after (``calibrate.py``)."""
+    model.output_temperature.fill_(1.0)
+    verdicts = gate_verdicts(CTMGate(model), data, index, mode="session")
+    probs = np.array([[v.probabilities[o] for o in OUTCOMES] for v in verdicts], dtype=np.float64)
+    y = data.label[index].astype(np.int64)
+    t = fit_temperature(probs, y)
+    log_p = np.log(np.clip(probs, 1e-12, 1.0))
+    scaled = np.exp(log_p / t - (log_p / t).max(1, keepdims=True))
+    scaled /= scaled.sum(1, keepdims=True)
+    success = y == SUCCESS
+    with torch.no_grad():
+        model.output_temperature.fill_(t)
+    return {"temperature": t, "val_calls": len(index),
+            "val_nll_before": temperature_nll(log_p, y, 1.0), "val_nll_after": temperature_nll(log_p, y, t),
+            "val_ece_p_success_before": expected_calibration_error(probs[:, SUCCESS], success),
+            "val_ece_p_success_after": expected_calibration_error(scaled[:, SUCCESS], success)}

@@ -402,35 +402,11 @@ def split_train_val_test(scene_id: np.ndarray, val_fraction: float, test_fractio
     return train_idx, val_idx, test
 
 
-def calibrate_on(model: ContinuousThoughtMachine, data: GateDataset, index: np.ndarray) -> dict[str, float]:
-    """Fit the output temperature on ``data[index]`` (the validation scenes) in session mode and set it in the
-    model; returns T and the validation NLL and ECE of P(success) before and after (``calibrate.py``)."""
-    from ..runtime import CTMGate
-    from .calibrate import fit_temperature, temperature_nll
-    from .evaluate import gate_verdicts
-    from .metrics import expected_calibration_error
-
-    model.output_temperature.fill_(1.0)
-    verdicts = gate_verdicts(CTMGate(model), data, index, mode="session")
-    probs = np.array([[v.probabilities[o] for o in OUTCOMES] for v in verdicts], dtype=np.float64)
-    y = data.label[index].astype(np.int64)
-    t = fit_temperature(probs, y)
-    log_p = np.log(np.clip(probs, 1e-12, 1.0))
-    scaled = np.exp(log_p / t - (log_p / t).max(1, keepdims=True))
-    scaled /= scaled.sum(1, keepdims=True)
-    success = y == SUCCESS
-    with torch.no_grad():
-        model.output_temperature.fill_(t)
-    return {"temperature": t, "val_calls": len(index),
-            "val_nll_before": temperature_nll(log_p, y, 1.0), "val_nll_after": temperature_nll(log_p, y, t),
-            "val_ece_p_success_before": expected_calibration_error(probs[:, SUCCESS], success),
-            "val_ece_p_success_after": expected_calibration_error(scaled[:, SUCCESS], success)}
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """``ctm-mcp-train``: train on the training files' scenes, select the epoch on a validation split of them, write
     weights and report. The held-out test file is never read here (``ctm-mcp-gate-table`` reads it)."""
     from ..runtime import CTMGate
+    from .calibrate import calibrate_on
     from .evaluate import evaluate
 
     p = argparse.ArgumentParser(
