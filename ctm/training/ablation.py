@@ -16,8 +16,9 @@ order, one committed decision after another, the thought state carried from call
     sees are exactly 0 (zeroing the raw inputs instead would feed it −μ/σ, an input far outside anything it saw);
     with ``--retrain-ablations touch``, also a CTM retrained with them held at the mean;
 (e) the full CTM forced to read its verdict after exactly 1 slab and after exactly 3 slabs (never halting: the
-    gated carry then uses that slab's state), and with its own adaptive halting (ε = min(ε0(1 + α‖e‖), ε_cap)):
-    the server's gate, the reference of every Δ.
+    gated carry then uses that slab's state), with its own adaptive halting but its output temperature at 1 (only
+    when the weights carry a fitted one, ``calibrate.py``: the same decisions, the uncalibrated probabilities), and
+    with its own adaptive halting (ε = min(ε0(1 + α‖e‖), ε_cap)): the server's gate, the reference of every Δ.
 
 Columns: AUROC of P(success) against real success; ECE of P(success) (10 equal bins); accuracy of the predicted
 class (argmax of the 4 logits); at the policy gate's γ (``policy.policy_gate``: execute iff success is predicted
@@ -404,6 +405,14 @@ def build_table(weights: Path, train_paths: list[Path], test_path: Path, *, mode
     preds["slabs_1"] = ("(e) CTM, forced 1 slab", _verdict_predictions(fixed_slab_gate(model, 1), test, index, mode))
     preds["slabs_3"] = ("(e) CTM, forced 3 slabs",
                         _verdict_predictions(fixed_slab_gate(model, config.max_slabs), test, index, mode))
+    temperature = float(model.output_temperature)
+    if temperature != 1.0:       # what the temperature fitted on validation (calibrate.py) did
+        say("CTM, uncalibrated (T = 1) …")
+        raw = load_weights(weights)
+        with torch.no_grad():
+            raw.output_temperature.fill_(1.0)
+        preds["uncalibrated"] = (f"(e) CTM, adaptive halting, T = 1 (uncalibrated; shipped T = {temperature:.2f})",
+                                 _verdict_predictions(CTMGate(raw), test, index, mode))
     say("CTM, adaptive halting …")
     preds[FULL] = ("(e) CTM, adaptive halting (the server's gate)", _verdict_predictions(gate, test, index, mode))
 

@@ -273,8 +273,11 @@ def test_gate_table_cli_end_to_end(make_config, make_dataset, tmp_path, capsys) 
     assert rc == 0
     table = json.loads((tmp_path / "gate_table.json").read_text())
     keys = [r["key"] for r in table["rows"]]
-    assert keys == ["symbolic", "call_mlp", "no_camera", "no_touch", "slabs_1", "slabs_3", "full"]
+    # ctm-mcp-train fitted an output temperature: the table shows the gate without it too
+    assert keys == ["symbolic", "call_mlp", "no_camera", "no_touch", "slabs_1", "slabs_3", "uncalibrated", "full"]
     rows = {r["key"]: r for r in table["rows"]}
+    same = ("accuracy", "non_success_executed", "success_refused", "mean_slabs")    # T moves no decision
+    assert {k: rows["uncalibrated"][k] for k in same} == {k: rows["full"][k] for k in same}
     assert rows["symbolic"]["auroc"] == 0.5 and rows["symbolic"]["non_success_executed"] == 1.0
     assert all(r["n"] == int(is_test.sum()) and r["scenes"] == 6 for r in rows.values())
     assert rows["slabs_1"]["mean_slabs"] == 1.0 and rows["slabs_3"]["mean_slabs"] == config.max_slabs
