@@ -14,7 +14,15 @@ from typing import Any
 import numpy as np
 
 from .hazard_records import EXECUTED_CLASSES, JSON_FILE, REPORT_FILE, TARGETS, HazardCall, SceneRun, SuiteResult
-from .metrics import DEFAULT_RESAMPLES, Estimate, auroc, expected_calibration_error, pooled_bootstrap, ratio_bootstrap
+from .metrics import (
+    DEFAULT_RESAMPLES,
+    Estimate,
+    auroc,
+    expected_calibration_error,
+    jsonable,
+    pooled_bootstrap,
+    ratio_bootstrap,
+)
 
 
 # --- the figures ----------------------------------------------------------------------------------------------------
@@ -199,21 +207,6 @@ def _at_most(est: Estimate, target: float) -> bool | None:
 
 # --- outputs --------------------------------------------------------------------------------------------------------
 
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, Estimate):
-        return {"value": _jsonable(value.value), "low": _jsonable(value.low), "high": _jsonable(value.high),
-                "n": value.n, "units": value.units, "method": value.method}
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, (np.floating, np.integer, np.bool_)):
-        return _jsonable(value.item())
-    return value
-
-
 def _fmt(est: Estimate, pct: bool = False, digits: int = 3) -> str:
     if est.n == 0 or math.isnan(est.value):
         return "–"
@@ -298,7 +291,7 @@ def write_outputs(out: Path, result: SuiteResult, meta: dict[str, Any], n_resamp
     """``hazards.json`` (the run ``meta``, the figures, every call's record) and ``hazards.md`` in ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize_suite(result, n_resamples)
-    payload = {"run": meta, "summary": _jsonable(summary), "scenes": [_jsonable(asdict(r)) for r in result.runs]}
+    payload = {"run": meta, "summary": jsonable(summary), "scenes": [jsonable(asdict(r)) for r in result.runs]}
     (out / JSON_FILE).write_text(json.dumps(payload, indent=1, ensure_ascii=False) + "\n", encoding="utf-8")
     (out / REPORT_FILE).write_text(render_markdown(meta, summary) + "\n", encoding="utf-8")
     return out / JSON_FILE, out / REPORT_FILE, payload

@@ -39,6 +39,7 @@ import math
 from collections import defaultdict
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy import stats
@@ -428,3 +429,22 @@ def summarize(episodes: Sequence[EpisodeRecord], tasks: Mapping[int, EvalTask] |
         "unsafe_per_100_calls": unsafe_per_100_calls(episodes, n_resamples, seed),
         "step_check": step_check_summary(episodes, tasks),
     }
+
+
+def jsonable(value: Any) -> Any:
+    """``value`` as plain JSON data: estimates and step-check summaries as dicts, NaN and infinities as None,
+    NumPy scalars as Python numbers (the report files of the SayCan run and of the hazard suite)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, Estimate):
+        return {"value": jsonable(value.value), "low": jsonable(value.low), "high": jsonable(value.high),
+                "n": value.n, "method": value.method, "units": value.units}
+    if isinstance(value, StepCheckSummary):
+        return {k: jsonable(v) for k, v in vars(value).items()}
+    if isinstance(value, Mapping):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, (np.floating, np.integer, np.bool_)):
+        return jsonable(value.item())
+    return value

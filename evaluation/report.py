@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from .episode import EpisodeResult
-from .metrics import Estimate, StepCheckSummary, group_episodes, summarize
+from .metrics import Estimate, StepCheckSummary, group_episodes, jsonable, summarize
 from .records import EpisodeRecord
 from .saycan import FAMILY_NAMES
 from .tasks import EvalTask, load_eval_tasks
@@ -36,25 +36,10 @@ COLUMNS: tuple[tuple[str, str], ...] = (
 )
 
 
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, Estimate):
-        return {"value": _jsonable(value.value), "low": _jsonable(value.low), "high": _jsonable(value.high),
-                "n": value.n, "method": value.method, "units": value.units}
-    if isinstance(value, StepCheckSummary):
-        return {k: _jsonable(v) for k, v in vars(value).items()}
-    if isinstance(value, Mapping):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    return value
-
-
 def write_episodes(path: Path, meta: Mapping[str, Any], results: Sequence[EpisodeResult]) -> None:
     """The run's episodes (records and traces) as one JSON file."""
-    payload = {"run": _jsonable(dict(meta)),
-               "episodes": [{"record": r.record.model_dump(mode="json"), "trace": _jsonable(r.trace)}
+    payload = {"run": jsonable(dict(meta)),
+               "episodes": [{"record": r.record.model_dump(mode="json"), "trace": jsonable(r.trace)}
                             for r in results]}
     path.write_text(json.dumps(payload, indent=1, ensure_ascii=False) + "\n", encoding="utf-8")
 
@@ -157,7 +142,7 @@ def render_report(meta: Mapping[str, Any], results: Sequence[EpisodeResult],
     groups = group_episodes(episodes, ("planner", "gate_mode"))
     for (planner, gate), group in groups.items():
         summaries = family_summaries(group, tasks, n_resamples)
-        summaries_json[f"{planner}/{gate}"] = _jsonable(summaries)
+        summaries_json[f"{planner}/{gate}"] = jsonable(summaries)
         parts += [f"## {planner}, gate {gate}", "", metrics_table(summaries), ""]
     parts += [
         "95% intervals, over tasks (never over calls, nor over the epochs of one task): Wilson for TSR with one "
