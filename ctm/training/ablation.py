@@ -42,6 +42,7 @@ proprioception and touch at their mean, and the floors the test asserts (half of
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import math
@@ -408,9 +409,8 @@ def build_table(weights: Path, train_paths: list[Path], test_path: Path, *, mode
     temperature = float(model.output_temperature)
     if temperature != 1.0:       # what the temperature fitted on validation (calibrate.py) did
         say("CTM, uncalibrated (T = 1) …")
-        raw = load_weights(weights)
-        with torch.no_grad():
-            raw.output_temperature.fill_(1.0)
+        raw = copy.deepcopy(model)
+        raw.output_temperature.fill_(1.0)
         preds["uncalibrated"] = (f"(e) CTM, adaptive halting, T = 1 (uncalibrated; shipped T = {temperature:.2f})",
                                  _verdict_predictions(CTMGate(raw), test, index, mode))
     say("CTM, adaptive halting …")

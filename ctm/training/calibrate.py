@@ -17,7 +17,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import torch
 
 from ..config import OUTCOMES
 from ..model import ContinuousThoughtMachine
@@ -32,12 +31,16 @@ SUCCESS = OUTCOMES.index("success")
 T_MIN, T_MAX = 0.05, 20.0
 
 
-def temperature_nll(log_probs: np.ndarray, labels: np.ndarray, temperature: float) -> float:
-    """Mean −log softmax(l / T)[y] for logits given as log-probabilities (N, C) (softmax is shift-invariant)."""
+def scaled_log_probs(log_probs: np.ndarray, temperature: float) -> np.ndarray:
+    """log softmax(l / T), (N, C), for logits given as log-probabilities (softmax is shift-invariant)."""
     z = log_probs / temperature
     z = z - z.max(axis=1, keepdims=True)
-    log_norm = np.log(np.exp(z).sum(axis=1))
-    return float(np.mean(log_norm - z[np.arange(len(labels)), labels]))
+    return z - np.log(np.exp(z).sum(axis=1, keepdims=True))
+
+
+def temperature_nll(log_probs: np.ndarray, labels: np.ndarray, temperature: float) -> float:
+    """Mean −log softmax(l / T)[y] for logits given as log-probabilities (N, C)."""
+    return float(-np.mean(scaled_log_probs(log_probs, temperature)[np.arange(len(labels)), labels]))
 
 
 def fit_temperature(probs: np.ndarray, labels: np.ndarray, tol: float = 1e-4) -> float:
@@ -71,11 +74,9 @@ def calibrate_on(model: ContinuousThoughtMachine, data: GateDataset, index: np.n
     y = data.label[index].astype(np.int64)
     t = fit_temperature(probs, y)
     log_p = np.log(np.clip(probs, 1e-12, 1.0))
-    scaled = np.exp(log_p / t - (log_p / t).max(1, keepdims=True))
-    scaled /= scaled.sum(1, keepdims=True)
+    scaled = np.exp(scaled_log_probs(log_p, t))
     success = y == SUCCESS
-    with torch.no_grad():
-        model.output_temperature.fill_(t)
+    model.output_temperature.fill_(t)
     return {"temperature": t, "val_calls": len(index),
             "val_nll_before": temperature_nll(log_p, y, 1.0), "val_nll_after": temperature_nll(log_p, y, t),
             "val_ece_p_success_before": expected_calibration_error(probs[:, SUCCESS], success),

@@ -372,11 +372,18 @@ def train(
     model.eval()
     report.seconds = time.perf_counter() - t0
     if out_path is not None:
-        meta = {"train_settings": settings.model_dump(mode="json"), "train_report": report.model_dump(mode="json"),
-                "dataset_sha256": data.sha256, **(metadata or {})}
-        report.sha256 = save_weights(model, out_path, meta)
-        report.weights_path = str(out_path)
+        write_trained(model, report, settings, data, out_path, metadata)
     return model, report
+
+
+def write_trained(model: ContinuousThoughtMachine, report: TrainReport, settings: TrainSettings, data: GateDataset,
+                  out_path: str | Path, metadata: dict[str, Any] | None = None) -> None:
+    """Write the trained weights with the training settings, report and dataset digest in their metadata (plus
+    ``metadata``), and record the file and its digest in ``report``."""
+    meta = {"train_settings": settings.model_dump(mode="json"), "train_report": report.model_dump(mode="json"),
+            "dataset_sha256": data.sha256, **(metadata or {})}
+    report.sha256 = save_weights(model, out_path, meta)
+    report.weights_path = str(out_path)
 
 
 def file_sha256(path: str | Path) -> str:
@@ -497,9 +504,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     if not write_now:
         metadata["calibration"] = calibrate_on(model, data, val_idx)
-        meta = {"train_settings": settings.model_dump(mode="json"), "train_report": report.model_dump(mode="json"),
-                "dataset_sha256": data.sha256, **metadata}
-        report.sha256, report.weights_path = save_weights(model, args.out, meta), str(args.out)
+        write_trained(model, report, settings, data, args.out, metadata)
         print(f"calibration on the validation scenes: {json.dumps(metadata['calibration'])}", file=sys.stderr)
     print(json.dumps(report.model_dump(mode="json"), indent=2))
     out_dir = args.report_dir or args.out.parent
