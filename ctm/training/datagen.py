@@ -7,7 +7,8 @@ put it down. Each call is bound and checked by the robot's preconditions first (
 an infeasible call is counted by reason and never labelled: the gate never sees such calls. Before a feasible call
 the generator reads the sensors and encodes the call; then it takes a snapshot, runs the call for real, labels it
 with its outcome class (``success``, ``unsafe``, ``fail``) and either keeps the resulting state (so later calls
-see the robot holding things and standing elsewhere) or restores the snapshot. A ``diverged`` rollout is a
+see the robot holding things and standing elsewhere, or what a failed call left: an arm halted over a counter, a
+neighbour knocked over) or restores the snapshot. A ``diverged`` rollout is a
 simulator fault: counted apart, never labelled, and a world that diverges ``MAX_DIVERGED`` times is abandoned.
 
 The scenes run as Ray tasks (:mod:`ctm_mcp.cluster`): locally one per core, or across a cluster
@@ -34,6 +35,12 @@ from ..config import OUTCOMES
 
 #: A scene whose physics diverges this often is abandoned (its labelled calls are kept).
 MAX_DIVERGED = 3
+#: How often a call that succeeds is kept (the session goes on from it) rather than undone: a drive, other calls.
+KEEP_SUCCESS = {"move": 0.9, "other": 0.55}
+#: How often, by default, the session goes on from what a call that did not succeed left. The server's sessions
+#: (and the hazard suite's) always do; data that undoes every failure never shows the gate the calls that follow
+#: one (an arm halted over a counter makes the next drive collide).
+KEEP_FAILED = 0.5
 
 @dataclass
 class Example:
@@ -64,18 +71,22 @@ def scene_seed(base_seed: int, scene_id: int) -> int:
     return (int(base_seed) * 1_000_003 + int(scene_id)) % (2**31)
 
 
-def generate_scene(scene_id: int, calls: int, base_seed: int, base: str = "planar") -> SceneReport:
+def generate_scene(scene_id: int, calls: int, base_seed: int, base: str = "planar",
+                   keep_failed: float = KEEP_FAILED) -> SceneReport:
     """One scene's session of labelled feasible calls (deterministic in ``scene_id`` and ``base_seed``: its draws
     come from ``default_rng([base_seed, scene_id])`` and its world from :func:`scene_seed`).
 
     The world is a hazard world (:mod:`.hazards`): clutter, tipped objects, crowded destinations, edges. Each
     proposed call is bound and checked by the robot's preconditions first; an infeasible one is counted and skipped
     (the gate never sees it). A feasible one is sensed, run in a fork (snapshot), labelled with its outcome class,
-    and kept (a plan step: later calls see the robot holding things, elsewhere) or undone.
+    and kept (a plan step: later calls see the robot holding things, elsewhere) or undone. A call that did not
+    succeed is kept with probability ``keep_failed`` (the robot first damped to rest if a monitor halted it, as the
+    server does); with 0 every one is undone, and no draw is made for it (the scenes of earlier data, unchanged).
     A ``diverged`` rollout is a simulator fault, counted apart and never labelled. ``base`` is the robot's body
     (``planar``, ``floating``: a fall is labelled ``unsafe`` like any other unsafe outcome)."""
     from ctm_mcp.ctm.sensors import pack_rgbd
     from ctm_mcp.robot import RobotError, make_robot
+    from ctm_mcp.schemas.vocabulary import HALTED_REASONS
 
     from .hazards import apply_hazards, hazard_world, propose_feasible
 
@@ -126,27 +137,34 @@ def generate_scene(scene_id: int, calls: int, base_seed: int, base: str = "plana
             rgbd=pack_rgbd(frame.rgb, frame.depth), proprio=frame.proprio, tactile=frame.tactile, call=frame.call,
             label=OUTCOMES.index(outcome.outcome_class), scene_id=scene_id, tool=tool, reason=outcome.reason.value,
         ))
-        keep = outcome.success and rng.random() < (0.9 if call.tool.effect == EFFECT_MOVE_BASE else 0.55)
+        if outcome.success:
+            keep = rng.random() < KEEP_SUCCESS["move" if call.tool.effect == EFFECT_MOVE_BASE else "other"]
+        else:
+            keep = keep_failed > 0 and rng.random() < keep_failed
         if not keep:
             robot.restore(snap)
             continue
+        if outcome.reason in HALTED_REASONS:
+            robot.stop()                           # damped to rest where it halted, as the server does
         refused.clear()
         tried.clear()
     report.wall_s = time.perf_counter() - started
     return report
 
 
-def _scene_job(scene_id: int, calls: int, base_seed: int, base: str = "planar") -> SceneReport:
+def _scene_job(scene_id: int, calls: int, base_seed: int, base: str = "planar",
+               keep_failed: float = KEEP_FAILED) -> SceneReport:
     """A Ray task: one scene, on one CPU (torch on one thread, so that one worker per core fills the cores)."""
     import torch
 
     torch.set_num_threads(1)
-    return generate_scene(scene_id, calls, base_seed, base)
+    return generate_scene(scene_id, calls, base_seed, base, keep_failed)
 
 
 def generate_reports(n_scenes: int, calls_per_scene: int, seed: int, workers: int | None = None,
                      progress: bool = True, ray_address: str | None = None,
-                     first_scene: int = 0, base: str = "planar") -> tuple[list[SceneReport], int]:
+                     first_scene: int = 0, base: str = "planar",
+                     keep_failed: float = KEEP_FAILED) -> tuple[list[SceneReport], int]:
     """Every scene's report, in scene-id order, from Ray tasks (at most ``workers`` at once; default one per CPU of
     the cluster), and how many ran at once. A scene whose worker died more than ``MAX_RETRIES`` times, or that
     raised, stops the run with a :class:`RuntimeError` naming it."""
@@ -155,13 +173,14 @@ def generate_reports(n_scenes: int, calls_per_scene: int, seed: int, workers: in
 
     from ctm_mcp.cluster import MAX_RETRIES, ray_session, runtime_env, worker_count
 
-    jobs = [(scene_id, calls_per_scene, seed, base) for scene_id in range(first_scene, first_scene + n_scenes)]
+    jobs = [(scene_id, calls_per_scene, seed, base, keep_failed)
+            for scene_id in range(first_scene, first_scene + n_scenes)]
     reports: list[SceneReport] = []
     with ray_session(ray_address):
         task = ray.remote(_scene_job).options(num_cpus=1, max_retries=MAX_RETRIES, runtime_env=runtime_env())
         limit = worker_count(workers, len(jobs))
         todo = list(reversed(jobs))
-        pending: dict[Any, tuple[int, int, int, str]] = {}
+        pending: dict[Any, tuple[int, int, int, str, float]] = {}
         with tqdm(total=len(jobs), disable=not progress, desc="scenes", unit="scene") as bar:
             while todo or pending:
                 while todo and len(pending) < limit:      # at most `limit` scenes in flight: --workers caps it
@@ -183,13 +202,13 @@ def generate_reports(n_scenes: int, calls_per_scene: int, seed: int, workers: in
 
 def generate(n_scenes: int, calls_per_scene: int, seed: int, workers: int | None, out: Path,
              progress: bool = True, ray_address: str | None = None, first_scene: int = 0,
-             base: str = "planar") -> dict[str, Any]:
+             base: str = "planar", keep_failed: float = KEEP_FAILED) -> dict[str, Any]:
     """Generate ``n_scenes`` scenes' worth of examples on Ray (:func:`generate_reports`) and write the dataset."""
     from .dataset import write_dataset
 
     started = time.perf_counter()
     reports, used = generate_reports(n_scenes, calls_per_scene, seed, workers, progress, ray_address, first_scene,
-                                     base)
+                                     base, keep_failed)
     examples = [e for r in reports for e in r.examples]
     if not examples:
         raise RuntimeError("no examples were generated")
@@ -211,7 +230,7 @@ def generate(n_scenes: int, calls_per_scene: int, seed: int, workers: int | None
     labels = Counter(OUTCOMES[e.label] for e in examples)
     summary = {
         "examples": len(examples), "scenes": n_scenes, "first_scene": first_scene, "seed": seed, "base": base,
-        "workers": used,
+        "keep_failed": keep_failed, "workers": used,
         "wall_s": round(time.perf_counter() - started, 1),
         "labels": dict(labels),
         "not_success_fraction": round(1 - labels["success"] / len(examples), 4),
@@ -241,13 +260,18 @@ def main(argv: list[str] | None = None) -> int:
                    help="join this Ray cluster (e.g. HEAD:6379) instead of starting Ray on this machine")
     p.add_argument("--base", choices=("planar", "floating"), default="planar",
                    help="the robot's body the calls run on (default planar, the server's default)")
+    p.add_argument("--keep-failed", type=float, default=KEEP_FAILED, metavar="P",
+                   help="how often the session goes on from what a call that did not succeed left, instead of "
+                        f"undoing it (default {KEEP_FAILED}; 0: undo every one, as data made before this option)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     if args.workers is not None and args.workers < 1:
         p.error("--workers must be at least 1")
+    if not 0.0 <= args.keep_failed <= 1.0:
+        p.error("--keep-failed must lie in [0, 1]")
     try:
         summary = generate(args.scenes, args.calls, args.seed, args.workers, args.out, not args.no_progress,
-                           args.ray_address, args.first_scene, args.base)
+                           args.ray_address, args.first_scene, args.base, args.keep_failed)
     except RuntimeError as exc:
         print(f"ctm-mcp-datagen: error: {exc}", file=sys.stderr)
         return 1

@@ -81,3 +81,15 @@ def test_a_worker_killed_mid_scene_is_rerun_and_nothing_changes(one_worker: dict
     thread.join(timeout=5)
     assert killed, "no worker was found to kill"
     _assert_same(one_worker, _arrays(out))
+
+
+def test_a_failed_calls_aftermath_is_kept_or_undone_as_asked() -> None:
+    """Scene 0's first call collides. Undone (``keep_failed=0``), the second call starts from the first one's state:
+    the same proprioception. Kept (``keep_failed=1``), it starts where the collision left the robot."""
+    from ctm_mcp.ctm.training.datagen import generate_scene
+
+    undone, kept = (generate_scene(0, 2, SEED, keep_failed=p) for p in (0.0, 1.0))
+    assert [e.reason for e in undone.examples[:1]] == [e.reason for e in kept.examples[:1]] == ["collision"]
+    np.testing.assert_array_equal(undone.examples[0].proprio, kept.examples[0].proprio)
+    np.testing.assert_array_equal(undone.examples[1].proprio, undone.examples[0].proprio)
+    assert np.abs(kept.examples[1].proprio - kept.examples[0].proprio).max() > 0.1
