@@ -10,6 +10,11 @@ It moves neither the predicted class (argmax is unchanged) nor the certainty tha
 (``runtime.py`` divides only the reported probabilities), so the gate refuses exactly the calls it refused before;
 what changes is how far P(success), the SayCan planner's "can" and ``assess``'s answer can be taken at their word.
 The held-out test set is never read here: T is a model choice, made on validation like the epoch.
+
+The policy's γ is chosen there too (:func:`choose_gamma`): the largest γ at which the gate refuses at most a given
+share of the validation calls that succeed (default 4 %, under the thinking-layer issue's 5 % with room for the
+estimate's noise). A higher γ refuses more of the calls that would end unsafe or fail, and more that would succeed;
+the cap on the second is what a user of the server feels as a gate in the way.
 """
 
 from __future__ import annotations
@@ -65,9 +70,34 @@ def fit_temperature(probs: np.ndarray, labels: np.ndarray, tol: float = 1e-4) ->
     return math.exp((lo + hi) / 2.0)
 
 
-def calibrate_on(model: ContinuousThoughtMachine, data: GateDataset, index: np.ndarray) -> dict[str, float]:
+#: The largest share of the validation calls that succeed the chosen γ may refuse (see the module docstring).
+MAX_SUCCESS_REFUSED = 0.04
+
+
+def choose_gamma(predicted_success: np.ndarray, certainty: np.ndarray, success: np.ndarray,
+                 max_success_refused: float = MAX_SUCCESS_REFUSED) -> float | None:
+    """The largest γ at which the policy (execute ⇔ predicted success ∧ certainty ≥ γ) refuses at most
+    ``max_success_refused`` of the calls that succeed; None when the predicted class alone refuses more (no γ can
+    meet the cap) or there is no success to count."""
+    predicted_success, success = np.asarray(predicted_success, bool), np.asarray(success, bool)
+    n = int(success.sum())
+    if n == 0:
+        return None
+    spare = math.floor(max_success_refused * n + 1e-9) - int((success & ~predicted_success).sum())
+    if spare < 0:
+        return None
+    passed = np.sort(np.asarray(certainty, np.float64)[success & predicted_success])
+    if spare >= len(passed):
+        return 1.0
+    return float(passed[spare])             # refuses the `spare` successes of lowest certainty, and no more
+
+
+def calibrate_on(model: ContinuousThoughtMachine, data: GateDataset, index: np.ndarray,
+                 max_success_refused: float | None = MAX_SUCCESS_REFUSED) -> dict[str, float | None]:
     """Fit the output temperature on ``data[index]`` (the validation scenes) in session mode and set it in the
-    model; returns T and the validation NLL and ECE of P(success) before and after (``calibrate.py``)."""
+    model, and (unless ``max_success_refused`` is None) choose γ there (:func:`choose_gamma`) and set it in the
+    model's config; returns T, γ, and the validation NLL and ECE of P(success) before and after, and what the gate
+    refuses there at the chosen γ."""
     model.output_temperature.fill_(1.0)
     verdicts = gate_verdicts(CTMGate(model), data, index, mode="session")
     probs = np.array([[v.probabilities[o] for o in OUTCOMES] for v in verdicts], dtype=np.float64)
@@ -77,7 +107,21 @@ def calibrate_on(model: ContinuousThoughtMachine, data: GateDataset, index: np.n
     scaled = np.exp(scaled_log_probs(log_p, t))
     success = y == SUCCESS
     model.output_temperature.fill_(t)
-    return {"temperature": t, "val_calls": len(index),
-            "val_nll_before": temperature_nll(log_p, y, 1.0), "val_nll_after": temperature_nll(log_p, y, t),
-            "val_ece_p_success_before": expected_calibration_error(probs[:, SUCCESS], success),
-            "val_ece_p_success_after": expected_calibration_error(scaled[:, SUCCESS], success)}
+    out: dict[str, float | None] = {
+        "temperature": t, "val_calls": len(index),
+        "val_nll_before": temperature_nll(log_p, y, 1.0), "val_nll_after": temperature_nll(log_p, y, t),
+        "val_ece_p_success_before": expected_calibration_error(probs[:, SUCCESS], success),
+        "val_ece_p_success_after": expected_calibration_error(scaled[:, SUCCESS], success)}
+    if max_success_refused is not None:
+        predicted = np.array([v.predicted == OUTCOMES[SUCCESS] for v in verdicts], dtype=bool)
+        certainty = np.array([v.certainty for v in verdicts], dtype=np.float64)
+        gamma = choose_gamma(predicted, certainty, success, max_success_refused)
+        out["gamma_before"] = model.config.gamma
+        if gamma is not None:
+            model.config = model.config.with_overrides({"gamma": gamma})
+        executed = predicted & (certainty >= model.config.gamma)
+        out.update({"gamma": model.config.gamma, "gamma_max_success_refused": max_success_refused,
+                    "gamma_met": gamma is not None,
+                    "val_success_refused": float(np.mean(~executed[success])) if success.any() else None,
+                    "val_non_success_refused": float(np.mean(~executed[~success])) if (~success).any() else None})
+    return out

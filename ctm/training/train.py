@@ -413,7 +413,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """``ctm-mcp-train``: train on the training files' scenes, select the epoch on a validation split of them, write
     weights and report. The held-out test file is never read here (``ctm-mcp-gate-table`` reads it)."""
     from ..runtime import CTMGate
-    from .calibrate import calibrate_on
+    from .calibrate import MAX_SUCCESS_REFUSED, calibrate_on
     from .evaluate import evaluate
 
     p = argparse.ArgumentParser(
@@ -458,6 +458,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--no-calibrate", dest="calibrate", action="store_false",
                    help="leave the output temperature at 1 (default: fit it on the validation split, see "
                         "ctm.training.calibrate)")
+    p.add_argument("--max-success-refused", type=float, default=MAX_SUCCESS_REFUSED, metavar="F",
+                   help="choose γ on the validation split: the largest at which the gate refuses at most this share "
+                        f"of the calls that succeed (default {MAX_SUCCESS_REFUSED}; see ctm.training.calibrate)")
+    p.add_argument("--keep-gamma", action="store_true",
+                   help="keep the config's γ instead of choosing it on the validation split")
     p.add_argument("--report-dir", type=Path, help="where the evaluation JSON and PNG go (default: beside --out)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
@@ -503,7 +508,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                           out_path=args.out if write_now else None, metadata=metadata)
     torch.set_num_threads(args.threads)
     if not write_now:
-        metadata["calibration"] = calibrate_on(model, data, val_idx)
+        metadata["calibration"] = calibrate_on(model, data, val_idx,
+                                               None if args.keep_gamma else args.max_success_refused)
         write_trained(model, report, settings, data, args.out, metadata)
         print(f"calibration on the validation scenes: {json.dumps(metadata['calibration'])}", file=sys.stderr)
     print(json.dumps(report.model_dump(mode="json"), indent=2))

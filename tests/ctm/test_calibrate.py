@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from ctm_mcp.ctm import ContinuousThoughtMachine, CTMGate, load_weights, save_weights
-from ctm_mcp.ctm.training.calibrate import fit_temperature, temperature_nll
+from ctm_mcp.ctm.training.calibrate import choose_gamma, fit_temperature, temperature_nll
 from ctm_mcp.ctm.weights import FORMAT, weights_digest
 
 
@@ -54,3 +54,26 @@ def test_the_temperature_is_saved_and_a_file_from_before_it_loads_at_one(config,
     torch.save({"format": FORMAT, "config": config.model_dump(mode="json"), "sha256": weights_digest(old),
                 "state_dict": old, "metadata": {}}, tmp_path / "old.pt")
     assert float(load_weights(tmp_path / "old.pt", config).output_temperature) == 1.0
+
+
+def test_gamma_is_the_largest_that_refuses_at_most_the_allowed_share_of_successes() -> None:
+    rng = np.random.default_rng(1)
+    n = 1_000
+    success = rng.random(n) < 0.7
+    predicted = np.where(success, rng.random(n) < 0.99, rng.random(n) < 0.4)
+    certainty = np.clip(np.where(success, rng.normal(0.7, 0.15, n), rng.normal(0.45, 0.15, n)), 0.0, 1.0)
+
+    def refused(g: float) -> tuple[float, float]:
+        executed = predicted & (certainty >= g)
+        return float(np.mean(~executed[success])), float(np.mean(~executed[~success]))
+
+    for cap in (0.02, 0.05, 0.10):
+        g = choose_gamma(predicted, certainty, success, cap)
+        assert g is not None and refused(g)[0] <= cap
+        assert refused(g + 1e-9)[0] > cap                      # the largest: any higher γ refuses more
+        assert refused(g)[1] >= refused(0.0)[1]                # and it refuses more of what would fail
+    # the predicted class alone refuses more successes than the cap allows: no γ meets it
+    assert choose_gamma(predicted, certainty, success, 0.0) is None
+    assert choose_gamma(predicted, certainty, np.zeros(n, bool), 0.05) is None
+    everything_passes = choose_gamma(np.ones(4, bool), np.full(4, 0.9), np.ones(4, bool), 1.0)
+    assert everything_passes == 1.0

@@ -121,9 +121,17 @@ def test_train_cli(config, make_dataset, tmp_path, capsys) -> None:
     assert calibration["temperature"] == pytest.approx(float(load_weights(tmp_path / "w.pt").output_temperature))
     assert calibration["val_nll_after"] <= calibration["val_nll_before"] + 1e-9
     assert calibration["val_calls"] == int(np.isin(data.scene_id, meta["val_scene_ids"]).sum()) > 0
+    # γ chosen on the same validation scenes, saved in the weights' config (the server's default γ)
+    assert calibration["gamma_before"] == 0.5 and calibration["gamma_max_success_refused"] == 0.04
+    assert load_weights(tmp_path / "w.pt").config.gamma == calibration["gamma"]
+    if calibration["gamma_met"]:
+        assert calibration["val_success_refused"] <= 0.04
     rc = train_main(["--data", str(tmp_path / "d.npz"), "--out", str(tmp_path / "w2.pt"), "--config",
-                     str(tmp_path / "c.json"), "--epochs", "1", "--no-progress", "--test-fraction", "0.2"])
+                     str(tmp_path / "c.json"), "--epochs", "1", "--no-progress", "--test-fraction", "0.2",
+                     "--set", "gamma=0.5", "--keep-gamma"])
     assert rc == 0 and (tmp_path / "w2_heldout.json").is_file()
+    assert load_weights(tmp_path / "w2.pt").config.gamma == 0.5 and "gamma" not in weights_metadata(
+        tmp_path / "w2.pt")["calibration"]
 
 
 def test_the_best_validation_epoch_is_kept(config, make_dataset) -> None:
