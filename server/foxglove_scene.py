@@ -34,172 +34,43 @@ logged once and the motion carries on. The meshes cost their thinning once per p
 link frames the robot thread only copies the bodies' poses (three small arrays, :class:`LinkSample`); the log's
 writer thread turns them into the transforms, decides what to keep (:class:`LinkStream`) and writes the JSON from
 a per-scene template (:class:`LinkTemplate`).
+
+The meshes are built in :mod:`.foxglove_meshes` and the link frames in :mod:`.foxglove_links`; their names are
+importable from here too.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import math
-import struct
 import weakref
-import xml.etree.ElementTree as ET
-from dataclasses import dataclass, field
-from functools import cache
-from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pydantic_core
-
-from ctm_mcp.robot.mesh_detail import cluster_vertices
 from ctm_mcp.schemas import log as S
+
+from .foxglove_links import LINK_DECIMALS, LinkFrames, LinkTemplate, LinkTransforms, _quat_mul, link_transforms
+from .foxglove_meshes import (
+    GLTF_Z_UP_ROTATION,
+    MEDIA_TYPE_GLB,
+    MESH_CELL_FRACTION,
+    MESH_CELL_MAX_M,
+    MESH_CELL_MIN_M,
+    LinkMesh,
+    cluster_mesh,
+    read_stl,
+    robot_meshes,
+    to_glb,
+)
 
 _log = logging.getLogger(__name__)
 
-#: Vertex clustering cell of a robot mesh: this fraction of its bounding-box diagonal, within the bounds below (m).
-MESH_CELL_FRACTION = 1.0 / 40.0
-MESH_CELL_MIN_M = 0.002
-MESH_CELL_MAX_M = 0.008
 #: While no link moves, a /robot/links message is kept once per this much sim time (s).
 LINK_KEEPALIVE_S = 1.0
-#: Decimals of the link transforms (10 micrometres, 1e-5 of a quaternion component).
-LINK_DECIMALS = 5
 WALL_ALPHA = 0.25
-MEDIA_TYPE_GLB = "model/gltf-binary"
 
 # MuJoCo geom types (mjtGeom), without importing mujoco here.
 _PLANE, _SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX, _MESH = 0, 2, 3, 4, 5, 6, 7
-
-
-# ---------------------------------------------------------------------------------------------------------------------
-# Meshes: STL -> thinned triangle mesh -> glTF binary
-# ---------------------------------------------------------------------------------------------------------------------
-
-
-def read_stl(path: Path) -> np.ndarray:
-    """The triangles of an STL file (binary or ASCII) as a ``(3 n, 3)`` array of vertices, three per triangle."""
-    raw = Path(path).read_bytes()
-    if len(raw) >= 84:
-        n = struct.unpack_from("<I", raw, 80)[0]
-        if 84 + 50 * n == len(raw):
-            rec = np.frombuffer(raw, np.dtype([("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")]), n, 84)
-            return rec["v"].reshape(-1, 3).astype(np.float64)
-    words = raw.decode("ascii", errors="replace").split()
-    verts = [[float(words[i + 1]), float(words[i + 2]), float(words[i + 3])]
-             for i, w in enumerate(words) if w == "vertex"]
-    return np.asarray(verts, dtype=np.float64).reshape(-1, 3)
-
-
-def cluster_mesh(soup: np.ndarray, cell_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Thin a triangle soup (three vertices a triangle) by vertex clustering on a grid anchored at its lowest
-    corner (:func:`ctm_mcp.robot.mesh_detail.cluster_vertices`). Returns ``(vertices (m, 3), faces (k, 3))``."""
-    soup = np.asarray(soup, dtype=np.float64).reshape(-1, 3)
-    if len(soup) == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
-    return cluster_vertices(soup, np.arange(len(soup)).reshape(-1, 3), cell_m, origin=soup.min(axis=0))
-
-
-#: glTF is y-up; the node turns the z-up mesh by -90 degrees about x, which a z-up viewer (Foxglove's 3D panel
-#: turns every glTF model by +90 degrees about x) undoes exactly.
-GLTF_Z_UP_ROTATION = [-math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5)]
-
-
-def to_glb(vertices: np.ndarray, faces: np.ndarray, rgba: tuple[float, float, float, float], name: str = "mesh"
-           ) -> bytes:
-    """A glTF 2.0 binary (``.glb``) of one mesh: float32 positions, uint16 (or uint32) indices, one material of
-    colour ``rgba`` (no normals: viewers shade it flat), under a node that makes its z axis the model's up."""
-    pos = np.ascontiguousarray(vertices, dtype="<f4")
-    index_type = "<u2" if len(pos) < 65535 else "<u4"
-    idx = np.ascontiguousarray(faces, dtype=index_type).ravel()
-    vb, ib = pos.tobytes(), idx.tobytes()
-    ib += b"\0" * (-len(ib) % 4)
-    doc = {
-        "asset": {"version": "2.0", "generator": "ctm-mcp"},
-        "scene": 0,
-        "scenes": [{"nodes": [0]}],
-        "nodes": [{"name": name, "mesh": 0, "rotation": GLTF_Z_UP_ROTATION}],
-        "meshes": [{"name": name, "primitives": [{"attributes": {"POSITION": 0}, "indices": 1, "material": 0,
-                                                  "mode": 4}]}],
-        "materials": [{"name": name, "pbrMetallicRoughness": {
-            "baseColorFactor": [float(c) for c in rgba], "metallicFactor": 0.0, "roughnessFactor": 0.8}}],
-        "accessors": [
-            {"bufferView": 0, "componentType": 5126, "count": int(len(pos)), "type": "VEC3",
-             "min": [float(v) for v in pos.min(axis=0)] if len(pos) else [0.0] * 3,
-             "max": [float(v) for v in pos.max(axis=0)] if len(pos) else [0.0] * 3},
-            {"bufferView": 1, "componentType": 5123 if index_type == "<u2" else 5125, "count": int(idx.size),
-             "type": "SCALAR"},
-        ],
-        "bufferViews": [{"buffer": 0, "byteOffset": 0, "byteLength": len(vb), "target": 34962},
-                        {"buffer": 0, "byteOffset": len(vb), "byteLength": int(idx.nbytes), "target": 34963}],
-        "buffers": [{"byteLength": len(vb) + len(ib)}],
-    }
-    js = json.dumps(doc, separators=(",", ":")).encode("utf-8")
-    js += b" " * (-len(js) % 4)
-    binary = vb + ib
-    total = 12 + 8 + len(js) + 8 + len(binary)
-    return b"".join([struct.pack("<4sII", b"glTF", 2, total), struct.pack("<I4s", len(js), b"JSON"), js,
-                     struct.pack("<I4s", len(binary), b"BIN\0"), binary])
-
-
-@dataclass(frozen=True)
-class LinkMesh:
-    """One robot link's visual: its thinned mesh as a glTF binary, and the colour of its URDF material."""
-
-    link: str
-    glb: bytes
-    rgba: tuple[float, float, float, float]
-    triangles: int
-    source: str  # the mesh file's name
-
-
-def _rgba(text: str | None) -> tuple[float, float, float, float] | None:
-    try:
-        vals = [float(v) for v in (text or "").split()]
-    except ValueError:
-        return None
-    return (vals[0], vals[1], vals[2], vals[3]) if len(vals) == 4 else None
-
-
-@cache
-def robot_meshes(urdf: Path | None = None, mesh_dir: Path | None = None) -> tuple[LinkMesh, ...]:
-    """Every link's visual mesh of the G1's URDF (``example-robot-data``; :func:`ctm_mcp.robot.assets.
-    find_g1_files` finds it), thinned and encoded once per process."""
-    if urdf is None or mesh_dir is None:
-        from ctm_mcp.robot.assets import find_g1_files
-
-        files = find_g1_files()
-        urdf, mesh_dir = files.urdf, files.mesh_dir
-    root = ET.parse(urdf).getroot()
-    materials = {m.get("name"): _rgba(m.find("color").get("rgba")) for m in root.findall("material")
-                 if m.find("color") is not None}
-    out = []
-    for link in root.findall("link"):
-        for visual in link.findall("visual"):
-            mesh = visual.find("geometry/mesh")
-            if mesh is None:
-                continue
-            origin = visual.find("origin")
-            if origin is not None and any(float(v) for v in (origin.get("xyz", "0 0 0") + " "
-                                                               + origin.get("rpy", "0 0 0")).split()):
-                _log.debug("%s: visual origin not at the link frame; drawn at the link frame", link.get("name"))
-            mat = visual.find("material")
-            rgba = None
-            if mat is not None:
-                col = mat.find("color")
-                rgba = _rgba(col.get("rgba")) if col is not None else materials.get(mat.get("name"))
-            name = mesh.get("filename", "").replace("\\", "/").rsplit("/", 1)[-1]
-            soup = read_stl(Path(mesh_dir) / name)
-            scale = [float(v) for v in (mesh.get("scale") or "1 1 1").split()]
-            soup = soup * np.asarray(scale[:3] if len(scale) >= 3 else [scale[0]] * 3)
-            diag = float(np.linalg.norm(np.ptp(soup, axis=0))) if len(soup) else 0.0
-            cell = min(max(diag * MESH_CELL_FRACTION, MESH_CELL_MIN_M), MESH_CELL_MAX_M)
-            verts, faces = cluster_mesh(soup, cell)
-            color = rgba or (0.7, 0.7, 0.7, 1.0)
-            out.append(LinkMesh(link.get("name"), to_glb(verts, faces, color, link.get("name")), color,
-                                int(len(faces)), name))
-            break  # one visual per link in this URDF
-    return tuple(out)
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -211,14 +82,6 @@ def _pose(pos: Any, quat_wxyz: Any) -> S.Pose:
     w, x, y, z = (float(v) for v in quat_wxyz)
     return S.Pose(position=S.Vector3(x=float(pos[0]), y=float(pos[1]), z=float(pos[2])),
                   orientation=S.Quaternion(x=x, y=y, z=z, w=w))
-
-
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton products of (..., 4) quaternions in MuJoCo's w, x, y, z order."""
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], axis=-1)
 
 
 def _rotate(q_wxyz: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -324,173 +187,6 @@ def build_robot_update(stamp: S.Time, meshes: tuple[LinkMesh, ...] | None = None
                                 metadata={"link": m.link, "mesh": m.source, "triangles": str(m.triangles)}))
     return S.SceneUpdate(deletions=[S.SceneEntityDeletion(timestamp=stamp, type=1, id="")], entities=entities)
 
-
-# ---------------------------------------------------------------------------------------------------------------------
-# Link frames
-# ---------------------------------------------------------------------------------------------------------------------
-
-
-def _hamilton_conj_xyzw() -> np.ndarray:
-    """The quaternion product ``conj(a) * b`` as a bilinear form, ``(4, 16)``: ``((a @ H).reshape(4, 4) @ b)`` is
-    the product in x, y, z, w order, ``a`` and ``b`` in MuJoCo's w, x, y, z."""
-    eye = np.eye(4)
-    h = np.stack([_quat_mul(eye[j] * np.array([1.0, -1.0, -1.0, -1.0]), eye) for j in range(4)])  # [j, k, i]
-    return np.ascontiguousarray(h.transpose(0, 2, 1)[:, [1, 2, 3, 0], :]).reshape(4, 16)
-
-
-_CONJ_MUL_XYZW = _hamilton_conj_xyzw()
-
-
-class LinkFrames:
-    """Which MuJoCo bodies are the robot's links (every body under the root body ``pelvis`` but the root itself),
-    their parents, and the head camera's optical frame; :meth:`relative` reads their poses in their parents."""
-
-    def __init__(self, model: Any, root: str = S.ROBOT_BASE_FRAME, camera: str = "head") -> None:
-        root_id = model.body(root).id
-        tree = int(model.body_rootid[root_id])
-        self.ids = np.array([b for b in range(model.nbody) if int(model.body_rootid[b]) == tree and b != root_id],
-                            dtype=int)
-        self.parents = np.asarray(model.body_parentid[self.ids], dtype=int)
-        self.children = [model.body(int(b)).name for b in self.ids]
-        self.parent_names = [model.body(int(b)).name for b in self.parents]
-        self.camera: tuple[str, np.ndarray, np.ndarray] | None = None
-        try:
-            cam = model.camera(camera)
-            # MuJoCo's camera looks along its -z with +y up; the optical frame (x right, y down, z forward) is it
-            # turned by 180 degrees about x.
-            q = _quat_mul(np.asarray(model.cam_quat[cam.id], float), np.array([0.0, 1.0, 0.0, 0.0]))
-            self.camera = (model.body(int(model.cam_bodyid[cam.id])).name, np.asarray(model.cam_pos[cam.id], float),
-                           q)
-        except (KeyError, ValueError):
-            pass
-        # what relative() writes the camera's row from: its pose in its body, x, y, z and the quaternion x, y, z, w
-        # with w >= 0, normalised and rounded as the links' are
-        self._camera_row: np.ndarray | None = None
-        if self.camera is not None:
-            cq = self.camera[2] / np.linalg.norm(self.camera[2])
-            cq = -cq if cq[0] < 0 else cq
-            self._camera_row = np.round(np.concatenate([self.camera[1], cq[[1, 2, 3, 0]]]), LINK_DECIMALS) + 0.0
-        self.frames_tuple: tuple[tuple[str, str], ...] = tuple(self.frames)
-        self.template = LinkTemplate(self.frames_tuple)
-
-    def relative(self, data: Any) -> tuple[np.ndarray, np.ndarray]:
-        """Translations ``(n, 3)`` and quaternions ``(n, 4)`` (x, y, z, w, w >= 0) of each link in its parent,
-        rounded to :data:`LINK_DECIMALS`; the head camera's frame last when there is one. ``data``: MuJoCo's
-        ``MjData``, or anything with its ``xpos``, ``xquat`` and ``xmat`` (a :class:`LinkSample`)."""
-        out = self.relative_many(np.asarray(data.xpos, float), np.asarray(data.xquat, float),
-                                 np.asarray(data.xmat, float))
-        return out[:, :3], out[:, 3:]
-
-    def relative_many(self, xpos: np.ndarray, xquat: np.ndarray, xmat: np.ndarray) -> np.ndarray:
-        """:meth:`relative` of a stack of samples at once (the log's writer thread does a batch in one go: a dozen
-        NumPy calls, 30 µs, whatever the batch): ``xpos`` ``(..., nbody, 3)``, ``xquat`` ``(..., nbody, 4)``,
-        ``xmat`` ``(..., nbody, 9)``; returns ``(..., n, 7)``, each row x, y, z, qx, qy, qz, qw."""
-        ids, par = self.ids, self.parents
-        n = len(ids)
-        lead = xpos.shape[:-2]
-        out = np.empty((*lead, n + (self._camera_row is not None), 7))
-        # the child's origin in the parent's frame: R_parent^T (p_child - p_parent)
-        rot = xmat[..., par, :].reshape(*lead, n, 3, 3)
-        np.matmul(np.swapaxes(rot, -1, -2), (xpos[..., ids, :] - xpos[..., par, :])[..., None],
-                  out=out[..., :n, :3, None])
-        # its rotation: conj(q_parent) * q_child, in x, y, z, w order
-        np.matmul((xquat[..., par, :] @ _CONJ_MUL_XYZW).reshape(*lead, n, 4, 4), xquat[..., ids, :][..., None],
-                  out=out[..., :n, 3:, None])
-        q = out[..., :n, 3:]
-        q /= np.sqrt(np.einsum("...i,...i->...", q, q))[..., None]
-        q[q[..., 3] < 0] *= -1.0
-        if self._camera_row is not None:
-            out[..., n, :] = self._camera_row
-        out = np.round(out, LINK_DECIMALS, out=out)
-        out += 0.0  # no -0.0
-        return out
-
-    @property
-    def frames(self) -> list[tuple[str, str]]:
-        """(parent, child) of every transform :meth:`relative` returns, in its order."""
-        out = list(zip(self.parent_names, self.children))
-        if self.camera is not None:
-            out.append((self.camera[0], S.HEAD_CAMERA_FRAME))
-        return out
-
-
-class LinkTemplate:
-    """The constant text of a ``/robot/links`` message for one list of frames: a message is its numbers (one
-    ``pydantic_core.to_json`` of a flat list, split) and its timestamp spliced in, a tenth of the cost of building
-    and serialising 53 transform dicts. The JSON is the one :meth:`LinkTransforms.as_dict` describes."""
-
-    def __init__(self, frames: tuple[tuple[str, str], ...]) -> None:
-        self.frames = frames
-        keys = (b',"translation":{"x":', b',"y":', b',"z":', b'},"rotation":{"x":', b',"y":', b',"z":', b',"w":')
-        parts: list[bytes] = []
-        for i, (p, c) in enumerate(frames):
-            parts.append((b'{"transforms":[' if i == 0 else b'}},') + b'{"timestamp":')
-            parts.append(b',"parent_frame_id":' + pydantic_core.to_json(p) + b',"child_frame_id":'
-                         + pydantic_core.to_json(c) + keys[0])
-            parts.extend(keys[1:])
-        # parts: per frame 8 fragments, each followed by a value (timestamp, then the 7 numbers)
-        self._parts = parts
-        self._tail = b"}}]}" if frames else b'{"transforms":[]}'
-
-    def encode(self, values: np.ndarray, stamp_ns: int) -> bytes:
-        """``values``: ``(n, 7)`` finite numbers (x, y, z, qx, qy, qz, qw of each frame)."""
-        m = len(self.frames)
-        if m == 0:
-            return self._tail
-        nums = pydantic_core.to_json(values.ravel().tolist())[1:-1].split(b",")
-        vals = [b'{"sec":%d,"nsec":%d}' % divmod(stamp_ns, 1_000_000_000)] * (8 * m)
-        for k in range(7):
-            vals[k + 1::8] = nums[k::7]
-        out = [b""] * (16 * m + 1)
-        out[0::2] = self._parts + [self._tail]
-        out[1::2] = vals
-        return b"".join(out)
-
-
-@dataclass(frozen=True)
-class LinkTransforms:
-    """A ``foxglove.FrameTransforms`` message that encodes itself (``encode_json``, which the log calls on its
-    writer thread): the robot thread only copies the numbers (pydantic models of 53 transforms would take it a
-    millisecond, and the log's generic encoder another one and a half on the writer thread)."""
-
-    frames: tuple[tuple[str, str], ...]
-    translations: np.ndarray  # (n, 3)
-    rotations: np.ndarray  # (n, 4), x, y, z, w
-    stamp_ns: int
-    template: LinkTemplate | None = field(default=None, compare=False, repr=False)  # the frames' constant text
-
-    def as_dict(self) -> dict[str, Any]:
-        """The message as JSON values; a transform with a non-finite number is left out (as the log does for
-        ``/scene/objects``: the schema's numbers cannot carry it)."""
-        ts = {"sec": self.stamp_ns // 1_000_000_000, "nsec": self.stamp_ns % 1_000_000_000}
-        finite = np.isfinite(self.translations).all(axis=1) & np.isfinite(self.rotations).all(axis=1)
-        return {"transforms": [
-            {"timestamp": ts, "parent_frame_id": p, "child_frame_id": c,
-             "translation": {"x": a[0], "y": a[1], "z": a[2]}, "rotation": {"x": b[0], "y": b[1], "z": b[2], "w": b[3]}}
-            for (p, c), a, b, ok in zip(self.frames, self.translations.tolist(), self.rotations.tolist(), finite)
-            if ok]}
-
-    def encode_json(self) -> bytes:
-        template = self.template
-        if template is not None and template.frames is self.frames:
-            values = np.concatenate([self.translations, self.rotations], axis=1)
-            if values.shape == (len(self.frames), 7) and np.isfinite(values).all():
-                return template.encode(values, self.stamp_ns)
-        # pydantic-core's serializer: the same JSON as json.dumps (shortest round-trip floats), ten times faster
-        return pydantic_core.to_json(self.as_dict())
-
-    def to_model(self) -> S.FrameTransforms:
-        return S.FrameTransforms.model_validate(self.as_dict())
-
-
-def link_transforms(frames: list[tuple[str, str]] | tuple[tuple[str, str], ...], t: np.ndarray, q: np.ndarray,
-                    stamp_ns: int, template: LinkTemplate | None = None) -> LinkTransforms:
-    """The transforms of (parent, child) frames with translations ``t`` and quaternions ``q`` (x, y, z, w);
-    ``template``: the frames' :class:`LinkTemplate` (``frames`` must then be its ``frames``)."""
-    if template is not None and template.frames is not frames:
-        template = None
-    return LinkTransforms(frames if type(frames) is tuple else tuple(frames), np.array(t, dtype=float),
-                          np.array(q, dtype=float), int(stamp_ns), template)
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -618,4 +314,5 @@ class FoxgloveScene:
 
 __all__ = ["FoxgloveScene", "LinkFrames", "LinkMesh", "LinkSample", "LinkStream", "LinkTemplate", "LinkTransforms",
            "build_robot_update", "build_scene_update", "cluster_mesh", "geom_primitives", "link_transforms", "read_stl",
-           "robot_meshes", "to_glb", "GLTF_Z_UP_ROTATION", "MEDIA_TYPE_GLB"]
+           "robot_meshes", "to_glb", "GLTF_Z_UP_ROTATION", "LINK_DECIMALS", "MEDIA_TYPE_GLB", "MESH_CELL_FRACTION",
+           "MESH_CELL_MAX_M", "MESH_CELL_MIN_M"]
