@@ -19,10 +19,10 @@ from ctm_mcp.server.log_encoding import (
     PERIODIC_DECIMALS,
     JointSample,
     ObjectSnapshot,
-    _round_exact,
     encode,
     rounded_joint_state,
 )
+from ctm_mcp.server.log_joint_states import _round_exact
 from ctm_mcp.server.mcap_log import SessionLog
 
 NAMES = [f"joint_{i}" for i in range(12)]
