@@ -56,6 +56,7 @@ class ContinuousThoughtMachine(nn.Module):
     def __init__(self, config: CTMConfig) -> None:
         super().__init__()
         self.config = config
+        self.trained_config = config      # the config its weights were trained with (a weights file's, once loaded)
         # The initial weights are a function of the config alone, without touching the caller's global RNG.
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(config.seed)

@@ -84,7 +84,9 @@ def read_weights_file(path: str | Path) -> dict[str, Any]:
 
 def load_weights(path: str | Path, config: CTMConfig | None = None) -> ContinuousThoughtMachine:
     """A model with the file's weights. With ``config``, the file must have been trained for it (model fields equal;
-    the model then runs with the requested runtime fields); without, the file's own config is used."""
+    the model then runs with the requested runtime fields); without, the file's own config is used. Either way the
+    file's own config is kept as ``model.trained_config`` (its γ was chosen on the file's validation split, and the
+    server takes it as its default)."""
     payload = read_weights_file(path)
     trained: CTMConfig = payload["config"]
     if config is not None:
@@ -101,6 +103,7 @@ def load_weights(path: str | Path, config: CTMConfig | None = None) -> Continuou
         model.load_state_dict(state_dict, strict=True)
     except RuntimeError as exc:
         raise WeightsError(f"CTM weights file {path} does not fit the model built from its config: {exc}") from exc
+    model.trained_config = trained
     return model.eval()
 
 

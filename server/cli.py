@@ -76,7 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gate-weights", type=Path, default=None, metavar="FILE",
                    help="CTM weights file (default: the weights that ship in the package)")
     p.add_argument("--gamma", type=float, default=None, metavar="G",
-                   help="certainty a predicted success needs to execute (default 0.45, the paper's γ)")
+                   help="certainty a predicted success needs to execute (default: the weights' own γ, chosen on their "
+                        "validation split by ctm-mcp-train; the paper's is 0.45)")
     p.add_argument("--gate-deadline-ms", type=float, default=None, metavar="MS",
                    help="wall-clock deadline of one gate decision; on expiry it decides from the last completed "
                         "slab of this call (safe pass), or refuses with reason timeout if none completed (default "

@@ -61,7 +61,8 @@ class ThinkingGate:
                                        "with --gate off)") from exc
         self.mode = mode
         self.weights_path = path
-        self.gamma = self.gate.config.gamma if gamma is None else float(gamma)
+        # γ: the weights' own (ctm-mcp-train chooses it on the file's validation split) unless one is asked for.
+        self.gamma = self.gate.model.trained_config.gamma if gamma is None else float(gamma)
         self.deadline_s = self.gate.config.timeout_s if deadline_s is None else float(deadline_s)
         self._last_trace: dict[str, Any] | None = None
 

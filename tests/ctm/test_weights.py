@@ -54,3 +54,4 @@ def test_config_mismatch_is_refused(config, make_config, tmp_path) -> None:
         load_weights(path, make_config(n_branches=5))
     with pytest.raises(WeightsError, match="sync_norm"):
         load_weights(path, make_config(sync_norm="raw"))
+

@@ -188,3 +188,18 @@ def test_a_deadline_before_the_first_slab_refuses_and_nothing_moves(module_dir):
         assert after == before                             # the robot held still
         trace = remote.read_json("ctm://last_trace")
         assert trace["timed_out"] is True and trace["decision"] == "refuse" and trace["reason"] == "timeout"
+
+
+def test_the_server_takes_the_weights_own_gamma_unless_asked_for_another(tmp_path) -> None:
+    """ctm-mcp-train chooses γ on the file's validation split and saves it in the file's config; the server's gate
+    runs with the paper's constants for everything else and with that γ, or the one --gamma asks for."""
+    from ctm_mcp.ctm import ContinuousThoughtMachine, CTMConfig, load_weights, save_weights
+    from ctm_mcp.robot.sensors import GATE_INPUT_SIZES
+    from ctm_mcp.server.gate.thinking import ThinkingGate
+
+    gate_config = CTMConfig.preset("paper", **GATE_INPUT_SIZES).with_overrides({"gamma": 0.61})
+    save_weights(ContinuousThoughtMachine(gate_config), tmp_path / "g.pt")
+    assert ThinkingGate("shadow", weights=tmp_path / "g.pt").gamma == 0.61
+    assert ThinkingGate("on", weights=tmp_path / "g.pt", gamma=0.3).gamma == 0.3
+    assert load_weights(tmp_path / "g.pt", config=gate_config.with_overrides({"gamma": 0.2})).trained_config.gamma \
+        == 0.61
