@@ -22,7 +22,7 @@ from ctm_mcp.ctm.training import (
     write_dataset,
 )
 from ctm_mcp.ctm.training.train import balanced_class_weights, carried_starts
-from ctm_mcp.ctm.training.train import main as train_main
+from ctm_mcp.ctm.training.train_cli import main as train_main
 
 
 def test_ctm_loss_by_hand() -> None:
