@@ -10,8 +10,9 @@ down) each time. New weights that stop looking, or stop feeling, fail here; new 
 more pass, and their own floors can be recorded by rerunning the command.
 
 An input whose recorded drop is below ``MEANINGFUL_DROP`` is reported as an expected failure (the shipped weights
-do not use it), not guarded by a floor of noise. The previous weights did not use the camera (drop 0.004); the
-shipped ones, trained on the gaze view, lose 0.088 without it on this sample (floor 0.043).
+do not use it), not guarded by a floor of noise. The first weights did not use the camera (drop 0.004); the
+shipped ones lose 0.136 without it on this sample (floor 0.067), and 0.119 with proprioception and touch at their
+mean (floor 0.059).
 
 Skipped, saying why, while no sample is shipped, while no floors are recorded, or while the shipped weights' input
 sizes do not fit the sample (until retrained weights are shipped).
