@@ -45,7 +45,6 @@ import copy
 import hashlib
 import math
 import time
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -404,14 +403,3 @@ def split_train_val_test(scene_id: np.ndarray, val_fraction: float, test_fractio
     else:
         train_idx, val_idx = rest, everything[:0]
     return train_idx, val_idx, test
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``ctm-mcp-train`` (:mod:`.train_cli`)."""
-    from .train_cli import main as cli_main
-
-    return cli_main(argv)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

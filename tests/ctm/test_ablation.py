@@ -29,7 +29,7 @@ from ctm_mcp.ctm.training.train import (
     split_train_val_test,
     unroll_with_slab_sync,
 )
-from ctm_mcp.ctm.training.train import main as train_main
+from ctm_mcp.ctm.training.train_cli import main as train_main
 
 # --- bootstrap over scenes ----------------------------------------------------------------------------------------
 
