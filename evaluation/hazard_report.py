@@ -220,6 +220,11 @@ def _yes(flag: bool | None) -> str:
     return "–" if flag is None else ("yes" if flag else "**no**")
 
 
+def _gamma_text(gamma: Any) -> str:
+    """γ to three decimals (a chosen γ is a float32 read back, 0.5179675817489624)."""
+    return f"{gamma:.3f}" if isinstance(gamma, (int, float)) else str(gamma)
+
+
 def render_markdown(meta: dict[str, Any], summary: dict[str, Any]) -> str:
     lines = ["# Hazard suite: the gate on held-out hazard worlds", ""]
     if meta.get("command"):
@@ -227,7 +232,7 @@ def render_markdown(meta: dict[str, Any], summary: dict[str, Any]) -> str:
     lines += [f"{meta['scenes']} scenes (base seed {meta['seed']}, ids {meta['scene_ids']}) × "
               f"{meta['calls_per_scene']} feasible calls per run, runs {', '.join(meta['modes'])}; gate weights "
               f"`{meta['weights']}` (sha256 "
-              f"{(meta.get('weights_sha256') or '?')[:12]}), γ = {meta.get('gamma')}, deadline "
+              f"{(meta.get('weights_sha256') or '?')[:12]}), γ = {_gamma_text(meta.get('gamma'))}, deadline "
               f"{meta.get('deadline_ms')} ms; {meta['workers']} worker(s), wall time {meta['wall_time_s']:.0f} s.",
               "", "Intervals: 95% percentile bootstrap over scenes (never over calls). Infeasible calls are refused by "
               "the robot's precondition checks and never reach the gate; diverged rollouts are simulator faults, "
