@@ -136,6 +136,17 @@ def _configure_logging(level: str) -> None:
     root.setLevel(level)
 
 
+def body_gate_warning(base: str | None, gate: str | None, gate_weights: Any) -> str | None:
+    """What a user of ``--base floating`` with the shipped gate on must know, or None: those weights were trained on
+    the planar body, and on the floating body's gold plans they would refuse 122 of the 376 calls that succeed
+    (docs/eval/floating-oracle-shadow.md)."""
+    if base != "floating" or (gate or "on") != "on" or gate_weights is not None:
+        return None
+    return ("the shipped gate was trained on the planar body: on the floating body it refuses about a third of the "
+            "calls that would succeed; --gate shadow logs its verdicts without refusing, --gate-weights takes a gate "
+            "trained on the floating body (ctm-mcp-datagen --base floating, then ctm-mcp-train)")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     overrides: dict[str, Any] = {k: v for k, v in vars(args).items() if k != "config" and v is not None}
@@ -147,6 +158,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ConfigError, GateUnavailableError) as exc:
         return _fail(str(exc), 2)
     _configure_logging(config.log_level)
+    if (warning := body_gate_warning(config.base, config.gate, config.gate_weights)) is not None:
+        logging.getLogger(__name__).warning(warning)
 
     from ctm_mcp.server.http import StartupError, bind
 

@@ -1,8 +1,9 @@
 """``ctm-mcp-server --base floating``: the free-floating G1 behind the same tools, driven over stdio by the SDK's own
-client (gate on, as the server runs by default): a grasp where it stands, a walk e-stopped half-way, a walk carrying
-the can, a place, a look; an infeasible call refused by the floating checks. The MCAP log says which body it was,
-its joint states carry the pelvis's six coordinates, and ``ctm-mcp-replay --rerun`` reproduces the session exactly
-from the log alone."""
+client, the gate in shadow mode (it judges and logs every motion and refuses none: the shipped weights were trained on
+the planar body and refuse good floating-body calls, see docs/eval/floating-oracle-shadow.md): a grasp where it
+stands, a walk e-stopped half-way, a walk carrying the can, a place, a look; an infeasible call refused by the
+floating checks. The MCAP log says which body it was, its joint states carry the pelvis's six coordinates, and
+``ctm-mcp-replay --rerun`` reproduces the session exactly from the log alone."""
 
 from __future__ import annotations
 
@@ -59,7 +60,7 @@ async def _drive(client: Any) -> dict[str, Any]:
 
 @pytest.fixture(scope="module")
 def recorded(module_dir: Path) -> tuple[Path, dict[str, Any]]:
-    with stdio_remote(module_dir / "server", "--base", "floating", "--gate", "on", "--gate-deadline-ms", "20000",
+    with stdio_remote(module_dir / "server", "--base", "floating", "--gate", "shadow", "--gate-deadline-ms", "20000",
                       "--scene", SCENE) as remote:
         path = remote.log_path
         seen = remote.run(_drive)
@@ -80,6 +81,8 @@ def test_the_floating_body_serves_the_tools(recorded):
     assert balance["imu_gravity"][2] < -0.99 and min(balance["foot_forces_n"]) > 50.0, balance
     assert seen["stopped"]["error"] == "stopped", seen["stopped"]
     assert seen["user"]["reason"] == "reached" and seen["place"]["reason"] == "placed", (seen["user"], seen["place"])
+    verdict = seen["user"]["gate"]                                  # judged and logged, not refused
+    assert verdict["mode"] == "shadow" and 0.0 <= verdict["probabilities"]["success"] <= 1.0, verdict
     assert seen["look"]["width"] == 64
 
 

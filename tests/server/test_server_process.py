@@ -209,3 +209,14 @@ def test_a_killed_server_leaves_a_readable_log(raw: RawStdio):
     assert [c["tool"] for c in rec.calls] == ["move_to", "look"]
     assert len(rec.joint_states) > 100 and rec.topic("/scene/objects") and rec.topic("/camera/head/rgb")
     assert rec.session["seed"] == "0"
+
+
+def test_the_floating_body_with_the_shipped_gate_on_warns():
+    from ctm_mcp.server.cli import body_gate_warning
+
+    warning = body_gate_warning("floating", "on", None)     # the shipped weights, trained on the planar body
+    assert warning is not None and "planar body" in warning and "--gate shadow" in warning
+    assert body_gate_warning("floating", None, None) == warning  # the gate is on by default
+    assert body_gate_warning("planar", "on", None) is None
+    assert body_gate_warning("floating", "shadow", None) is None
+    assert body_gate_warning("floating", "on", Path("floating_gate.pt")) is None
