@@ -117,8 +117,9 @@ def calibrate_on(model: ContinuousThoughtMachine, data: GateDataset, index: np.n
         certainty = np.array([v.certainty for v in verdicts], dtype=np.float64)
         gamma = choose_gamma(predicted, certainty, success, max_success_refused)
         out["gamma_before"] = model.config.gamma
-        if gamma is not None:
+        if gamma is not None:                 # the weights' own γ from now on, as a file saved from them will say
             model.config = model.config.with_overrides({"gamma": gamma})
+            model.trained_config = model.trained_config.with_overrides({"gamma": gamma})
         executed = predicted & (certainty >= model.config.gamma)
         out.update({"gamma": model.config.gamma, "gamma_max_success_refused": max_success_refused,
                     "gamma_met": gamma is not None,
