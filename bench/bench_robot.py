@@ -1,6 +1,7 @@
 """Real-time factor of a full navigate–grasp–place sequence, and where each control step's time goes.
 
-    python bench/bench_robot.py [--repeats 3] [--solver daqp-direct|daqp|proxqp] [--no-log-figure] [--log-all-cpus]
+    python bench/bench_robot.py [--repeats 3] [--solver daqp-direct|daqp|proxqp] [--no-log-figure]
+                                [--log-cpus one|all|both] [--log-writer process|thread|both]
                                 [--base planar|floating]
 
 Prints the simulated and wall time of each skill, the real-time factor of the whole sequence (best of the
@@ -14,12 +15,12 @@ the arm-QP comparison are the planar body's).
 
 Then the same sequence as the server runs it, side by side with the MCAP session log off and on: a
 ``RobotSession`` (the robot thread, the dispatcher's telemetry observers: joint states at 100 Hz, object poses and
-the 3D scene at 20 Hz) with ``log_dir=None``, and one writing a real ``SessionLog`` (the server's options, the 3D
-scene's topics) to a temporary directory. The process is pinned to one CPU for this part (unless
-``--log-all-cpus``), so that the log's writer thread (encoding, compression, file writes) competes with the control
-loop for the same core, as it does on a loaded machine. Prints both real-time factors and the log's share of the
-motion wall time, (wall_on − wall_off) / wall_on, best of the repeats each, and the same share of the process's CPU
-time (steadier than the wall time on a machine that other jobs load).
+the 3D scene at 20 Hz) with ``log_dir=None``, and ones writing a real ``SessionLog`` (the server's options, the 3D
+scene's topics) to a temporary directory, with the writer in a process of its own (the server's default) and on a
+thread of this process. Pinned to one CPU (a loaded machine: the writer, thread or process, competes with the
+control loop for the same core), then on every CPU the process may use (the writer process on a core of its own).
+Prints the real-time factors and the log's share of the motion wall time, (wall_on − wall_off) / wall_on, best of
+the repeats each, and the same share of this process's CPU time.
 """
 
 from __future__ import annotations
@@ -80,16 +81,19 @@ def run_once(solver: str) -> dict:
     }
 
 
-def run_session(log_dir: Path | None, base: str = "planar") -> dict:
+def run_session(log_dir: Path | None, base: str = "planar", writer: str = "process") -> dict:
     """The sequence through a ``RobotSession`` (what the server runs): each skill a call on the robot thread, the
     telemetry observers installed; the MCAP session log written to ``log_dir`` (None: no log). The wall time is the
     motions' (the log is closed, and its tail flushed, after the clock stops)."""
     from ctm_mcp.server.session import RobotSession
 
     session = RobotSession.open(scene="coke on table, pepsi on table", seed=0, base=base, log_dir=log_dir,
-                                log_options={"idle_hz": 5.0})   # the server's default --log-idle-hz
+                                log_options={"idle_hz": 5.0,    # the server's default --log-idle-hz
+                                             "writer": writer})
     try:
         robot = session.robot
+        if session.log is not None:
+            session.log.sync(30.0)  # the writer (a process: started, its imports done) has written the start state
         sim0 = session.thread.call(lambda: robot.sim_time_s)
         wall0, cpu0 = time.perf_counter(), time.process_time()
         for name, kwargs in SEQUENCE:
@@ -106,28 +110,32 @@ def run_session(log_dir: Path | None, base: str = "planar") -> dict:
             "dropped": log.dropped if log is not None else 0}
 
 
-def log_on_off(repeats: int, one_cpu: bool = True, base: str = "planar") -> tuple[dict, dict]:
-    """Best of ``repeats`` each, the log off and on interleaved (so that a slow stretch of the machine hits
-    both); pinned to one CPU unless ``one_cpu`` is false. Each result also carries ``best_cpu_s``, the least process
-    CPU time of its repeats (the robot thread and the log's writer thread together: what the log costs on one CPU,
-    much less disturbed by other processes than the wall time)."""
+def log_on_off(repeats: int, one_cpu: bool = True, base: str = "planar",
+               writers: tuple[str, ...] = ("process", "thread")) -> tuple[dict, dict[str, dict]]:
+    """Best of ``repeats`` each, the log off and on with each of ``writers`` (the server's default, a writer
+    process, and a writer thread in this process), interleaved (so that a slow stretch of the machine hits all of
+    them); pinned to one CPU unless ``one_cpu`` is false (a writer process inherits the pinning: it then shares the
+    control loop's CPU). Each result also carries ``best_cpu_s``, the least process CPU time of its repeats (the
+    robot thread and the log's writer thread together; a writer process's own CPU time is not in it)."""
     cpus = os.sched_getaffinity(0)
     if one_cpu:
         os.sched_setaffinity(0, {min(cpus)})
     try:
-        off, on = [], []
+        runs: dict[str, list[dict]] = {"off": [], **{w: [] for w in writers}}
         with tempfile.TemporaryDirectory(prefix="bench_robot_log_") as tmp:
             for i in range(repeats):
-                off.append(run_session(None, base))
-                on.append(run_session(Path(tmp) / f"run{i}", base))
+                runs["off"].append(run_session(None, base))
+                for w in writers:
+                    runs[w].append(run_session(Path(tmp) / f"run{i}-{w}", base, w))
     finally:
         os.sched_setaffinity(0, cpus)
-    best = []
-    for runs in (off, on):
-        r = dict(min(runs, key=lambda r: r["wall_s"]))
-        r["best_cpu_s"] = min(x["cpu_s"] for x in runs)
-        best.append(r)
-    return best[0], best[1]
+    best = {}
+    for key, rs in runs.items():
+        r = dict(min(rs, key=lambda r: r["wall_s"]))
+        r["best_cpu_s"] = min(x["cpu_s"] for x in rs)
+        best[key] = r
+    off = best.pop("off")
+    return off, best
 
 
 def qp_wrapper_cost(repeats: int = 3000) -> dict[str, float]:
@@ -152,8 +160,11 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--solver", default=DEFAULT_SOLVER)
     parser.add_argument("--no-log-figure", action="store_true", help="skip the session log on/off comparison")
-    parser.add_argument("--log-all-cpus", action="store_true",
-                        help="run the log on/off comparison on every CPU the process may use, not pinned to one")
+    parser.add_argument("--log-cpus", choices=("one", "all", "both"), default="both",
+                        help="run the log on/off comparison pinned to one CPU (a loaded machine: a writer process "
+                             "shares it), on every CPU the process may use, or both (default)")
+    parser.add_argument("--log-writer", choices=("process", "thread", "both"), default="both",
+                        help="the session log's writer to compare against no log (default both)")
     parser.add_argument("--base", choices=("planar", "floating"), default="planar", help="the robot's body")
     args = parser.parse_args()
     if args.base == "floating":
@@ -203,18 +214,22 @@ def _skill_table(best: dict) -> None:
 def log_figure(args: argparse.Namespace) -> None:
     if args.no_log_figure:
         return
-    off, on = log_on_off(args.repeats, one_cpu=not args.log_all_cpus, base=args.base)
-    cpus = f"{len(os.sched_getaffinity(0))} CPUs" if args.log_all_cpus else "one CPU"
-    print(f"\nthrough a RobotSession (robot thread, telemetry observers), {cpus}, best of {args.repeats}:")
-    print(f"  {'MCAP log':<10} {'sim s':>7} {'wall s':>7} {'× real time':>11} {'log MB':>7}")
-    for label, r in (("off", off), ("on", on)):
-        print(f"  {label:<10} {r['sim_s']:7.2f} {r['wall_s']:7.2f} {r['sim_s'] / r['wall_s']:11.1f} "
-              f"{r['log_bytes'] / 1e6:7.2f}")
-    share = (on["wall_s"] - off["wall_s"]) / on["wall_s"]
-    print(f"  MCAP logging share of the motion wall time: {share * 100:.1f} % (dropped items: {on['dropped']})")
-    cpu_share = (on["best_cpu_s"] - off["best_cpu_s"]) / on["best_cpu_s"]
-    print(f"  MCAP logging share of the motion CPU time:  {cpu_share * 100:.1f} % (process CPU s, best: off "
-          f"{off['best_cpu_s']:.2f}, on {on['best_cpu_s']:.2f})")
+    writers = ("process", "thread") if args.log_writer == "both" else (args.log_writer,)
+    for one_cpu in ((True, False) if args.log_cpus == "both" else (args.log_cpus == "one",)):
+        off, on = log_on_off(args.repeats, one_cpu=one_cpu, base=args.base, writers=writers)
+        cpus = "one CPU" if one_cpu else f"{len(os.sched_getaffinity(0))} CPUs"
+        print(f"\nthrough a RobotSession (robot thread, telemetry observers), {cpus}, best of {args.repeats}:")
+        print(f"  {'MCAP log':<16} {'sim s':>7} {'wall s':>7} {'× real time':>11} {'log MB':>7} {'share of wall':>13}")
+        rows = [("off", off)] + [(f"on, {w} writer", r) for w, r in on.items()]
+        for label, r in rows:
+            share = "" if r is off else f"{(r['wall_s'] - off['wall_s']) / r['wall_s'] * 100:12.1f}%"
+            print(f"  {label:<16} {r['sim_s']:7.2f} {r['wall_s']:7.2f} {r['sim_s'] / r['wall_s']:11.1f} "
+                  f"{r['log_bytes'] / 1e6:7.2f} {share:>13}")
+        for w, r in on.items():
+            cpu_share = (r["best_cpu_s"] - off["best_cpu_s"]) / r["best_cpu_s"]
+            print(f"  MCAP logging share, {w} writer: {(r['wall_s'] - off['wall_s']) / r['wall_s'] * 100:.1f} % of "
+                  f"the motion wall time, {cpu_share * 100:.1f} % of this process's CPU time (best: off "
+                  f"{off['best_cpu_s']:.2f} s, on {r['best_cpu_s']:.2f} s; dropped items: {r['dropped']})")
 
 
 if __name__ == "__main__":

@@ -94,6 +94,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-idle-hz", type=float, default=None, metavar="HZ",
                    help="rate of joint states and object poses in sim time while the robot is still (default 5; "
                         "0: the full rate)")
+    p.add_argument("--log-writer", default=None, choices=["process", "thread"],
+                   help="encode and write the session log in a writer process beside the server, off the control "
+                        "loop (default), or on a thread of the server's own process")
     p.add_argument("--foxglove-port", type=int, default=None, metavar="PORT",
                    help="also stream the session log's topics (3D scene, robot links, joint states, camera, calls, "
                         "gate decisions) live to Foxglove over its WebSocket protocol on PORT (0 picks a free one); "
@@ -231,7 +234,8 @@ def _run(config: Any, gate: Any, sock: Any, live: Any = None) -> int:
                                         joint_state_hz=config.joint_state_hz,
                                         log_options={"max_file_mb": config.log_max_mb,
                                                      "max_total_mb": config.log_total_mb,
-                                                     "idle_hz": config.log_idle_hz},
+                                                     "idle_hz": config.log_idle_hz,
+                                                     "writer": config.log_writer},
                                         log_sinks=[live.on_message] if live is not None else None)
     except SceneSpecError as exc:
         return _fail(f"bad --scene: {exc}", 2)

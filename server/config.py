@@ -81,6 +81,9 @@ class ServerConfig(BaseModel):
     log_idle_hz: float = Field(default=5.0, ge=0.0, le=500.0,
                                description="Rate of joint states and object poses in sim time while the robot is "
                                            "still; 0: the full rate.")
+    log_writer: Literal["process", "thread"] = Field(
+        default="process", description="Where the session log is encoded and written: a writer process beside the "
+        "server (off the control loop's GIL) or a thread of the server's own process.")
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = "WARNING"
     foxglove_port: int | None = Field(default=None, ge=0, le=65535,
                                       description="Stream the session log's topics live to Foxglove over WebSocket "

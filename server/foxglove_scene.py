@@ -41,8 +41,10 @@ importable from here too.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
+import os
 import weakref
 from typing import Any
 
@@ -203,9 +205,22 @@ class LinkStream:
     def __init__(self, frames: LinkFrames, keepalive_s: float) -> None:
         self.frames = frames
         self.keepalive_s = keepalive_s
+        self.token = next(_STREAM_TOKENS)  # which stream a pickled sample belongs to (see __reduce__)
+        self._pid = os.getpid()
         self._last: tuple[np.ndarray, np.ndarray] | None = None
         self._last_t = -math.inf
         self._held: LinkTransforms | None = None
+
+    def __reduce__(self) -> tuple:
+        # Handed to the log's writer process (:mod:`~ctm_mcp.server.log_process`, which sends a stream it has sent
+        # before by its key alone): there, every batch's samples of one stream must find the same stream, whose
+        # state (the last frames, the held one) carries over from batch to batch.
+        return _stream_of, (*self.key, self.frames, self.keepalive_s)
+
+    @property
+    def key(self) -> tuple[int, int]:
+        """(pid, token): which stream this is, across processes."""
+        return self._pid, self.token
 
     def messages(self, sample: LinkSample, log_ns: int) -> list[bytes]:
         frames = self.frames
@@ -227,6 +242,27 @@ class LinkStream:
         return out
 
 
+_STREAM_TOKENS = itertools.count(1)
+_STREAMS: dict[tuple[int, int], LinkStream] = {}  # in the writer process: the streams read back, by origin
+
+
+def _stream_of(pid: int, token: int, frames: LinkFrames, keepalive_s: float) -> LinkStream:
+    """A pickled :class:`LinkStream` read back: the one read before under the same (pid, token), else a new one
+    (the few latest are kept: a scene's stream is replaced when the scene is)."""
+    key = (pid, token)
+    stream = _STREAMS.get(key)
+    if stream is None:
+        stream = _STREAMS[key] = LinkStream(frames, keepalive_s)
+        while len(_STREAMS) > 8:
+            del _STREAMS[next(iter(_STREAMS))]
+    return stream
+
+
+def stream_by_key(key: tuple[int, int]) -> LinkStream:
+    """The stream :func:`_stream_of` read back under ``key`` (KeyError if none)."""
+    return _STREAMS[key]
+
+
 class LinkSample:
     """What the robot thread copies for one ``/robot/links`` snapshot (three small arrays, a microsecond): the
     bodies' world poses, MuJoCo's ``xpos``, ``xquat``, ``xmat``. The log's writer thread asks it for its messages
@@ -240,6 +276,11 @@ class LinkSample:
         self.stream, self.xpos, self.xquat, self.xmat = stream, xpos, xquat, xmat
         self.sim_time_s, self.force = sim_time_s, force
         self.rel: np.ndarray | None = None  # the link frames, (n, 7), once worked out (prepare_batch)
+
+    def __reduce__(self) -> tuple:
+        # to the log's writer process: the three arrays as raw bytes (a fifth of the cost of pickling them)
+        return _link_sample, (self.stream, self.xpos.shape[0], self.xpos.tobytes(), self.xquat.tobytes(),
+                              self.xmat.tobytes(), self.sim_time_s, self.force)
 
     @staticmethod
     def prepare_batch(samples: list[LinkSample]) -> None:
@@ -261,6 +302,15 @@ class LinkSample:
 
     def encode_messages(self, log_ns: int) -> list[bytes]:
         return self.stream.messages(self, log_ns)
+
+
+def _link_sample(stream: LinkStream, nbody: int, xpos: bytes, xquat: bytes, xmat: bytes, sim_time_s: float,
+                 force: bool) -> LinkSample:
+    """A pickled :class:`LinkSample` read back."""
+    def rows(data: bytes, width: int) -> np.ndarray:
+        return np.frombuffer(data, dtype=np.float64).reshape(nbody, width)
+
+    return LinkSample(stream, rows(xpos, 3), rows(xquat, 4), rows(xmat, 9), sim_time_s, force)
 
 
 class FoxgloveScene:

@@ -227,34 +227,12 @@ class LogQueue:
                     batch, self._q = self._q, deque()
                     self._qcost = 0
                     self._room.notify_all()
-                closing = False
-                try:
-                    batch = self._prepare(batch)
-                except Exception as exc:  # pragma: no cover - _prepare leaves what it cannot read as it was
-                    self._count_error(exc)
-                for item in batch:
-                    if item[0] == _K_CLOSE:
-                        closing = True
-                        break  # nothing is queued after CLOSE
-                    try:
-                        self._process(item)
-                    except Exception as exc:  # disk full, closed stream, ...: count, carry on
-                        self._count_error(exc)
-                if not closing:
-                    try:
-                        if self._flush_due(time.monotonic_ns()):
-                            self._flush_part()
-                    except Exception as exc:
-                        self._count_error(exc)
+                closing = self._handle_batch(batch)
                 with cv:
                     self._processed += len(batch)
                     self._room.notify_all()
                 if closing:
-                    try:
-                        self._release_held()
-                    except Exception as exc:
-                        self._count_error(exc)
-                    self._finalise_part(last=True)
+                    self._finish_writing()
                     return
         except BaseException as exc:  # pragma: no cover - a bug in the loop: say so, leave the file readable
             self._count_error(exc)
@@ -263,6 +241,39 @@ class LogQueue:
             self._finished.set()
             with cv:
                 self._room.notify_all()
+
+    def _handle_batch(self, batch: Any) -> bool:
+        """Write one batch taken off the queue (the writer thread's work per tick); True if it ended with the
+        close. A process-backed log (:mod:`~ctm_mcp.server.log_process`) hands the batch to its writer process
+        instead; that process calls this same method."""
+        closing = False
+        try:
+            batch = self._prepare(batch)
+        except Exception as exc:  # pragma: no cover - _prepare leaves what it cannot read as it was
+            self._count_error(exc)
+        for item in batch:
+            if item[0] == _K_CLOSE:
+                closing = True
+                break  # nothing is queued after CLOSE
+            try:
+                self._process(item)
+            except Exception as exc:  # disk full, closed stream, ...: count, carry on
+                self._count_error(exc)
+        if not closing:
+            try:
+                if self._flush_due(time.monotonic_ns()):
+                    self._flush_part()
+            except Exception as exc:
+                self._count_error(exc)
+        return closing
+
+    def _finish_writing(self) -> None:
+        """After the close: the held samples, then the last part finalised."""
+        try:
+            self._release_held()
+        except Exception as exc:
+            self._count_error(exc)
+        self._finalise_part(last=True)
 
     def _prepare(self, batch: deque[tuple]) -> Any:
         """Read a whole batch before its items are processed one by one (the session log reads its joint states

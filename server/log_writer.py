@@ -124,6 +124,8 @@ class SessionLog(LogQueue, PartWriter, Decimation):
         :class:`ctm_mcp.server.config.ServerConfig`). ``queue_max_mb`` and ``block_timeout_s`` bound the queue.
         ``extra_topics``: topic -> model of channels beyond :data:`~ctm_mcp.schemas.log.TOPIC_MODELS` to register
         (e.g. the 3D scene's, :data:`~ctm_mcp.schemas.log.SCENE_TOPIC_MODELS`), written with :meth:`log_message`.
+        The writing is done on a thread of this process; :class:`~ctm_mcp.server.log_process.ProcessSessionLog`
+        (the server's default) does it in a writer process beside this one, the same file either way.
         """
         log_dir = Path(log_dir)
         log_dir.mkdir(parents=True, exist_ok=True)

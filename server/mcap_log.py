@@ -92,8 +92,9 @@ counted).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 from ctm_mcp.server.log_common import best_compression
 from ctm_mcp.server.log_reader import RawSession, read_raw, read_raw_parts, recover, session_parts
@@ -105,6 +106,20 @@ from ctm_mcp.server.log_writer import (
     install_signal_handlers,
     pose_transform,
 )
+from ctm_mcp.server.log_process import ProcessSessionLog
+
+#: Where a session log is encoded and written: ``thread`` (a thread of this process) or ``process`` (a writer
+#: process beside it: :class:`ProcessSessionLog`, the server's default).
+WRITERS = ("thread", "process")
+
+
+def open_session_log(log_dir: Path | str, metadata: Mapping[str, Any] | None = None, *, writer: str = "thread",
+                     **options: Any) -> SessionLog:
+    """:meth:`SessionLog.open` (``writer="thread"``) or :meth:`ProcessSessionLog.open` (``"process"``), with the
+    same options; the same file either way."""
+    if writer not in WRITERS:
+        raise ValueError(f"writer must be one of {', '.join(WRITERS)}, not {writer!r}")
+    return (ProcessSessionLog if writer == "process" else SessionLog).open(log_dir, metadata, **options)
 
 
 def _main(argv: Sequence[str] | None = None) -> int:
@@ -123,7 +138,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
-__all__ = ["SessionLog", "install_signal_handlers", "pose_transform", "best_compression", "RawSession", "read_raw",
+__all__ = ["SessionLog", "ProcessSessionLog", "open_session_log", "WRITERS", "install_signal_handlers", "pose_transform", "best_compression", "RawSession", "read_raw",
            "read_raw_parts", "recover", "session_parts", "IDLE_VELOCITY", "IDLE_POSITION_TOLERANCE",
            "IDLE_POSE_TOLERANCE"]
 

@@ -11,7 +11,7 @@ from typing import Any
 from ctm_mcp.schemas.log import SCENE_TOPIC_MODELS, SessionMetadata
 from ctm_mcp.server.dispatch import Dispatcher
 from ctm_mcp.server.gate import MotionGate, NoGate
-from ctm_mcp.server.mcap_log import SessionLog
+from ctm_mcp.server.mcap_log import SessionLog, open_session_log
 from ctm_mcp.server.robot_thread import RobotThread
 
 _log = logging.getLogger(__name__)
@@ -62,8 +62,8 @@ class RobotSession:
                                        package_version=_package_version(),
                                        model_hashes=hashes, gate_mode=gate.mode,
                                        scene_source=getattr(robot, "scene_source", scene), **(extra_metadata or {}))
-                log = SessionLog.open(Path(log_dir), meta.to_mcap(),
-                                      **{"extra_topics": SCENE_TOPIC_MODELS, **(log_options or {})})
+                log = open_session_log(Path(log_dir), meta.to_mcap(),
+                                       **{"extra_topics": SCENE_TOPIC_MODELS, **(log_options or {})})
                 for sink in log_sinks or ():
                     log.add_sink(sink)
             dispatcher = Dispatcher(robot, thread, log=log, gate=gate, scene_text=robot.scene_text, seed=robot.seed,

@@ -26,7 +26,7 @@ from ctm_mcp.schemas.log import (
     SlabTrace,
     WallSpanNs,
 )
-from ctm_mcp.server.mcap_log import SessionLog, install_signal_handlers, read_raw, recover
+from ctm_mcp.server.mcap_log import SessionLog, install_signal_handlers, open_session_log, read_raw, recover
 from ctm_mcp.server.replay import read_session
 
 PNG_1x1 = bytes.fromhex(
@@ -78,10 +78,11 @@ def _streaming_messages(path: Path) -> tuple[list[tuple[str, dict]], Exception |
     return got, err
 
 
-@pytest.fixture
-def log(tmp_path: Path):
-    lg = SessionLog.open(tmp_path, SessionMetadata(seed=7, scene={"objects": ["coke"]}, gate_mode="shadow",
-                                                   model_hashes={"ctm.pt": "ab12"}).to_mcap())
+@pytest.fixture(params=["thread", "process"])
+def log(tmp_path: Path, request: pytest.FixtureRequest):
+    """A session log with each writer: a thread of this process, and a writer process (the server's default)."""
+    lg = open_session_log(tmp_path, SessionMetadata(seed=7, scene={"objects": ["coke"]}, gate_mode="shadow",
+                                                    model_hashes={"ctm.pt": "ab12"}).to_mcap(), writer=request.param)
     yield lg
     lg.close()
 
@@ -790,11 +791,12 @@ def test_log_time_is_monotonic_across_a_wall_clock_jump(tmp_path: Path, monkeypa
 # -------------------------------------------------------------------------------------------------------- size
 
 
-def test_rotation_into_parts(tmp_path: Path):
+@pytest.mark.parametrize("writer", ["thread", "process"])
+def test_rotation_into_parts(tmp_path: Path, writer: str):
     from ctm_mcp.server.mcap_log import read_raw_parts, session_parts
 
     cap_mb = 0.2
-    lg = SessionLog.open(tmp_path, {"seed": "5"}, max_file_mb=cap_mb, chunk_size=64 * 1024)
+    lg = open_session_log(tmp_path, {"seed": "5"}, max_file_mb=cap_mb, chunk_size=64 * 1024, writer=writer)
     rng = np.random.default_rng(3)
     n = 600
     for i in range(n):

@@ -197,18 +197,29 @@ def test_sigint_and_sigterm_finalise_the_log(raw: RawStdio, sig: int):
     assert "Traceback" not in raw.stderr_path.read_text(errors="replace")
 
 
-def test_a_killed_server_leaves_a_readable_log(raw: RawStdio):
-    raw.handshake()
-    assert raw.call("move_to", {"target": "table"})["isError"] is False
-    assert raw.call("look")["isError"] is False
-    time.sleep(0.8)  # let the flusher hand the last chunk to the OS (at most every 0.5 s)
-    os.kill(raw.proc.pid, signal.SIGKILL)
-    assert raw.proc.wait(timeout=30) == -signal.SIGKILL
-    rec = read_session(raw.log_file())
-    assert not rec.finalised
-    assert [c["tool"] for c in rec.calls] == ["move_to", "look"]
-    assert len(rec.joint_states) > 100 and rec.topic("/scene/objects") and rec.topic("/camera/head/rgb")
-    assert rec.session["seed"] == "0"
+@pytest.mark.parametrize("writer", ["process", "thread"])
+def test_a_killed_server_leaves_a_readable_log(tmp_path: Path, writer: str):
+    """SIGKILL of the server: with the writer process (the default) the log is finalised by it, with every call;
+    with ``--log-writer thread`` the file is read up to its torn tail."""
+    raw = RawStdio(tmp_path / "runs", "--log-writer", writer)
+    try:
+        raw.handshake()
+        assert raw.call("move_to", {"target": "table"})["isError"] is False
+        assert raw.call("look")["isError"] is False
+        time.sleep(0.8)  # let the flusher hand the last chunk to the OS (at most every 0.5 s)
+        os.kill(raw.proc.pid, signal.SIGKILL)
+        assert raw.proc.wait(timeout=30) == -signal.SIGKILL
+        if writer == "process":  # the writer process reads the end of its pipe, writes what it has, finalises
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline and not raw.log_file().read_bytes().endswith(b"\x89MCAP0\r\n"):
+                time.sleep(0.05)
+        rec = read_session(raw.log_file())
+        assert rec.finalised == (writer == "process")
+        assert [c["tool"] for c in rec.calls] == ["move_to", "look"]
+        assert len(rec.joint_states) > 100 and rec.topic("/scene/objects") and rec.topic("/camera/head/rgb")
+        assert rec.session["seed"] == "0"
+    finally:
+        raw.close()
 
 
 def test_the_floating_body_with_the_shipped_gate_on_warns():
