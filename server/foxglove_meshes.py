@@ -17,7 +17,6 @@ from functools import cache
 from pathlib import Path
 
 import numpy as np
-from ctm_mcp.robot.mesh_detail import cluster_vertices
 
 _log = logging.getLogger(__name__)
 
@@ -49,6 +48,8 @@ def read_stl(path: Path) -> np.ndarray:
 def cluster_mesh(soup: np.ndarray, cell_m: float) -> tuple[np.ndarray, np.ndarray]:
     """Thin a triangle soup (three vertices a triangle) by vertex clustering on a grid anchored at its lowest
     corner (:func:`ctm_mcp.robot.mesh_detail.cluster_vertices`). Returns ``(vertices (m, 3), faces (k, 3))``."""
+    from ctm_mcp.robot.mesh_detail import cluster_vertices  # here: the log's writer process needs no MuJoCo
+
     soup = np.asarray(soup, dtype=np.float64).reshape(-1, 3)
     if len(soup) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
