@@ -123,16 +123,23 @@ def log_on_off(repeats: int, one_cpu: bool = True, base: str = "planar",
     try:
         runs: dict[str, list[dict]] = {"off": [], **{w: [] for w in writers}}
         with tempfile.TemporaryDirectory(prefix="bench_robot_log_") as tmp:
+            keys = ["off", *writers]
             for i in range(repeats):
-                runs["off"].append(run_session(None, base))
-                for w in writers:
-                    runs[w].append(run_session(Path(tmp) / f"run{i}-{w}", base, w))
+                for key in keys[i % len(keys):] + keys[:i % len(keys)]:  # each repeat in another order
+                    runs[key].append(run_session(None, base) if key == "off"
+                                     else run_session(Path(tmp) / f"run{i}-{key}", base, key))
     finally:
         os.sched_setaffinity(0, cpus)
     best = {}
     for key, rs in runs.items():
         r = dict(min(rs, key=lambda r: r["wall_s"]))
         r["best_cpu_s"] = min(x["cpu_s"] for x in rs)
+        if key != "off":
+            # each repeat's share against the run without a log just before it: the median of these pairs is
+            # steadier on a shared machine than the best of each (a slow stretch hits both halves of a pair)
+            shares = sorted((x["wall_s"] - o["wall_s"]) / x["wall_s"] for x, o in zip(rs, runs["off"]))
+            r["paired_shares"] = shares
+            r["median_share"] = float(np.median(shares))
         best[key] = r
     off = best.pop("off")
     return off, best
@@ -227,9 +234,11 @@ def log_figure(args: argparse.Namespace) -> None:
                   f"{r['log_bytes'] / 1e6:7.2f} {share:>13}")
         for w, r in on.items():
             cpu_share = (r["best_cpu_s"] - off["best_cpu_s"]) / r["best_cpu_s"]
+            pairs = ", ".join(f"{x * 100:.1f}" for x in r["paired_shares"])
             print(f"  MCAP logging share, {w} writer: {(r['wall_s'] - off['wall_s']) / r['wall_s'] * 100:.1f} % of "
-                  f"the motion wall time, {cpu_share * 100:.1f} % of this process's CPU time (best: off "
-                  f"{off['best_cpu_s']:.2f} s, on {r['best_cpu_s']:.2f} s; dropped items: {r['dropped']})")
+                  f"the motion wall time (best of each), median of the paired runs {r['median_share'] * 100:.1f} % "
+                  f"({pairs}); {cpu_share * 100:.1f} % of this process's CPU time (best: off "
+                  f"{off['best_cpu_s']:.2f} s, on {r['best_cpu_s']:.2f} s); dropped items: {r['dropped']}")
 
 
 if __name__ == "__main__":
