@@ -156,9 +156,11 @@ def _structured(result: Any) -> dict[str, Any]:
 
 
 def server_command(gate: str, log_dir: Path, extra_args: tuple[str, ...] = ()) -> list[str]:
-    """The argv of the server an :class:`EvalServer` runs."""
+    """The argv of the server an :class:`EvalServer` runs. Its log is written on a thread of the server
+    (``--log-writer thread``; ``extra_args`` may say otherwise): the evaluation runs one server per core, so a
+    writer process would find no idle core and only add the hand-over to the same work."""
     return [sys.executable, "-m", "ctm_mcp.server.cli", "--sim", "--gate", gate, "--log-dir", str(log_dir),
-            *extra_args]
+            "--log-writer", "thread", *extra_args]
 
 
 @dataclass
