@@ -260,13 +260,8 @@ class PartWriter:
                                      data=data, sequence=seq)
         self._counts[topic] = self._counts.get(topic, 0) + 1
         self._part_counts[topic] = self._part_counts.get(topic, 0) + 1
-        for sink in self._sinks:
-            try:
-                sink(topic, data, log_ns)
-            except Exception as exc:  # a broken sink must not break the log (said once per sink)
-                if id(sink) not in self._sink_failed:
-                    self._sink_failed.add(id(sink))
-                    _log.warning("session log: sink %r failed: %s: %s", sink, type(exc).__name__, exc)
+        if self._sinks:
+            self._to_sinks(topic, data, log_ns)
         self._pending += 1
         self._pending_bytes += len(data) + 31  # + the record's framing
         if self._oldest_pending_mono is None:
@@ -276,6 +271,15 @@ class PartWriter:
             self._flush_part()
         if (self._max_file or self._max_total) and not pair:
             self._check_size()
+
+    def _to_sinks(self, topic: str, data: bytes, log_ns: int) -> None:
+        for sink in self._sinks:
+            try:
+                sink(topic, data, log_ns)
+            except Exception as exc:  # a broken sink must not break the log (said once per sink)
+                if id(sink) not in self._sink_failed:
+                    self._sink_failed.add(id(sink))
+                    _log.warning("session log: sink %r failed: %s: %s", sink, type(exc).__name__, exc)
 
     def _flush_due(self, now: int) -> bool:
         """The oldest unflushed message was logged most of ``flush_interval_s`` ago (so it reaches the OS within

@@ -21,7 +21,6 @@ Costs: the writer process starts with the log (about half a second, not waited f
 
 from __future__ import annotations
 
-import atexit
 import copyreg
 import io
 import logging
@@ -32,7 +31,6 @@ import struct
 import subprocess
 import sys
 import time
-import weakref
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -40,9 +38,7 @@ from typing import Any, BinaryIO
 from ctm_mcp.schemas import log as S
 from ctm_mcp.server.foxglove_scene import LinkStream, stream_by_key
 from ctm_mcp.server.log_queue import _K_CLOSE, _K_FLUSH
-from ctm_mcp.server.log_common import compression_type
-from ctm_mcp.server.log_parts import _open_unique
-from ctm_mcp.server.log_writer import IDLE_VELOCITY, SessionLog, _close_ref
+from ctm_mcp.server.log_writer import SessionLog
 
 _log = logging.getLogger("ctm_mcp.server.mcap_log")
 
@@ -95,7 +91,8 @@ def _recv(stream: BinaryIO) -> Any:
 
 class ProcessSessionLog(SessionLog):
     """A :class:`~ctm_mcp.server.log_writer.SessionLog` whose batches are written by a child process
-    (``python -m ctm_mcp.server.log_process``). Create with :meth:`open`."""
+    (``python -m ctm_mcp.server.log_process``). Create with :meth:`open` (as a ``SessionLog``: the file is created
+    here, its unique name, and the writer process started to write it, not waited for)."""
 
     def __init__(self, path: Path, *, chunk_size: int, compression: Any, flush_interval_s: float, flush_every: int,
                  max_file_mb: float | None = None, max_total_mb: float | None = None, idle_hz: float | None = None,
@@ -130,30 +127,9 @@ class ProcessSessionLog(SessionLog):
         self._streams_sent: set[tuple[int, int]] = set()  # the link streams the writer process has in full
 
     @classmethod
-    def open(cls, log_dir: Path | str, metadata: Mapping[str, Any] | None = None, *, chunk_size: int = 512 * 1024,
-             compression: str | Any = "auto", flush_interval_s: float = 0.5, flush_every: int = 256,
-             register_atexit: bool = True, max_file_mb: float | None = None, max_total_mb: float | None = None,
-             idle_hz: float | None = None, idle_velocity: float = IDLE_VELOCITY, queue_max_mb: float = 64.0,
-             block_timeout_s: float = 1.0, extra_topics: Mapping[str, Any] | None = None) -> ProcessSessionLog:
-        """As :meth:`SessionLog.open <ctm_mcp.server.log_writer.SessionLog.open>`: the file is created here (its
-        unique name), then the writer process is started to write it (not waited for)."""
-        log_dir = Path(log_dir)
-        log_dir.mkdir(parents=True, exist_ok=True)
-        now = time.time_ns()
-        path, stream = _open_unique(log_dir, now)
-        stream.close()
-        try:
-            self = cls(path, chunk_size=chunk_size, compression=compression_type(compression),
-                       flush_interval_s=flush_interval_s, flush_every=flush_every, max_file_mb=max_file_mb,
-                       max_total_mb=max_total_mb, idle_hz=idle_hz, idle_velocity=idle_velocity,
-                       queue_max_mb=queue_max_mb, block_timeout_s=block_timeout_s, extra_topics=extra_topics)
-            self._begin(metadata, now)
-        except BaseException:
-            path.unlink(missing_ok=True)
-            raise
-        if register_atexit:
-            atexit.register(_close_ref, weakref.ref(self))
-        return self
+    def _construct(cls, path: Path, stream: BinaryIO, **options: Any) -> ProcessSessionLog:
+        stream.close()  # created by open() (its unique name, here); the writer process opens it
+        return cls(path, **options)
 
     def _begin(self, metadata: Mapping[str, Any] | None, now: int) -> None:
         self._start_ns = now
@@ -218,13 +194,7 @@ class ProcessSessionLog(SessionLog):
             return closing
         self._apply(reply)
         for topic, data, log_ns in reply.get("sinks") or ():
-            for sink in self._sinks:
-                try:
-                    sink(topic, data, log_ns)
-                except Exception as exc:  # a broken sink must not break the log (said once per sink)
-                    if id(sink) not in self._sink_failed:
-                        self._sink_failed.add(id(sink))
-                        _log.warning("session log: sink %r failed: %s: %s", sink, type(exc).__name__, exc)
+            self._to_sinks(topic, data, log_ns)
         return closing
 
     def _picklable(self, items: list[tuple]) -> list[tuple]:

@@ -132,10 +132,11 @@ class SessionLog(LogQueue, PartWriter, Decimation):
         now = time.time_ns()
         path, stream = _open_unique(log_dir, now)
         try:
-            self = cls(path, stream, chunk_size=chunk_size, compression=compression_type(compression),
-                       flush_interval_s=flush_interval_s, flush_every=flush_every, max_file_mb=max_file_mb,
-                       max_total_mb=max_total_mb, idle_hz=idle_hz, idle_velocity=idle_velocity,
-                       queue_max_mb=queue_max_mb, block_timeout_s=block_timeout_s, extra_topics=extra_topics)
+            self = cls._construct(path, stream, chunk_size=chunk_size, compression=compression_type(compression),
+                                  flush_interval_s=flush_interval_s, flush_every=flush_every, max_file_mb=max_file_mb,
+                                  max_total_mb=max_total_mb, idle_hz=idle_hz, idle_velocity=idle_velocity,
+                                  queue_max_mb=queue_max_mb, block_timeout_s=block_timeout_s,
+                                  extra_topics=extra_topics)
             self._begin(metadata, now)
         except BaseException:
             stream.close()
@@ -143,6 +144,11 @@ class SessionLog(LogQueue, PartWriter, Decimation):
         if register_atexit:
             atexit.register(_close_ref, weakref.ref(self))
         return self
+
+    @classmethod
+    def _construct(cls, path: Path, stream: BinaryIO, **options: Any) -> SessionLog:
+        """The log of the file :meth:`open` created (``stream``, open for writing)."""
+        return cls(path, stream, **options)
 
     def _begin(self, metadata: Mapping[str, Any] | None, now: int) -> None:
         self._start_ns = now
