@@ -13,6 +13,9 @@ Usage (the CLI)::
 
 The message models and topics are the contract in :mod:`ctm_mcp.schemas.log`. The writer is
 :mod:`ctm_mcp.server.log_writer`, the reader :mod:`ctm_mcp.server.log_reader`; this module is their public face.
+``open_session_log(log_dir, metadata, writer="process", ...)`` (what the server does) opens the same log with its
+encoding and writing in a writer process beside this one (:mod:`ctm_mcp.server.log_process`: off the GIL that the
+control loop needs each time ``mj_step`` returns).
 
 Off the control step
 --------------------
