@@ -78,7 +78,7 @@ def _send(stream: BinaryIO, obj: Any) -> None:
     stream.flush()
 
 
-def _recv(stream: BinaryIO) -> Any:
+def _recv_frame(stream: BinaryIO) -> bytes:
     head = stream.read(_LEN.size)
     if len(head) < _LEN.size:
         raise EOFError("the pipe was closed")
@@ -86,7 +86,11 @@ def _recv(stream: BinaryIO) -> Any:
     data = stream.read(n)
     if len(data) < n:
         raise EOFError("the pipe was closed mid-message")
-    return pickle.loads(data)
+    return data
+
+
+def _recv(stream: BinaryIO) -> Any:
+    return pickle.loads(_recv_frame(stream))
 
 
 class ProcessSessionLog(SessionLog):
@@ -286,8 +290,13 @@ def main() -> int:
 
     while True:
         try:
-            items = _recv(inp)
+            raw = _recv_frame(inp)
             dropped, errors, last_error, want_sinks = _recv(inp)
+            try:
+                items = pickle.loads(raw)
+            except Exception as exc:  # a batch that does not read back: counted, and the log goes on
+                log._count_error(exc)
+                items = []
         except EOFError:  # the parent is gone: finish what was handed over, finalise
             items, want_sinks = [(_K_CLOSE, None, None, 0, 0, 0, 0)], False
             dropped, errors, last_error = log._dropped, parent_errors, None
