@@ -107,8 +107,8 @@ class JointSample:
                     js.still = still[j]
 
     def __reduce__(self) -> tuple:
-        # to the log's writer process (:mod:`~ctm_mcp.server.log_process`): the five fields, not the slots
-        # the numbers as raw bytes: a third of the cost of pickling the array itself
+        # to the log's writer process (:mod:`~ctm_mcp.server.log_process`): the five fields, not the slots, and
+        # the numbers as raw bytes (a third of the cost of pickling the array itself)
         values = self.values
         return _joint_sample, (self.sim_time_s, self.names, self.fields, values.shape, values.tobytes(), self.base)
 

@@ -72,9 +72,12 @@ def _dumps_batch(items: list, sent: set) -> bytes:
     return buf.getvalue()
 
 
-def _send(stream: BinaryIO, obj: Any) -> None:
-    data = pickle.dumps(obj, protocol=_PROTOCOL)
+def _send_frame(stream: BinaryIO, data: bytes) -> None:
     stream.write(_LEN.pack(len(data)) + data)
+
+
+def _send(stream: BinaryIO, obj: Any) -> None:
+    _send_frame(stream, pickle.dumps(obj, protocol=_PROTOCOL))
     stream.flush()
 
 
@@ -111,7 +114,6 @@ class ProcessSessionLog(SessionLog):
         self._flush_interval_ns = int(max(flush_interval_s, 0.0) * 1e9)
         self._topic_models: dict[str, Any] = {**S.TOPIC_MODELS, **dict(extra_topics or {})}
         self._counts: dict[str, int] = {}
-        self._sequence: dict[str, int] = {}
         self._sinks: list = []
         self._sink_failed: set[int] = set()
         self._decimated = 0
@@ -119,8 +121,6 @@ class ProcessSessionLog(SessionLog):
         self._telemetry_stopped = False
         self._bytes = 0
         self._child_errors = 0
-        self._child_last_error: str | None = None
-        self._names_cache: list = []
         self._producer_names: list = []
         self._options = {
             "chunk_size": int(chunk_size), "compression": compression, "flush_interval_s": float(flush_interval_s),
@@ -140,9 +140,7 @@ class ProcessSessionLog(SessionLog):
         self._mono0 = time.monotonic_ns()
         meta = dict(metadata or {})
         meta.setdefault("pid", str(os.getpid()))  # this process's, not the writer's
-        for topic in self._topic_models:
-            self._counts[topic] = 0
-            self._sequence[topic] = 0
+        self._counts = dict.fromkeys(self._topic_models, 0)
         env = dict(os.environ)
         # the child imports this package the way this process did (an editable install, a PYTHONPATH, a checkout)
         env["PYTHONPATH"] = os.pathsep.join([p for p in sys.path if p] + [env.get("PYTHONPATH", "")])
@@ -189,7 +187,7 @@ class ProcessSessionLog(SessionLog):
             except Exception:
                 sent = set(self._streams_sent)
                 data = _dumps_batch(self._picklable(items), sent)
-            proc.stdin.write(_LEN.pack(len(data)) + data)
+            _send_frame(proc.stdin, data)
             _send(proc.stdin, (self._dropped, self._errors, self.last_error, bool(self._sinks)))
             self._streams_sent = sent
             reply = _recv(proc.stdout)
@@ -216,7 +214,6 @@ class ProcessSessionLog(SessionLog):
         self._counts = dict(reply["counts"])
         self._child_errors = int(reply["errors"])
         if reply.get("last_error"):
-            self._child_last_error = reply["last_error"]
             self.last_error = reply["last_error"]
         self._decimated = int(reply["decimated"])
         self._suppressed = int(reply["suppressed"])
