@@ -21,6 +21,7 @@ from torch import nn
 
 from .affect import AffectDecoder, CertaintyModulator
 from .branches import BranchStarts, ThoughtState
+from .calibration import check_knots, identity_knots, reported_probabilities
 from .certainty import CertaintyHead, normalised_certainty
 from .config import CTMConfig
 from .encoders import PerceptionEncoder
@@ -73,6 +74,29 @@ class ContinuousThoughtMachine(nn.Module):
         # (``training.calibrate``), 1 until then. It changes neither the predicted class nor the certainty that
         # halting and γ read, only how far P(success) and its siblings trust the logits.
         self.register_buffer("output_temperature", torch.ones(()))
+        # g of P(success), knots (2, K) from (0, 0) to (1, 1), fitted on validation after T (``calibration.py``);
+        # the identity until then. Strictly increasing, so it keeps the order of P(success) over calls.
+        self.register_buffer("success_knots", identity_knots())
+
+    def reported_probabilities(self, logits: torch.Tensor) -> torch.Tensor:
+        """What a verdict reports for these logits (…, C): softmax(l / T) with P(success) through g."""
+        return reported_probabilities(logits, self.output_temperature, self.success_knots)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):  # type: ignore[no-untyped-def]
+        # g's knot count is the fitted map's: take the incoming shape, so any load_state_dict (a weights file, a
+        # copy of a calibrated model) fits
+        knots = state_dict.get(prefix + "success_knots")
+        if isinstance(knots, torch.Tensor) and knots.shape != self.success_knots.shape:
+            self.success_knots = torch.empty(knots.shape, dtype=self.success_knots.dtype,
+                                             device=self.success_knots.device)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def set_calibration(self, temperature: float = 1.0, knots: torch.Tensor | None = None) -> None:
+        """Set T and g's knots (default: T = 1 and the identity, i.e. uncalibrated)."""
+        knots = identity_knots() if knots is None else torch.as_tensor(knots, dtype=torch.float32)
+        check_knots(knots)
+        self.output_temperature.fill_(float(temperature))
+        self.success_knots = knots.to(self.output_temperature.device).clone()   # K may differ: a new buffer
 
     # --- one decision, step by step (used by the runtime) ---------------------------------------------------------
     def encode(self, inputs: GateInputs) -> torch.Tensor:

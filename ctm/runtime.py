@@ -214,7 +214,7 @@ class CTMGate:
             logits, certainty = torch.zeros(len(OUTCOMES)), 0.0
             affect = torch.zeros(self.config.affect_dim)
             epsilon, slabs, chosen = float(self.modulator.epsilon0), 0, None   # no affect read: the base ε0
-        probs = torch.softmax(logits / self.model.output_temperature, dim=-1).tolist()   # calibrated (model.py)
+        probs = self.model.reported_probabilities(logits).tolist()   # calibrated (calibration.py)
         timed_out = final is None
         return Verdict(
             predicted=OUTCOMES[int(torch.argmax(logits))],

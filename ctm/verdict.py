@@ -19,7 +19,11 @@ class Verdict(BaseModel):
     """The CTM's verdict on one tool call."""
 
     predicted: Outcome
-    probabilities: dict[str, float] = Field(description="softmax of the merged logits, by outcome")
+    probabilities: dict[str, float] = Field(
+        description="calibrated probability of each outcome: softmax of the merged logits over the fitted "
+                    "temperature, P(success) then through the monotone map fitted on the validation scenes "
+                    "(ctm/calibration.py); 'predicted' is the raw logits' argmax, which the policy reads, and can "
+                    "differ from these probabilities' argmax")
     certainty: float = Field(description="1 − normalised entropy of the merged logits, in [0, 1]")
     epsilon: float = Field(description="halting threshold at the last completed slab")
     slabs: int = Field(description="slabs completed")

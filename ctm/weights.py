@@ -20,6 +20,7 @@ from typing import Any
 import torch
 from pydantic import ValidationError
 
+from .calibration import check_knots, identity_knots
 from .config import CTMConfig
 from .exceptions import WeightsError
 from .model import ContinuousThoughtMachine
@@ -99,6 +100,12 @@ def load_weights(path: str | Path, config: CTMConfig | None = None) -> Continuou
     state_dict = dict(payload["state_dict"])
     # A file written before the output temperature existed was never calibrated: T = 1 is what it meant.
     state_dict.setdefault("output_temperature", torch.ones(()))
+    # ... and one written before the map of P(success) existed holds none: the identity.
+    knots = state_dict.setdefault("success_knots", identity_knots())
+    try:
+        check_knots(knots)
+    except ValueError as exc:
+        raise WeightsError(f"CTM weights file {path} holds an invalid map of P(success): {exc}") from exc
     try:
         model.load_state_dict(state_dict, strict=True)
     except RuntimeError as exc:

@@ -168,7 +168,7 @@ def build_table(weights: Path, train_paths: list[Path], test_path: Path, *, mode
         raise ValueError(f"the weights {weights} were trained on the test file {test_path}")
     notes: list[str] = []
     recorded = meta.get("data_file_sha256")
-    if recorded and recorded != train_sha:
+    if recorded and train_sha and recorded != train_sha:
         notes.append("the --train files differ from those the weights file records; the MLP and any retrained "
                      "ablation are trained on the --train files")
     model = load_weights(weights)
@@ -182,12 +182,18 @@ def build_table(weights: Path, train_paths: list[Path], test_path: Path, *, mode
     preds: dict[str, tuple[str, Predictions]] = {}
     preds["symbolic"] = ("(a) symbolic checks alone (predict success)", symbolic_predictions(len(index)))
 
-    say("training the call-only MLP …")
-    train_data = GateDataset.load_many(train_paths, config)
-    tr, va = _training_split(train_data, meta, val_fraction, split_seed, notes)
-    mlp, mlp_report = train_call_mlp(train_data.call, train_data.label, tr, va,
-                                     (mlp_settings or MLPSettings()).model_copy(update={"threads": threads}))
-    preds["call_mlp"] = ("(b) call-only MLP", predictions_from_probs(mlp.predict_proba(test.call[index]), gamma))
+    mlp_report = None
+    if train_paths:
+        say("training the call-only MLP …")
+        train_data = GateDataset.load_many(train_paths, config)
+        tr, va = _training_split(train_data, meta, val_fraction, split_seed, notes)
+        mlp, mlp_report = train_call_mlp(train_data.call, train_data.label, tr, va,
+                                         (mlp_settings or MLPSettings()).model_copy(update={"threads": threads}))
+        preds["call_mlp"] = ("(b) call-only MLP", predictions_from_probs(mlp.predict_proba(test.call[index]), gamma))
+    else:
+        if retrain:
+            raise ValueError("--retrain-ablations needs the training files (--train)")
+        notes.append("no training files: the call-only MLP (b) was not trained, and the table has no row for it")
 
     say("CTM, camera blinded …")
     preds["no_camera"] = ("(c) CTM, camera blinded (RGB-D zeros)",
@@ -214,13 +220,20 @@ def build_table(weights: Path, train_paths: list[Path], test_path: Path, *, mode
     preds["slabs_1"] = ("(e) CTM, forced 1 slab", _verdict_predictions(fixed_slab_gate(model, 1), test, index, mode))
     preds["slabs_3"] = ("(e) CTM, forced 3 slabs",
                         _verdict_predictions(fixed_slab_gate(model, config.max_slabs), test, index, mode))
-    temperature = float(model.output_temperature)
-    if temperature != 1.0:       # what the temperature fitted on validation (calibrate.py) did
-        say("CTM, uncalibrated (T = 1) …")
+    temperature, n_knots = float(model.output_temperature), int(model.success_knots.shape[1])
+    if temperature != 1.0 or n_knots > 2:       # what the calibration fitted on validation (calibrate.py) did
+        say("CTM, uncalibrated (T = 1, no map of P(success)) …")
         raw = copy.deepcopy(model)
-        raw.output_temperature.fill_(1.0)
-        preds["uncalibrated"] = (f"(e) CTM, adaptive halting, T = 1 (uncalibrated; shipped T = {temperature:.2f})",
+        raw.set_calibration()
+        preds["uncalibrated"] = (f"(e) CTM, adaptive halting, uncalibrated (shipped: T = {temperature:.2f}"
+                                 + (f", a map of P(success) through {n_knots} knots" if n_knots > 2 else "") + ")",
                                  _verdict_predictions(CTMGate(raw), test, index, mode))
+        if n_knots > 2:
+            say("CTM, temperature only …")
+            t_only = copy.deepcopy(model)
+            t_only.set_calibration(temperature)
+            preds["temperature_only"] = (f"(e) CTM, adaptive halting, T = {temperature:.2f} alone (no map of "
+                                         "P(success))", _verdict_predictions(CTMGate(t_only), test, index, mode))
     say("CTM, adaptive halting …")
     preds[FULL] = ("(e) CTM, adaptive halting (the server's gate)", _verdict_predictions(gate, test, index, mode))
 
@@ -331,7 +344,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                     "sample and floors of tests/ctm/test_gate_uses_sensors.py.")
     p.add_argument("--weights", type=Path,
                    help="the full CTM's weights file (default: the shipped ctm/weights/gate.pt)")
-    p.add_argument("--train", type=Path, nargs="+", help="the training files (the CTM's, for the MLP and retraining)")
+    p.add_argument("--train", type=Path, nargs="+", default=[],
+                   help="the training files (the CTM's, for the MLP and retraining); without them the table has no "
+                        "call-only MLP row (b)")
     p.add_argument("--test", type=Path, required=True, help="the held-out test file")
     p.add_argument("--out-dir", type=Path, default=Path("."))
     p.add_argument("--name", default="gate_table", help="writes NAME.json and NAME.md in --out-dir")
@@ -374,8 +389,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             print("ctm-mcp-gate-table: warning: a floor is ≤ 0: on this sample that input does not raise the AUROC "
                   "by 0.002 or more, and the sensor test will fail", file=sys.stderr)
         return 0
-    if not args.train:
-        p.error("--train is required for the table (the MLP baseline trains on the CTM's training split)")
     try:
         table = build_table(weights, args.train, args.test, mode=args.mode, n_bootstrap=args.n_bootstrap,
                             seed=args.seed, retrain=args.retrain_ablations, val_fraction=args.val_fraction,

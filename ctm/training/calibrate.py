@@ -1,4 +1,5 @@
-"""Temperature scaling of the gate's reported probabilities, fitted on the validation split (Guo et al. 2017).
+"""Calibration of the gate's reported probabilities, fitted on the validation split: a temperature (Guo et al.
+2017), then a monotone map of P(success); and the choice of γ there.
 
 A network trained to its lowest validation loss still reports probabilities that are too sure or not sure enough
 (on the hardest held-out worlds the first shipped gate's P(success) was off by 0.11 on average). One scalar T, fitted
@@ -6,10 +7,19 @@ after training on the validation scenes' verdicts in the server's session mode, 
 
     p = softmax(l / T),    T = argmin_T  Σ_val −log softmax(l_i / T)[y_i]
 
-It moves neither the predicted class (argmax is unchanged) nor the certainty that halting and the policy's γ read
-(``runtime.py`` divides only the reported probabilities), so the gate refuses exactly the calls it refused before;
-what changes is how far P(success), the SayCan planner's "can" and ``assess``'s answer can be taken at their word.
-The held-out test set is never read here: T is a model choice, made on validation like the epoch.
+A temperature has no intercept: it cannot pull down a band of over-confident P(success) in the middle while leaving
+the ends, which is the shape the shipped gate's validation reliability diagram had (T alone left its ECE at 0.100).
+So P(success) then goes through a strictly increasing map g from (0, 0) to (1, 1) (``ctm/calibration.py``),
+of one of three families, chosen by the ECE of P(success) out of fold over whole validation scenes
+(:func:`out_of_fold_ece`) and refitted on all of them: the identity, Platt's σ(a·logit p + b), or isotonic
+regression (:func:`isotonic_knots`).
+
+Neither step moves the predicted class (argmax of the raw logits) nor the certainty that halting and the policy's γ
+read (``runtime.py`` calibrates only the reported probabilities), so the gate refuses exactly the calls it refused
+before; g being strictly increasing, the order of P(success) over calls (its AUROC) is T's. What changes is how far
+P(success), the SayCan planner's "can" and ``assess``'s answer can be taken at their word. The held-out test set is
+never read here: T and g are model choices, made on validation like the epoch. ``ctm-mcp-calibrate`` (:func:`main`)
+refits both on a trained file's own validation scenes, generated again.
 
 The policy's γ is chosen there too (:func:`choose_gamma`): the largest γ at which the gate refuses at most a given
 share of the validation calls that succeed (default 4 %, under the thinking-layer issue's 5 % with room for the
@@ -22,6 +32,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import torch
 
 from ..config import OUTCOMES
 from ..model import ContinuousThoughtMachine
@@ -92,13 +103,131 @@ def choose_gamma(predicted_success: np.ndarray, certainty: np.ndarray, success: 
     return float(passed[spare])             # refuses the `spare` successes of lowest certainty, and no more
 
 
+#: The families of g (the map of P(success) after T, ``ctm/calibration.py``) that :func:`calibrate_on` chooses
+#: among, by the ECE of P(success) out of fold over the validation scenes: the identity (T alone), Platt's
+#: σ(a·logit p + b), and isotonic regression (pool-adjacent-violators, smoothed, interpolated).
+SUCCESS_MAPS = ("identity", "platt", "isotonic")
+#: Folds (of whole validation scenes) of that choice.
+CV_FOLDS = 5
+#: Knots of a Platt map (its sigmoid drawn piecewise-linearly on a grid even in logit p).
+PLATT_KNOTS = 65
+
+
+def _logit(p: np.ndarray) -> np.ndarray:
+    p = np.clip(p, 1e-6, 1.0 - 1e-6)
+    return np.log(p) - np.log1p(-p)
+
+
+def fit_platt(p_success: np.ndarray, success: np.ndarray, iterations: int = 50) -> tuple[float, float]:
+    """(a, b) of least binary NLL for P(event) = σ(a·logit p + b), by Newton's method; (1, 0) when there is no
+    data, only one class, or the fit does not come out increasing (a ≤ 0)."""
+    x, y = _logit(np.asarray(p_success, np.float64)), np.asarray(success, np.float64)
+    if len(x) == 0 or y.min() == y.max():
+        return 1.0, 0.0
+    w = np.zeros(2)
+    w[0] = 1.0
+    features = np.stack([x, np.ones_like(x)], axis=1)
+    for _ in range(iterations):
+        q = 1.0 / (1.0 + np.exp(-(features @ w)))
+        grad = features.T @ (q - y)
+        hess = features.T @ (features * (q * (1 - q))[:, None]) + 1e-9 * np.eye(2)
+        step = np.linalg.solve(hess, grad)
+        w -= step
+        if np.abs(step).max() < 1e-10:
+            break
+    a, b = float(w[0]), float(w[1])
+    return (a, b) if a > 0 and np.isfinite([a, b]).all() else (1.0, 0.0)
+
+
+def platt_knots(a: float, b: float, n: int = PLATT_KNOTS) -> np.ndarray:
+    """Knots (2, n + 2) of σ(a·logit p + b): a grid even in logit p over [−8, 8], and the ends (0, 0), (1, 1)."""
+    x = 1.0 / (1.0 + np.exp(-np.linspace(-8.0, 8.0, n)))
+    y = 1.0 / (1.0 + np.exp(-(a * _logit(x) + b)))
+    return _strict_knots(x, y)
+
+
+def _pool(y: np.ndarray, w: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pool adjacent violators (ties pooled too): blocks with strictly increasing weighted means of y, each with
+    its weight and weighted mean x."""
+    blocks: list[list[float]] = []           # [sum w·y, sum w, sum w·x]
+    for yi, wi, xi in zip(y, w, x, strict=True):
+        blocks.append([yi * wi, wi, xi * wi])
+        while len(blocks) > 1 and blocks[-2][0] / blocks[-2][1] >= blocks[-1][0] / blocks[-1][1]:
+            top = blocks.pop()
+            for k in range(3):
+                blocks[-1][k] += top[k]
+    b = np.array(blocks, dtype=np.float64)
+    return b[:, 0] / b[:, 1], b[:, 1], b[:, 2] / b[:, 1]
+
+
+def isotonic_knots(p_success: np.ndarray, success: np.ndarray, prior: float = 1.0) -> np.ndarray:
+    """Knots of isotonic regression of the event on P(success): the pool-adjacent-violators blocks, each block's
+    rate smoothed toward one half by ``prior`` pseudo-counts on each side ((s + prior) / (n + 2·prior), so no
+    block says 0 or 1 from a handful of calls) and pooled again where smoothing broke the order; one knot at each
+    block's mean P(success), with the ends (0, 0) and (1, 1). Identity knots when there is no data."""
+    p = np.asarray(p_success, np.float64)
+    if len(p) == 0:
+        return np.array([[0.0, 1.0], [0.0, 1.0]])
+    order = np.argsort(p, kind="mergesort")
+    p, y = p[order], np.asarray(success, np.float64)[order]
+    rate, n, mean_x = _pool(y, np.ones_like(y), p)
+    smoothed = (rate * n + prior) / (n + 2.0 * prior)
+    rate, _, mean_x = _pool(smoothed, n, mean_x)
+    return _strict_knots(mean_x, rate)
+
+
+def _strict_knots(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(0, 0), the points strictly inside the unit square that keep x and y strictly increasing, and (1, 1)."""
+    xs, ys = [0.0], [0.0]
+    for xi, yi in zip(np.asarray(x, np.float64), np.asarray(y, np.float64), strict=True):
+        if xs[-1] < xi < 1.0 and ys[-1] < yi < 1.0:
+            xs.append(float(xi))
+            ys.append(float(yi))
+    xs.append(1.0)
+    ys.append(1.0)
+    return np.array([xs, ys])
+
+
+def fit_success_map(p_success: np.ndarray, success: np.ndarray, family: str) -> np.ndarray:
+    """Knots (2, K) of the map of P(success) of ``family`` (one of :data:`SUCCESS_MAPS`) fitted on these calls."""
+    if family == "identity":
+        return np.array([[0.0, 1.0], [0.0, 1.0]])
+    if family == "platt":
+        return platt_knots(*fit_platt(p_success, success))
+    if family == "isotonic":
+        return isotonic_knots(p_success, success)
+    raise ValueError(f"unknown map of P(success) {family!r}; one of {SUCCESS_MAPS}")
+
+
+def apply_knots(p: np.ndarray, knots: np.ndarray) -> np.ndarray:
+    """g(p) through ``knots`` (the numpy twin of ``ctm.calibration.interpolate``)."""
+    return np.interp(np.clip(np.asarray(p, np.float64), 0.0, 1.0), knots[0], knots[1])
+
+
+def out_of_fold_ece(p_success: np.ndarray, success: np.ndarray, scene_id: np.ndarray, family: str,
+                    folds: int = CV_FOLDS, seed: int = 0) -> float:
+    """The ECE of P(success) when each validation scene's calls are mapped by a ``family`` map fitted on the other
+    folds' scenes (the folds split whole scenes at random)."""
+    scenes = np.unique(scene_id)
+    fold_of = dict(zip(scenes.tolist(), np.random.default_rng(seed).permutation(len(scenes)) % folds, strict=True))
+    fold = np.array([fold_of[int(s)] for s in scene_id])
+    mapped = np.empty(len(p_success), np.float64)
+    for k in range(folds):
+        test = fold == k
+        if test.any():
+            mapped[test] = apply_knots(p_success[test], fit_success_map(p_success[~test], success[~test], family))
+    return expected_calibration_error(mapped, success)
+
+
 def calibrate_on(model: ContinuousThoughtMachine, data: GateDataset, index: np.ndarray,
-                 max_success_refused: float | None = MAX_SUCCESS_REFUSED) -> dict[str, float | None]:
-    """Fit the output temperature on ``data[index]`` (the validation scenes) in session mode and set it in the
-    model, and (unless ``max_success_refused`` is None) choose γ there (:func:`choose_gamma`) and set it in the
-    model's config; returns T, γ, and the validation NLL and ECE of P(success) before and after, and what the gate
-    refuses there at the chosen γ."""
-    model.output_temperature.fill_(1.0)
+                 max_success_refused: float | None = MAX_SUCCESS_REFUSED,
+                 families: tuple[str, ...] = SUCCESS_MAPS) -> dict[str, float | None]:
+    """Fit the output temperature on ``data[index]`` (the validation scenes) in session mode, then the map of
+    P(success) of the family (of ``families``) with the least out-of-fold ECE over those scenes, refitted on all of
+    them, and set both in the model; unless ``max_success_refused`` is None, choose γ there (:func:`choose_gamma`)
+    and set it in the model's config. Returns T, the map's family and knots, the validation NLL and ECE of
+    P(success) before and after, each family's out-of-fold ECE, and what the gate refuses there at the chosen γ."""
+    model.set_calibration()
     verdicts = gate_verdicts(CTMGate(model), data, index, mode="session")
     probs = np.array([[v.probabilities[o] for o in OUTCOMES] for v in verdicts], dtype=np.float64)
     y = data.label[index].astype(np.int64)
@@ -106,12 +235,21 @@ def calibrate_on(model: ContinuousThoughtMachine, data: GateDataset, index: np.n
     log_p = np.log(np.clip(probs, 1e-12, 1.0))
     scaled = np.exp(scaled_log_probs(log_p, t))
     success = y == SUCCESS
-    model.output_temperature.fill_(t)
+    scenes = data.scene_id[index]
+    cv = {f: out_of_fold_ece(scaled[:, SUCCESS], success, scenes, f) for f in families}
+    family = min(families, key=lambda f: cv[f])
+    knots = fit_success_map(scaled[:, SUCCESS], success, family)
+    model.set_calibration(t, torch.as_tensor(knots, dtype=torch.float32))
+    reported = model.reported_probabilities(torch.as_tensor(np.log(np.clip(probs, 1e-30, 1.0)))).numpy()
     out: dict[str, float | None] = {
         "temperature": t, "val_calls": len(index),
-        "val_nll_before": temperature_nll(log_p, y, 1.0), "val_nll_after": temperature_nll(log_p, y, t),
+        "val_nll_before": temperature_nll(log_p, y, 1.0), "val_nll_after_temperature": temperature_nll(log_p, y, t),
+        "val_nll_after": float(-np.mean(np.log(np.clip(reported[np.arange(len(y)), y], 1e-12, 1.0)))),
         "val_ece_p_success_before": expected_calibration_error(probs[:, SUCCESS], success),
-        "val_ece_p_success_after": expected_calibration_error(scaled[:, SUCCESS], success)}
+        "val_ece_p_success_after_temperature": expected_calibration_error(scaled[:, SUCCESS], success),
+        "val_ece_p_success_after": expected_calibration_error(reported[:, SUCCESS], success),
+        "success_map": family, "success_map_knots": knots.tolist(),
+        "success_map_out_of_fold_ece": cv, "success_map_folds": CV_FOLDS}
     if max_success_refused is not None:
         predicted = np.array([v.predicted == OUTCOMES[SUCCESS] for v in verdicts], dtype=bool)
         certainty = np.array([v.certainty for v in verdicts], dtype=np.float64)
@@ -126,3 +264,70 @@ def calibrate_on(model: ContinuousThoughtMachine, data: GateDataset, index: np.n
                     "val_success_refused": float(np.mean(~executed[success])) if success.any() else None,
                     "val_non_success_refused": float(np.mean(~executed[~success])) if (~success).any() else None})
     return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``ctm-mcp-calibrate``: fit T, the map of P(success) and γ of a trained weights file again, on its own
+    validation scenes (generated again with ``ctm-mcp-datagen --scene-ids``), and write the weights with them. The
+    network's weights are not touched, so every decision the gate makes at a given γ stays what it was."""
+    import argparse
+    import json
+    import sys
+    from pathlib import Path
+
+    from ..weights import load_weights, read_weights_file, save_weights
+    from .train import file_sha256
+
+    p = argparse.ArgumentParser(prog="ctm-mcp-calibrate", description=main.__doc__.splitlines()[0])
+    p.add_argument("--weights", type=Path, required=True, help="the trained weights file (.pt)")
+    p.add_argument("--data", type=Path, nargs="+", required=True,
+                   help="dataset .npz files holding the weights' validation scenes (and no other)")
+    p.add_argument("--out", type=Path, required=True, help="weights file to write (may be --weights)")
+    p.add_argument("--max-success-refused", type=float, default=MAX_SUCCESS_REFUSED, metavar="F")
+    p.add_argument("--keep-gamma", action="store_true", help="keep the file's γ")
+    p.add_argument("--families", default=",".join(SUCCESS_MAPS),
+                   help=f"maps of P(success) to choose among (default {','.join(SUCCESS_MAPS)})")
+    p.add_argument("--threads", type=int, default=1)
+    args = p.parse_args(argv)
+    families = tuple(f for f in args.families.split(",") if f)
+    if not families or any(f not in SUCCESS_MAPS for f in families):
+        p.error(f"--families takes a comma-separated subset of {','.join(SUCCESS_MAPS)}")
+    torch.set_num_threads(args.threads)
+    payload = read_weights_file(args.weights)
+    meta = dict(payload.get("metadata") or {})
+    val_ids = set(int(i) for i in meta.get("val_scene_ids") or [])
+    if not val_ids:
+        p.error(f"{args.weights} records no validation scenes (val_scene_ids); it cannot be calibrated again")
+    model = load_weights(args.weights)
+    data = GateDataset.load_many(args.data, model.config)
+    present = set(int(i) for i in np.unique(data.scene_id))
+    if not present <= val_ids:
+        p.error(f"--data holds scenes that are not the weights' validation scenes: {sorted(present - val_ids)[:10]}; "
+                "calibrating on training or test scenes is not allowed")
+    missing = sorted(val_ids - present)
+    if missing:
+        print(f"ctm-mcp-calibrate: note: {len(missing)} validation scenes have no calls in --data "
+              f"(a scene without a feasible call has none): {missing[:10]}", file=sys.stderr)
+    previous = meta.get("calibration") or {}
+    result = calibrate_on(model, data, np.arange(len(data.label)),
+                          None if args.keep_gamma else args.max_success_refused, families)
+    if "val_nll_before" in previous:
+        same = abs(previous["val_nll_before"] - result["val_nll_before"]) < 1e-6
+        print(f"ctm-mcp-calibrate: the uncalibrated validation NLL is {result['val_nll_before']:.6f}; the file's "
+              f"training recorded {previous['val_nll_before']:.6f}"
+              + ("" if same else " (the data differs from the validation scenes it was trained beside)"),
+              file=sys.stderr)
+        result["matches_training_validation"] = same
+    metadata = dict(meta)
+    metadata["calibration"] = result
+    metadata["calibration_data_files"] = [str(d) for d in args.data]
+    metadata["calibration_data_file_sha256"] = [file_sha256(d) for d in args.data]
+    metadata["calibrated_from_sha256"] = payload["sha256"]
+    digest = save_weights(model, args.out, metadata)
+    print(json.dumps({k: v for k, v in result.items() if k != "success_map_knots"}, indent=2))
+    print(f"wrote {args.out} (sha256 {digest[:16]}…)", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

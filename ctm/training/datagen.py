@@ -25,7 +25,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -164,17 +164,21 @@ def _scene_job(scene_id: int, calls: int, base_seed: int, base: str = "planar",
 def generate_reports(n_scenes: int, calls_per_scene: int, seed: int, workers: int | None = None,
                      progress: bool = True, ray_address: str | None = None,
                      first_scene: int = 0, base: str = "planar",
-                     keep_failed: float = KEEP_FAILED) -> tuple[list[SceneReport], int]:
+                     keep_failed: float = KEEP_FAILED,
+                     scene_ids: Sequence[int] | None = None) -> tuple[list[SceneReport], int]:
     """Every scene's report, in scene-id order, from Ray tasks (at most ``workers`` at once; default one per CPU of
-    the cluster), and how many ran at once. A scene whose worker died more than ``MAX_RETRIES`` times, or that
+    the cluster), and how many ran at once. The scenes are ``first_scene`` .. ``first_scene + n_scenes - 1``, or
+    exactly ``scene_ids`` when given (``n_scenes`` and ``first_scene`` are then not read). A scene whose worker
+    died more than ``MAX_RETRIES`` times, or that
     raised, stops the run with a :class:`RuntimeError` naming it."""
     import ray
     from tqdm import tqdm
 
     from ctm_mcp.cluster import MAX_RETRIES, ray_session, runtime_env, worker_count
 
-    jobs = [(scene_id, calls_per_scene, seed, base, keep_failed)
-            for scene_id in range(first_scene, first_scene + n_scenes)]
+    ids = sorted(set(int(i) for i in scene_ids)) if scene_ids is not None else \
+        range(first_scene, first_scene + n_scenes)
+    jobs = [(scene_id, calls_per_scene, seed, base, keep_failed) for scene_id in ids]
     reports: list[SceneReport] = []
     with ray_session(ray_address):
         task = ray.remote(_scene_job).options(num_cpus=1, max_retries=MAX_RETRIES, runtime_env=runtime_env())
@@ -202,13 +206,15 @@ def generate_reports(n_scenes: int, calls_per_scene: int, seed: int, workers: in
 
 def generate(n_scenes: int, calls_per_scene: int, seed: int, workers: int | None, out: Path,
              progress: bool = True, ray_address: str | None = None, first_scene: int = 0,
-             base: str = "planar", keep_failed: float = KEEP_FAILED) -> dict[str, Any]:
-    """Generate ``n_scenes`` scenes' worth of examples on Ray (:func:`generate_reports`) and write the dataset."""
+             base: str = "planar", keep_failed: float = KEEP_FAILED,
+             scene_ids: Sequence[int] | None = None) -> dict[str, Any]:
+    """Generate ``n_scenes`` scenes' worth of examples (or exactly ``scene_ids``) on Ray (:func:`generate_reports`)
+    and write the dataset."""
     from .dataset import write_dataset
 
     started = time.perf_counter()
     reports, used = generate_reports(n_scenes, calls_per_scene, seed, workers, progress, ray_address, first_scene,
-                                     base, keep_failed)
+                                     base, keep_failed, scene_ids)
     examples = [e for r in reports for e in r.examples]
     if not examples:
         raise RuntimeError("no examples were generated")
@@ -229,7 +235,9 @@ def generate(n_scenes: int, calls_per_scene: int, seed: int, workers: int | None
         hazards.update(set(r.hazards))
     labels = Counter(OUTCOMES[e.label] for e in examples)
     summary = {
-        "examples": len(examples), "scenes": n_scenes, "first_scene": first_scene, "seed": seed, "base": base,
+        "examples": len(examples), "scenes": len(reports),
+        **({"scene_ids": [r.scene_id for r in reports]} if scene_ids is not None else {"first_scene": first_scene}),
+        "seed": seed, "base": base,
         "keep_failed": keep_failed, "workers": used,
         "wall_s": round(time.perf_counter() - started, 1),
         "labels": dict(labels),
@@ -245,6 +253,17 @@ def generate(n_scenes: int, calls_per_scene: int, seed: int, workers: int | None
     return summary
 
 
+def _scene_id_list(text: str) -> list[int]:
+    """``--scene-ids``: comma-separated non-negative scene ids."""
+    try:
+        ids = [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a comma-separated list of scene ids: {text!r}") from None
+    if not ids or min(ids) < 0:
+        raise argparse.ArgumentTypeError("--scene-ids needs at least one scene id, none negative")
+    return ids
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="ctm-mcp-datagen", description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, required=True, help="dataset .npz to write")
@@ -254,6 +273,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--first-scene", type=int, default=0,
                    help="scene ids FIRST .. FIRST+SCENES-1 (generate a large set in parts; each scene is the same "
                         "whichever part it is in)")
+    p.add_argument("--scene-ids", type=_scene_id_list, default=None, metavar="ID,ID,...",
+                   help="exactly these scene ids instead of --first-scene/--scenes (e.g. a weights file's validation "
+                        "scenes, its metadata's val_scene_ids)")
     p.add_argument("--workers", type=int, default=None,
                    help="scenes at once (Ray workers); default one per CPU of the Ray cluster (locally: per core)")
     p.add_argument("--ray-address", default=None, metavar="ADDRESS",
@@ -271,7 +293,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--keep-failed must lie in [0, 1]")
     try:
         summary = generate(args.scenes, args.calls, args.seed, args.workers, args.out, not args.no_progress,
-                           args.ray_address, args.first_scene, args.base, args.keep_failed)
+                           args.ray_address, args.first_scene, args.base, args.keep_failed, args.scene_ids)
     except RuntimeError as exc:
         print(f"ctm-mcp-datagen: error: {exc}", file=sys.stderr)
         return 1

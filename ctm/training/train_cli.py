@@ -1,6 +1,7 @@
 """``ctm-mcp-train``: train the gate's CTM (:mod:`.train`) on the training files' scenes, choose the epoch on a
-validation split of them, fit the output temperature and choose γ there (:mod:`.calibrate`), write the weights
-and report. The held-out test file is never read here (``ctm-mcp-gate-table`` reads it).
+validation split of them, fit the output temperature and the map of P(success) and choose γ there
+(:mod:`.calibrate`), write the weights and report. The held-out test file is never read here
+(``ctm-mcp-gate-table`` reads it).
 """
 
 from __future__ import annotations
@@ -66,8 +67,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         "training (default 0: the held-out test set is a separate file, see ctm-mcp-gate-table)")
     p.add_argument("--split-seed", type=int, default=0)
     p.add_argument("--no-calibrate", dest="calibrate", action="store_false",
-                   help="leave the output temperature at 1 (default: fit it on the validation split, see "
-                        "ctm.training.calibrate)")
+                   help="leave the reported probabilities uncalibrated (default: fit the output temperature and "
+                        "the map of P(success) on the validation split, see ctm.training.calibrate)")
     p.add_argument("--max-success-refused", type=float, default=MAX_SUCCESS_REFUSED, metavar="F",
                    help="choose γ on the validation split: the largest at which the gate refuses at most this share "
                         f"of the calls that succeed (default {MAX_SUCCESS_REFUSED}; see ctm.training.calibrate)")

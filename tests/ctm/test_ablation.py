@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from ctm_mcp.ctm import ContinuousThoughtMachine, CTMGate, GateInputs
+from ctm_mcp.ctm import ContinuousThoughtMachine, CTMGate, GateInputs, load_weights
 from ctm_mcp.ctm.training import TrainSettings, train, write_dataset
 from ctm_mcp.ctm.training import ablation
 from ctm_mcp.ctm.training.baselines import MLPSettings, train_call_mlp
@@ -273,11 +273,17 @@ def test_gate_table_cli_end_to_end(make_config, make_dataset, tmp_path, capsys) 
     assert rc == 0
     table = json.loads((tmp_path / "gate_table.json").read_text())
     keys = [r["key"] for r in table["rows"]]
-    # ctm-mcp-train fitted an output temperature: the table shows the gate without it too
-    assert keys == ["symbolic", "call_mlp", "no_camera", "no_touch", "slabs_1", "slabs_3", "uncalibrated", "full"]
+    # ctm-mcp-train fitted an output temperature (and a map of P(success) unless the identity won on validation):
+    # the table shows the gate without them too
+    mapped = int(load_weights(tmp_path / "w.pt").success_knots.shape[1]) > 2
+    assert keys == ["symbolic", "call_mlp", "no_camera", "no_touch", "slabs_1", "slabs_3", "uncalibrated",
+                    *(["temperature_only"] if mapped else []), "full"]
     rows = {r["key"]: r for r in table["rows"]}
-    same = ("accuracy", "non_success_executed", "success_refused", "mean_slabs")    # T moves no decision
-    assert {k: rows["uncalibrated"][k] for k in same} == {k: rows["full"][k] for k in same}
+    same = ("auroc", "non_success_executed", "success_refused", "mean_slabs")  # calibration moves no decision
+    for key in ("uncalibrated", "temperature_only") if mapped else ("uncalibrated",):
+        assert {k: rows[key][k] for k in same[1:]} == {k: rows["full"][k] for k in same[1:]}
+    if mapped:           # g is strictly increasing: T's order of P(success), so T's AUROC
+        assert rows["temperature_only"]["auroc"] == pytest.approx(rows["full"]["auroc"])
     assert rows["symbolic"]["auroc"] == 0.5 and rows["symbolic"]["non_success_executed"] == 1.0
     assert all(r["n"] == int(is_test.sum()) and r["scenes"] == 6 for r in rows.values())
     assert rows["slabs_1"]["mean_slabs"] == 1.0 and rows["slabs_3"]["mean_slabs"] == config.max_slabs

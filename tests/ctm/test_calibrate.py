@@ -77,3 +77,132 @@ def test_gamma_is_the_largest_that_refuses_at_most_the_allowed_share_of_successe
     assert choose_gamma(predicted, certainty, np.zeros(n, bool), 0.05) is None
     everything_passes = choose_gamma(np.ones(4, bool), np.full(4, 0.9), np.ones(4, bool), 1.0)
     assert everything_passes == 1.0
+
+
+# --- the map of P(success) after T (ctm/calibration.py, fitted by calibrate.py) ------------------------------------
+
+def _overconfident_middle(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Reported P(success) whose true rate is far lower in the middle (the shape of the shipped gate's reliability
+    diagram on its validation scenes): p_true = p**3, and scene ids of 20 calls each."""
+    rng = np.random.default_rng(seed)
+    p = rng.beta(2.0, 0.8, n)
+    success = rng.random(n) < p**3
+    return p, success, np.arange(n) // 20
+
+
+def test_the_maps_are_strictly_increasing_from_corner_to_corner_and_isotonic_fixes_a_bent_reliability() -> None:
+    from ctm_mcp.ctm.calibration import check_knots
+    from ctm_mcp.ctm.training.calibrate import apply_knots, fit_platt, fit_success_map, out_of_fold_ece
+    from ctm_mcp.ctm.training.metrics import expected_calibration_error
+
+    p, success, scenes = _overconfident_middle(4_000, 0)
+    for family in ("identity", "platt", "isotonic"):
+        check_knots(torch.as_tensor(fit_success_map(p, success, family)))
+    before = expected_calibration_error(p, success)
+    iso = out_of_fold_ece(p, success, scenes, "isotonic")
+    assert before > 0.15 and iso < 0.04 and iso < out_of_fold_ece(p, success, scenes, "platt") < before
+    test_p, test_success, _ = _overconfident_middle(4_000, 1)          # fitted on one draw, judged on another
+    knots = fit_success_map(p, success, "isotonic")
+    assert expected_calibration_error(apply_knots(test_p, knots), test_success) < 0.04
+    # Platt recovers the slope and intercept the labels were drawn at
+    rng = np.random.default_rng(2)
+    q = rng.random(20_000)
+    z = 2.0 * np.log(q / (1 - q)) - 1.0
+    a, b = fit_platt(q, rng.random(20_000) < 1 / (1 + np.exp(-z)))
+    assert a == pytest.approx(2.0, rel=0.1) and b == pytest.approx(-1.0, abs=0.1)
+    assert fit_platt(q[:0], q[:0] > 0) == (1.0, 0.0)
+
+
+def test_the_map_changes_p_success_keeps_the_other_outcomes_shares_and_nothing_the_gate_decides_on(
+        config, inputs) -> None:
+    from ctm_mcp.ctm.calibration import SUCCESS, remap_success
+
+    model = ContinuousThoughtMachine(config)
+    with torch.no_grad():
+        model.head.W_c.weight.normal_()
+    before = CTMGate(model).decide(inputs, deadline_s=10.0)
+    knots = torch.tensor([[0.0, 0.3, 0.9, 1.0], [0.0, 0.05, 0.5, 1.0]])
+    model.set_calibration(1.0, knots)
+    after = CTMGate(model).decide(inputs, deadline_s=10.0)
+    assert after.predicted == before.predicted and after.certainty == before.certainty and after.slabs == before.slabs
+    p0, p1 = np.array(list(before.probabilities.values())), np.array(list(after.probabilities.values()))
+    assert p1.sum() == pytest.approx(1.0, abs=1e-6)
+    assert p1[SUCCESS] == pytest.approx(float(np.interp(p0[SUCCESS], knots[0].numpy(), knots[1].numpy())), abs=1e-6)
+    others = [i for i in range(len(p0)) if i != SUCCESS]
+    np.testing.assert_allclose(p1[others] / p1[others].sum(), p0[others] / p0[others].sum(), rtol=1e-5)
+    # order over many calls is kept (AUROC unchanged), and P(success) = 1 hands the rest out evenly
+    probs = torch.softmax(torch.randn(500, 4, generator=torch.Generator().manual_seed(0)) * 3, -1)
+    mapped = remap_success(probs, knots)
+    assert torch.equal(torch.argsort(mapped[:, SUCCESS]), torch.argsort(probs[:, SUCCESS]))
+    top = torch.tensor([[0.0, 0.5, 1.0], [0.0, 0.5, 1.0]])
+    edge = remap_success(torch.tensor([[1.0, 0.0, 0.0, 0.0]]), top)
+    assert edge.sum() == pytest.approx(1.0) and edge[0, SUCCESS] == pytest.approx(1.0)
+    near = remap_success(torch.tensor([[1.0, 0.0, 0.0, 0.0]]), torch.tensor([[0.0, 0.5, 1.0], [0.0, 0.4, 1.0]]))
+    assert near[0, SUCCESS] == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="increasing"):
+        model.set_calibration(1.0, torch.tensor([[0.0, 0.5, 0.4, 1.0], [0.0, 0.2, 0.3, 1.0]]))
+    with pytest.raises(ValueError, match=r"\(0, 0\) to \(1, 1\)"):
+        model.set_calibration(1.0, torch.tensor([[0.0, 1.0], [0.1, 1.0]]))
+
+
+def test_the_map_is_saved_with_its_knot_count_and_a_file_from_before_it_loads_as_the_identity(config,
+                                                                                               tmp_path) -> None:
+    model = ContinuousThoughtMachine(config)
+    knots = torch.tensor([[0.0, 0.2, 0.5, 0.7, 1.0], [0.0, 0.1, 0.3, 0.6, 1.0]])
+    model.set_calibration(1.4, knots)
+    save_weights(model, tmp_path / "w.pt")
+    back = load_weights(tmp_path / "w.pt", config)
+    assert torch.equal(back.success_knots, knots) and float(back.output_temperature) == pytest.approx(1.4)
+    old = {k: v for k, v in ContinuousThoughtMachine(config).state_dict().items() if k != "success_knots"}
+    torch.save({"format": FORMAT, "config": config.model_dump(mode="json"), "sha256": weights_digest(old),
+                "state_dict": old, "metadata": {}}, tmp_path / "old.pt")
+    assert torch.equal(load_weights(tmp_path / "old.pt", config).success_knots,
+                       torch.tensor([[0.0, 1.0], [0.0, 1.0]]))
+    bad = dict(old, success_knots=torch.tensor([[0.0, 0.5, 1.0], [0.0, 0.7, 0.6]]))
+    torch.save({"format": FORMAT, "config": config.model_dump(mode="json"), "sha256": weights_digest(bad),
+                "state_dict": bad, "metadata": {}}, tmp_path / "bad.pt")
+    from ctm_mcp.ctm import WeightsError
+
+    with pytest.raises(WeightsError, match="map of P\\(success\\)"):
+        load_weights(tmp_path / "bad.pt", config)
+
+
+def test_ctm_mcp_calibrate_refits_on_the_validation_scenes_only_and_keeps_every_decision(
+        config, make_dataset, tmp_path, capsys) -> None:
+    from ctm_mcp.ctm import weights_metadata
+    from ctm_mcp.ctm.training import write_dataset
+    from ctm_mcp.ctm.training.calibrate import main as calibrate_main
+    from ctm_mcp.ctm.training.train_cli import main as train_main
+
+    data = make_dataset(config, 48)
+
+    def write(path, idx):
+        write_dataset(path, rgbd=data.rgbd[idx], proprio=data.proprio[idx], tactile=data.tactile[idx],
+                      call=data.call[idx], label=data.label[idx], scene_id=data.scene_id[idx])
+
+    write(tmp_path / "d.npz", np.arange(len(data.label)))
+    (tmp_path / "c.json").write_text(config.model_dump_json())
+    assert train_main(["--data", str(tmp_path / "d.npz"), "--out", str(tmp_path / "w.pt"), "--config",
+                       str(tmp_path / "c.json"), "--epochs", "1", "--no-progress"]) == 0
+    meta = weights_metadata(tmp_path / "w.pt")
+    val = np.flatnonzero(np.isin(data.scene_id, meta["val_scene_ids"]))
+    write(tmp_path / "val.npz", val)
+    write(tmp_path / "all.npz", np.arange(len(data.label)))
+    with pytest.raises(SystemExit):                                  # training scenes are refused
+        calibrate_main(["--weights", str(tmp_path / "w.pt"), "--data", str(tmp_path / "all.npz"),
+                        "--out", str(tmp_path / "x.pt")])
+    assert "not the weights' validation scenes" in capsys.readouterr().err
+    assert calibrate_main(["--weights", str(tmp_path / "w.pt"), "--data", str(tmp_path / "val.npz"),
+                           "--out", str(tmp_path / "w2.pt")]) == 0
+    new = weights_metadata(tmp_path / "w2.pt")
+    # the same validation data as the training run's: the same uncalibrated NLL and the same γ
+    assert new["calibration"]["matches_training_validation"] is True
+    assert new["calibration"]["gamma"] == pytest.approx(meta["calibration"]["gamma"])
+    assert new["calibration"]["success_map"] in ("identity", "platt", "isotonic")
+    assert new["calibrated_from_sha256"] == meta["sha256"] and new["val_scene_ids"] == meta["val_scene_ids"]
+    a, b = CTMGate(load_weights(tmp_path / "w.pt")), CTMGate(load_weights(tmp_path / "w2.pt"))
+    x = data.inputs(np.arange(8))
+    for i in range(8):
+        one = type(x)(**{k: (v[i : i + 1] if isinstance(v, torch.Tensor) else v) for k, v in vars(x).items()})
+        va, vb = a.decide(one, deadline_s=10.0), b.decide(one, deadline_s=10.0)
+        assert (va.predicted, va.certainty, va.slabs) == (vb.predicted, vb.certainty, vb.slabs)

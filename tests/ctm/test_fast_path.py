@@ -67,7 +67,7 @@ def reference_think(model, config: CTMConfig, state: ThoughtState, committed: in
             if (win_slab[b] >= 0 and slab >= win_slab[b] + 1) or slab == config.max_slabs - 1:
                 final[b] = dict(
                     predicted=OUTCOMES[int(torch.argmax(logits[b]))],
-                    probabilities=dict(zip(OUTCOMES, torch.softmax(logits[b] / model.output_temperature, -1).tolist(),
+                    probabilities=dict(zip(OUTCOMES, model.reported_probabilities(logits[b]).tolist(),
                                            strict=True)),
                     certainty=float(c_merged[b]), epsilon=eps, slabs=slab + 1, ticks=ticks,
                     winner=winner[b] if win_slab[b] >= 0 else max(range(k), key=lambda i: cb[i]),
