@@ -69,6 +69,7 @@ from .gate_table import (
     SUCCESS,
     GateTable,
     Predictions,
+    Row,
     full_model_analysis,
     markdown,
     predictions_from_probs,
@@ -153,8 +154,9 @@ def _training_split(train_data: GateDataset, meta: dict[str, Any], val_fraction:
 def build_table(weights: Path, train_paths: list[Path], test_path: Path, *, mode: str = "session",
                 n_bootstrap: int = 1000, seed: int = 0, retrain: Sequence[str] = (), val_fraction: float = 0.15,
                 split_seed: int = 0, threads: int = 1, mlp_settings: MLPSettings | None = None,
-                progress: bool = True) -> GateTable:
-    """Every row of the table (see the module docstring)."""
+                progress: bool = True, rows_from: Path | None = None) -> GateTable:
+    """Every row of the table (see the module docstring). ``rows_from``: an earlier table of the same test file
+    whose call-only MLP row is copied when this run trains none (:func:`_copy_stateless_rows`)."""
     t0 = time.perf_counter()
     torch.set_num_threads(threads)
     say = (lambda msg: print(msg, file=sys.stderr, flush=True)) if progress else (lambda msg: None)
@@ -239,6 +241,8 @@ def build_table(weights: Path, train_paths: list[Path], test_path: Path, *, mode
 
     say("bootstrap over scenes …")
     rows = table_rows(preds, y, scenes, n_bootstrap, seed)
+    if rows_from is not None:
+        rows, mlp_report = _copy_stateless_rows(rows_from, rows, test_sha, n_bootstrap, mlp_report, notes)
     if mode == "session":
         notes.append("session mode: each scene's calls in order with the thought state carried; the MLP and the "
                      "symbolic checks are stateless")
@@ -249,6 +253,41 @@ def build_table(weights: Path, train_paths: list[Path], test_path: Path, *, mode
                      test_class_counts=test.subset(index).class_counts(), train_files=[str(p) for p in train_paths],
                      weights=str(weights), weights_sha256=meta["sha256"], mlp=mlp_report, retrained=retrained,
                      seconds=time.perf_counter() - t0, notes=notes)
+
+
+#: Rows that read nothing of the CTM: an earlier table's copy of them is the row this run would compute.
+STATELESS_ROWS = ("call_mlp",)
+
+
+def _copy_stateless_rows(path: Path, rows: list[Row], test_sha: str, n_bootstrap: int, mlp_report: Any,
+                         notes: list[str]) -> tuple[list[Row], Any]:
+    """``rows`` with the :data:`STATELESS_ROWS` this run lacks taken from the table at ``path``, in its order. The
+    earlier table must be of the same test file, bootstrap and seed, and its full CTM must have the same AUROC as
+    this run's (so its ΔAUROC, paired over the same resampled scenes, still holds): a recalibrated gate (the same
+    network, calibration.py) meets that; a retrained one does not, and is refused."""
+    old = GateTable.model_validate_json(Path(path).read_text())
+    if old.test_sha256 != test_sha or old.n_bootstrap != n_bootstrap:
+        raise ValueError(f"--rows-from {path} is a table of another test file or bootstrap; its rows do not carry "
+                         "over")
+    new_full = next((r for r in rows if r.key == FULL), None)
+    old_full = next((r for r in old.rows if r.key == FULL), None)
+    if new_full is None or old_full is None or abs(new_full.auroc - old_full.auroc) > 1e-12 \
+            or tuple(new_full.auroc_ci95) != tuple(old_full.auroc_ci95):
+        was, now = (getattr(r, "auroc", float("nan")) for r in (old_full, new_full))
+        raise ValueError(f"--rows-from {path}: its full CTM ranks the calls differently (AUROC {was:.4f} vs "
+                         f"{now:.4f}); its ΔAUROC would not hold, train the baseline again (--train)")
+    have = {r.key for r in rows}
+    copied = [r for r in old.rows if r.key in STATELESS_ROWS and r.key not in have]
+    if not copied:
+        return rows, mlp_report
+    merged = list(rows)
+    for row in copied:                     # right after the row it followed in the earlier table (else first)
+        before = [r.key for r in old.rows[: [r.key for r in old.rows].index(row.key)]]
+        at = max((i + 1 for i, r in enumerate(merged) if r.key in before), default=0)
+        merged.insert(at, row)
+    notes.append(f"row(s) {', '.join(r.key for r in copied)} copied from {path} (the same test file, bootstrap and "
+                 "full-CTM AUROC): they read nothing of the CTM")
+    return merged, mlp_report if mlp_report is not None else old.mlp
 
 
 def _settings(meta: dict[str, Any], threads: int) -> TrainSettings:
@@ -350,6 +389,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--test", type=Path, required=True, help="the held-out test file")
     p.add_argument("--out-dir", type=Path, default=Path("."))
     p.add_argument("--name", default="gate_table", help="writes NAME.json and NAME.md in --out-dir")
+    p.add_argument("--rows-from", type=Path, metavar="TABLE.json",
+                   help="without --train: copy the call-only MLP row from this earlier table of the same test file "
+                        "(allowed only when this gate ranks the test calls as that table's did, e.g. the same "
+                        "network recalibrated)")
     p.add_argument("--mode", choices=["session", "fresh"], default="session")
     p.add_argument("--n-bootstrap", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0, help="seed of the scene bootstrap")
@@ -392,7 +435,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         table = build_table(weights, args.train, args.test, mode=args.mode, n_bootstrap=args.n_bootstrap,
                             seed=args.seed, retrain=args.retrain_ablations, val_fraction=args.val_fraction,
-                            split_seed=args.split_seed, threads=args.threads, progress=not args.no_progress)
+                            split_seed=args.split_seed, threads=args.threads, progress=not args.no_progress,
+                            rows_from=args.rows_from)
     except (ValueError, DatasetError, WeightsError) as exc:
         print(f"ctm-mcp-gate-table: error: {exc}", file=sys.stderr)
         return 2

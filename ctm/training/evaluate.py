@@ -227,7 +227,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(prog="ctm-mcp-gate-eval", description="Evaluate a CTM gate on held-out scenes.")
     p.add_argument("--weights", required=True, type=Path)
-    p.add_argument("--data", required=True, type=Path)
+    p.add_argument("--data", required=True, type=Path, nargs="+", help="one or more dataset .npz files, read as one")
     p.add_argument("--all", action="store_true",
                    help="every example, not just the internal test scenes of training (--test-fraction); a weights "
                         "file trained without an internal test split is evaluated on every example of --data")
@@ -240,7 +240,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     meta = weights_metadata(args.weights)
     gate = CTMGate.from_weights(args.weights)
-    data = GateDataset.load(args.data, gate.config)
+    data = GateDataset.load_many(args.data, gate.config)
     if args.all or not meta.get("heldout_scene_ids"):
         index = np.arange(len(data))
     else:

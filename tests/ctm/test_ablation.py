@@ -305,3 +305,23 @@ def test_gate_table_cli_end_to_end(make_config, make_dataset, tmp_path, capsys) 
     for key, drop in (("camera", "drop_camera"), ("proprio_touch", "drop_proprio_touch")):
         assert record["floors"][key] == math.floor(record["measured"][drop] / 2 * 1000) / 1000
     assert np.load(tmp_path / "sample.npz")["label"].shape == (20,)
+    # the same network recalibrated, without the training files: the MLP row comes from the earlier table
+    from ctm_mcp.ctm import save_weights
+
+    model = load_weights(tmp_path / "w.pt")
+    # (the same T and another map: g keeps T's order of P(success), so the full CTM's AUROC is the table's)
+    model.set_calibration(float(model.output_temperature), torch.tensor([[0.0, 0.4, 1.0], [0.0, 0.2, 1.0]]))
+    save_weights(model, tmp_path / "recal.pt")
+    assert ablation.main(["--weights", str(tmp_path / "recal.pt"), "--test", str(tmp_path / "test.npz"),
+                          "--out-dir", str(tmp_path / "recal"), "--n-bootstrap", "50", "--no-progress",
+                          "--rows-from", str(tmp_path / "gate_table.json")]) == 0
+    again = {r["key"]: r for r in json.loads((tmp_path / "recal" / "gate_table.json").read_text())["rows"]}
+    assert again["call_mlp"] == rows["call_mlp"] and again["full"]["auroc"] == rows["full"]["auroc"]
+    assert list(again)[:2] == ["symbolic", "call_mlp"]
+    # a different network ranks the calls otherwise: its table takes no rows from this one
+    other = ContinuousThoughtMachine(config)
+    save_weights(other, tmp_path / "other.pt", {"val_scene_ids": [], "train_settings": {}})
+    assert ablation.main(["--weights", str(tmp_path / "other.pt"), "--test", str(tmp_path / "test.npz"), "--out-dir",
+                          str(tmp_path / "other"), "--n-bootstrap", "50", "--no-progress", "--rows-from",
+                          str(tmp_path / "gate_table.json")]) == 2
+    assert "ranks the calls differently" in capsys.readouterr().err

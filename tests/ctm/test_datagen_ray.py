@@ -93,3 +93,23 @@ def test_a_failed_calls_aftermath_is_kept_or_undone_as_asked() -> None:
     np.testing.assert_array_equal(undone.examples[0].proprio, kept.examples[0].proprio)
     np.testing.assert_array_equal(undone.examples[1].proprio, undone.examples[0].proprio)
     assert np.abs(kept.examples[1].proprio - kept.examples[0].proprio).max() > 0.1
+
+
+def test_scene_ids_regenerate_exactly_those_scenes(one_worker: dict[str, np.ndarray], tmp_path: Path) -> None:
+    """``--scene-ids`` (a weights file's validation scenes, say) gives those scenes' rows of the full run, bit for
+    bit, whatever order they are named in."""
+    out = tmp_path / "some.npz"
+    summary = generate(0, CALLS, SEED, 2, out, progress=False, scene_ids=[2, 0])
+    assert summary["scene_ids"] == [0, 2] and summary["scenes"] == 2 and "first_scene" not in summary
+    keep = np.isin(one_worker["scene_id"], [0, 2])
+    _assert_same({k: v[keep] for k, v in one_worker.items()}, _arrays(out))
+
+
+@pytest.mark.parametrize("bad", ["", "1,x", "-1", " , "])
+def test_a_bad_scene_id_list_is_one_clear_error(bad: str, capsys: pytest.CaptureFixture[str],
+                                                tmp_path: Path) -> None:
+    from ctm_mcp.ctm.training.datagen import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--out", str(tmp_path / "x.npz"), "--scene-ids", bad])
+    assert exc.value.code == 2 and "--scene-ids" in capsys.readouterr().err
