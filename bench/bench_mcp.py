@@ -1,6 +1,6 @@
 """Round-trip latency of our MCP server against a bare ``MCPServer`` that returns the same payloads.
 
-    python bench/bench_mcp.py [--rounds 400] [--warmup 40] [--blocks 5] [--no-schema] [--mode auto]
+    python bench/bench_mcp.py [--rounds 400] [--warmup 40] [--blocks 5] [--no-schema] [--mode auto] [--client ts]
     python bench/bench_mcp.py --profile [--tool query_scene|get_robot_state|invalid|refused] [--rounds 400]
 
 Three stdio subprocesses, each driven by the official MCP Python SDK's ``Client`` from this one process:
@@ -22,6 +22,10 @@ refused call is refused, and the bare servers return what ours returned in that 
   fails the SDK's argument validation: its own text-only error result);
 * ``refused``: ``move_to {"target": "table"}`` (ours: ``estop_latched``; the bare one returns the same error result);
 * ``echo {"text": "ping"}`` on the bare server only: the SDK's floor, for reference.
+
+``--client ts``: the same rounds driven by the official TypeScript SDK's ``Client`` (``node``, the SDK installed by
+``npm ci`` in ``tests/ts_client``; ``tests/ts_client/bench_round_trip.mjs``), which checks each result against the
+listed ``outputSchema`` with its compiled ajv validator.
 
 Printed: p50 and p99 of the round trip (``await client.call_tool``, the client's output-schema check included),
 the size of each response (the result's JSON), the ratio ours / bare of the p50s (the issue's target: at most
@@ -126,9 +130,77 @@ def _load() -> str:
         return "n/a"
 
 
+def _print_table(args: argparse.Namespace, calls: list[tuple[str, str, dict[str, Any], tuple[str, ...]]],
+                 times: dict[tuple[str, str], list[float]], sizes: dict[tuple[str, str], int], load_before: str,
+                 load_after: str) -> None:
+    n = args.rounds
+    blocks = max(1, min(args.blocks, n // 10 or 1))
+    edges = [n * i // blocks for i in range(blocks + 1)]
+    head = (f"{'call':<27}{'server':<13}{'bytes':>7}{'p50 ms':>9}{'p99 ms':>9}{'mean':>8}   "
+            f"{'ours/this p50':>13}{'per block':>18}{'p99':>7}")
+    print(head)
+    print("-" * len(head))
+    for label, _, _, srv in calls:
+        ours = times.get((label, "ours"))
+        for s in srv:
+            v = times[label, s]
+            ratio = spread = r99 = ""
+            if ours is not None and s != "ours":
+                ratio = f"{statistics.median(ours) / statistics.median(v):.2f}x"
+                per = [statistics.median(ours[a:b]) / statistics.median(v[a:b]) for a, b in zip(edges, edges[1:])]
+                spread = f"{min(per):.2f}-{max(per):.2f}x"
+                r99 = f"{pct(ours, 99) / pct(v, 99):.2f}x"
+            print(f"{label:<27}{s:<13}{sizes[label, s]:>7}{statistics.median(v):>9.3f}{pct(v, 99):>9.3f}"
+                  f"{statistics.fmean(v):>8.3f}   {ratio:>13}{spread:>18}{r99:>7}")
+    print(f"ratio: ours p50 / this server's p50 (target for ours / bare: <= 1.2x; ours / bare+schema is our own code, "
+          f"ours / bare also counts the SDK's and the client's work on the outputSchema); per block: the same ratio "
+          f"in each of {blocks} blocks of {n // blocks} rounds (min-max); p99: ours p99 / this p99. "
+          f"Load average (1, 5, 15 min) before {load_before}, after {load_after}; {os.cpu_count()} CPUs.")
+
+
 async def bench(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="bench_mcp-") as tmp:
+        if args.client == "ts":
+            return _bench_ts(args, Path(tmp))
         return await _bench(args, Path(tmp))
+
+
+TS_SCRIPT = HERE.parent / "tests" / "ts_client" / "bench_round_trip.mjs"
+
+
+def _bench_ts(args: argparse.Namespace, tmp: Path) -> int:
+    """The same rounds driven by the official TypeScript SDK's Client (``tests/ts_client/bench_round_trip.mjs``; its
+    ``npm ci`` must have run): it spawns the servers, captures ours' payloads for the bare ones and times the calls."""
+    import shutil
+    import subprocess
+
+    node = shutil.which("node")
+    if node is None or not (TS_SCRIPT.parent / "node_modules" / "@modelcontextprotocol" / "sdk").is_dir():
+        raise SystemExit("--client ts needs node and the TypeScript SDK (cd tests/ts_client && npm ci)")
+    load_before = _load()
+    t0 = time.perf_counter()
+    out = subprocess.run([node, str(TS_SCRIPT), sys.executable, BARE[1], str(tmp), str(args.rounds), str(args.warmup),
+                          *(["--no-schema"] if args.no_schema else [])], capture_output=True, text=True, env=_env(),
+                         check=False)
+    if out.returncode != 0:
+        raise SystemExit(f"the TypeScript client failed ({out.returncode}): {out.stderr[-2000:]}")
+    load_after = _load()
+    data = json.loads(out.stdout)
+    names = ["ours", "bare"] + ([] if args.no_schema else ["bare+schema"])
+    calls = [(label, tool, a, tuple(s for s in srv if s in names)) for label, tool, a, srv in CALLS]
+    times = {(label, s): v for label, per in data["times"].items() for s, v in per.items()}
+    sizes = {(label, s): v for label, per in data["sizes"].items() for s, v in per.items()}
+    print(f"TypeScript SDK {data['sdk']} Client (node {_node_version(node)}), stdio, "
+          f"{args.rounds} rounds after {args.warmup} warm-up rounds, {time.perf_counter() - t0:.1f} s in all "
+          f"(ours: {' '.join(OURS[1:])}, its e-stop latched); sizes are the result's JSON as the TS client holds it")
+    _print_table(args, calls, times, sizes, load_before, load_after)
+    return 0
+
+
+def _node_version(node: str) -> str:
+    import subprocess
+
+    return subprocess.run([node, "--version"], capture_output=True, text=True, check=False).stdout.strip()
 
 
 async def _bench(args: argparse.Namespace, tmp: Path) -> int:
@@ -177,29 +249,7 @@ async def _bench(args: argparse.Namespace, tmp: Path) -> int:
                         times[label, s].append(dt)
         load_after = _load()
 
-    n = args.rounds
-    blocks = max(1, min(args.blocks, n // 10 or 1))
-    edges = [n * i // blocks for i in range(blocks + 1)]
-    head = (f"{'call':<27}{'server':<13}{'bytes':>7}{'p50 ms':>9}{'p99 ms':>9}{'mean':>8}   "
-            f"{'ours/this p50':>13}{'per block':>18}{'p99':>7}")
-    print(head)
-    print("-" * len(head))
-    for label, _, _, srv in calls:
-        ours = times.get((label, "ours"))
-        for s in srv:
-            v = times[label, s]
-            ratio = spread = r99 = ""
-            if ours is not None and s != "ours":
-                ratio = f"{statistics.median(ours) / statistics.median(v):.2f}x"
-                per = [statistics.median(ours[a:b]) / statistics.median(v[a:b]) for a, b in zip(edges, edges[1:])]
-                spread = f"{min(per):.2f}-{max(per):.2f}x"
-                r99 = f"{pct(ours, 99) / pct(v, 99):.2f}x"
-            print(f"{label:<27}{s:<13}{sizes[label, s]:>7}{statistics.median(v):>9.3f}{pct(v, 99):>9.3f}"
-                  f"{statistics.fmean(v):>8.3f}   {ratio:>13}{spread:>18}{r99:>7}")
-    print(f"ratio: ours p50 / this server's p50 (target for ours / bare: <= 1.2x; ours / bare+schema is our own code, "
-          f"ours / bare also counts the SDK's and the client's work on the outputSchema); per block: the same ratio "
-          f"in each of {blocks} blocks of {n // blocks} rounds (min-max); p99: ours p99 / this p99. "
-          f"Load average (1, 5, 15 min) before {load_before}, after {load_after}; {os.cpu_count()} CPUs.")
+    _print_table(args, calls, times, sizes, load_before, load_after)
     return 0
 
 
@@ -397,6 +447,9 @@ def main() -> int:
     p.add_argument("--blocks", type=int, default=5, help="blocks of rounds for the ratio's spread (default 5)")
     p.add_argument("--no-schema", action="store_true", help="leave out the bare server with our outputSchema")
     p.add_argument("--mode", default="auto", help="the Client's connect mode: auto (default) or legacy")
+    p.add_argument("--client", choices=("python", "ts"), default="python",
+                   help="the client that drives the servers: the Python SDK's (default) or the official TypeScript "
+                        "SDK's (node, tests/ts_client after npm ci)")
     p.add_argument("--profile", action="store_true", help="profile our server's round trip in this process instead")
     p.add_argument("--tool", default="query_scene", choices=list(PROFILED),
                    help="the call --profile measures (default query_scene; invalid: grasp object=1; refused: "
