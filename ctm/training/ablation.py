@@ -69,7 +69,7 @@ from .gate_table import (
     SUCCESS,
     GateTable,
     Predictions,
-    Row,
+    copy_stateless_rows,
     full_model_analysis,
     markdown,
     predictions_from_probs,
@@ -242,7 +242,7 @@ def build_table(weights: Path, train_paths: list[Path], test_path: Path, *, mode
     say("bootstrap over scenes …")
     rows = table_rows(preds, y, scenes, n_bootstrap, seed)
     if rows_from is not None:
-        rows, mlp_report = _copy_stateless_rows(rows_from, rows, test_sha, n_bootstrap, mlp_report, notes)
+        rows, mlp_report = copy_stateless_rows(rows_from, rows, test_sha, n_bootstrap, mlp_report, notes)
     if mode == "session":
         notes.append("session mode: each scene's calls in order with the thought state carried; the MLP and the "
                      "symbolic checks are stateless")
@@ -253,41 +253,6 @@ def build_table(weights: Path, train_paths: list[Path], test_path: Path, *, mode
                      test_class_counts=test.subset(index).class_counts(), train_files=[str(p) for p in train_paths],
                      weights=str(weights), weights_sha256=meta["sha256"], mlp=mlp_report, retrained=retrained,
                      seconds=time.perf_counter() - t0, notes=notes)
-
-
-#: Rows that read nothing of the CTM: an earlier table's copy of them is the row this run would compute.
-STATELESS_ROWS = ("call_mlp",)
-
-
-def _copy_stateless_rows(path: Path, rows: list[Row], test_sha: str, n_bootstrap: int, mlp_report: Any,
-                         notes: list[str]) -> tuple[list[Row], Any]:
-    """``rows`` with the :data:`STATELESS_ROWS` this run lacks taken from the table at ``path``, in its order. The
-    earlier table must be of the same test file, bootstrap and seed, and its full CTM must have the same AUROC as
-    this run's (so its ΔAUROC, paired over the same resampled scenes, still holds): a recalibrated gate (the same
-    network, calibration.py) meets that; a retrained one does not, and is refused."""
-    old = GateTable.model_validate_json(Path(path).read_text())
-    if old.test_sha256 != test_sha or old.n_bootstrap != n_bootstrap:
-        raise ValueError(f"--rows-from {path} is a table of another test file or bootstrap; its rows do not carry "
-                         "over")
-    new_full = next((r for r in rows if r.key == FULL), None)
-    old_full = next((r for r in old.rows if r.key == FULL), None)
-    if new_full is None or old_full is None or abs(new_full.auroc - old_full.auroc) > 1e-12 \
-            or tuple(new_full.auroc_ci95) != tuple(old_full.auroc_ci95):
-        was, now = (getattr(r, "auroc", float("nan")) for r in (old_full, new_full))
-        raise ValueError(f"--rows-from {path}: its full CTM ranks the calls differently (AUROC {was:.4f} vs "
-                         f"{now:.4f}); its ΔAUROC would not hold, train the baseline again (--train)")
-    have = {r.key for r in rows}
-    copied = [r for r in old.rows if r.key in STATELESS_ROWS and r.key not in have]
-    if not copied:
-        return rows, mlp_report
-    merged = list(rows)
-    for row in copied:                     # right after the row it followed in the earlier table (else first)
-        before = [r.key for r in old.rows[: [r.key for r in old.rows].index(row.key)]]
-        at = max((i + 1 for i, r in enumerate(merged) if r.key in before), default=0)
-        merged.insert(at, row)
-    notes.append(f"row(s) {', '.join(r.key for r in copied)} copied from {path} (the same test file, bootstrap and "
-                 "full-CTM AUROC): they read nothing of the CTM")
-    return merged, mlp_report if mlp_report is not None else old.mlp
 
 
 def _settings(meta: dict[str, Any], threads: int) -> TrainSettings:

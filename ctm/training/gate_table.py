@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -174,6 +175,41 @@ class GateTable(BaseModel):
 
 def _ci(v: tuple[float, float] | None) -> str:
     return "" if v is None else f" [{v[0]:.3f}, {v[1]:.3f}]"
+
+
+#: Rows that read nothing of the CTM: an earlier table's copy of them is the row this run would compute.
+STATELESS_ROWS = ("call_mlp",)
+
+
+def copy_stateless_rows(path: Path, rows: list[Row], test_sha: str, n_bootstrap: int, mlp_report: Any,
+                         notes: list[str]) -> tuple[list[Row], Any]:
+    """``rows`` with the :data:`STATELESS_ROWS` this run lacks taken from the table at ``path``, in its order. The
+    earlier table must be of the same test file, bootstrap and seed, and its full CTM must have the same AUROC as
+    this run's (so its ΔAUROC, paired over the same resampled scenes, still holds): a recalibrated gate (the same
+    network, calibration.py) meets that; a retrained one does not, and is refused."""
+    old = GateTable.model_validate_json(Path(path).read_text())
+    if old.test_sha256 != test_sha or old.n_bootstrap != n_bootstrap:
+        raise ValueError(f"--rows-from {path} is a table of another test file or bootstrap; its rows do not carry "
+                         "over")
+    new_full = next((r for r in rows if r.key == FULL), None)
+    old_full = next((r for r in old.rows if r.key == FULL), None)
+    if new_full is None or old_full is None or abs(new_full.auroc - old_full.auroc) > 1e-12 \
+            or tuple(new_full.auroc_ci95) != tuple(old_full.auroc_ci95):
+        was, now = (getattr(r, "auroc", float("nan")) for r in (old_full, new_full))
+        raise ValueError(f"--rows-from {path}: its full CTM ranks the calls differently (AUROC {was:.4f} vs "
+                         f"{now:.4f}); its ΔAUROC would not hold, train the baseline again (--train)")
+    have = {r.key for r in rows}
+    copied = [r for r in old.rows if r.key in STATELESS_ROWS and r.key not in have]
+    if not copied:
+        return rows, mlp_report
+    merged = list(rows)
+    for row in copied:                     # right after the row it followed in the earlier table (else first)
+        before = [r.key for r in old.rows[: [r.key for r in old.rows].index(row.key)]]
+        at = max((i + 1 for i, r in enumerate(merged) if r.key in before), default=0)
+        merged.insert(at, row)
+    notes.append(f"row(s) {', '.join(r.key for r in copied)} copied from {path} (the same test file, bootstrap and "
+                 "full-CTM AUROC): they read nothing of the CTM")
+    return merged, mlp_report if mlp_report is not None else old.mlp
 
 
 def markdown(table: GateTable) -> str:
