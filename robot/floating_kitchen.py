@@ -104,7 +104,7 @@ class FloatingKitchenRobot(KitchenRobot):
 
     # --- queries -------------------------------------------------------------------------------------------------
 
-    def joint_state_sample(self) -> dict[str, Any]:
+    def joint_state_sample(self, arrays: bool = False) -> dict[str, Any]:
         body = self.sim
         d, jm = body.data, body.jmap
         a, dadr = jm.base_qadr, jm.base_dadr
@@ -112,7 +112,7 @@ class FloatingKitchenRobot(KitchenRobot):
         omega_world = body.pelvis_angular_velocity_world()
         tau = body.torque_command()
         zeros = [0.0] * 6
-        return {
+        sample = {
             "sim_time_s": body.time_s, "names": [*FLOATING_BASE_JOINTS, *jm.names],
             "position": [*map(float, d.qpos[a:a + 3]), roll, pitch, yaw, *d.qpos[jm.mj_q].tolist()],
             "velocity": [*map(float, d.qvel[dadr:dadr + 3]), *map(float, omega_world), *d.qvel[jm.mj_v].tolist()],
@@ -120,6 +120,10 @@ class FloatingKitchenRobot(KitchenRobot):
             "pwm": zeros + d.ctrl[jm.mj_actuator].tolist(),
             "base_x": float(d.qpos[a]), "base_y": float(d.qpos[a + 1]), "base_yaw": yaw,
         }
+        if arrays:  # the same numbers (the floating body is not the one the log's speed is measured on)
+            for key in ("position", "velocity", "torque_command", "torque_filtered", "pwm"):
+                sample[key] = np.asarray(sample[key], dtype=np.float64)
+        return sample
 
     def balance_state(self) -> dict[str, list[float]]:
         """The IMU and the foot forces, as the robot state reports them."""

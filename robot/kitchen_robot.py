@@ -323,15 +323,19 @@ class KitchenRobot:
         return {n: {"kind": self.sim.scene.objects[n].kind.name, "location": object_location(self.sim, n),
                     "held_by": held.get(n)} for n in self.sim.object_names}
 
-    def joint_state_sample(self) -> dict[str, Any]:
+    def joint_state_sample(self, arrays: bool = False) -> dict[str, Any]:
+        """The joint-state message's fields now: float lists, or with ``arrays`` float64 arrays of their own (the
+        session log's way, from inside the control loop: no Python float per number)."""
         sim, c = self.sim, self.sim.controller
         q = sim.pin_q()
         v = np.zeros(sim.pmodel.nv)
         sim.jmap.mj_to_pin_v(sim.data.qvel, v)
         base = sim.base_pose()
+        rows = (q, v, c.tau_cmd.copy(), c.tau_filtered.copy(), c.pwm.copy()) if arrays else \
+            (q.tolist(), v.tolist(), c.tau_cmd.tolist(), c.tau_filtered.tolist(), c.pwm.tolist())
         return {
-            "sim_time_s": sim.time_s, "names": list(sim.jmap.names), "position": q.tolist(), "velocity": v.tolist(),
-            "torque_command": c.tau_cmd.tolist(), "torque_filtered": c.tau_filtered.tolist(), "pwm": c.pwm.tolist(),
+            "sim_time_s": sim.time_s, "names": list(sim.jmap.names), "position": rows[0], "velocity": rows[1],
+            "torque_command": rows[2], "torque_filtered": rows[3], "pwm": rows[4],
             "base_x": float(base[0]), "base_y": float(base[1]), "base_yaw": float(base[2]),
         }
 

@@ -30,11 +30,13 @@ class DispatcherViews:
 
     def _on_joint_tick(self, robot: Any, force: bool = False) -> None:
         try:
-            sample = robot.joint_state_sample()
+            if self.log is None:  # only the time is read (the queries' snapshots are the scene tick's)
+                self._sim_time_s = _float(robot.sim_time_s, self._sim_time_s)
+                return
+            sample = robot.joint_state_sample(arrays=True)
             self._sim_time_s = _float(sample.get("sim_time_s"), self._sim_time_s)
-            if self.log is not None:
-                # the sample as it is: the log validates and encodes it on its writer thread, not in the control loop
-                self.log.log_joint_state(sample, force=force)
+            # the sample as it is: the log validates and encodes it on its writer thread, not in the control loop
+            self.log.log_joint_state(sample, force=force)
         except Exception:
             self._telemetry_failed("joint state")
 

@@ -23,7 +23,8 @@ _ROUNDED_ARRAYS = ("position", "velocity", "torque_command", "torque_filtered", 
 
 
 class JointSample:
-    """A joint state as the robot handed it over (``KitchenRobot.joint_state_sample()``: a dict of float lists),
+    """A joint state as the robot handed it over (``KitchenRobot.joint_state_sample()``: a dict of float lists, or
+    of float64 arrays with ``arrays=True``),
     read on the writer thread into a ``(k, n)`` float array: what :meth:`SessionLog.log_joint_state` turns a
     mapping into, so the robot thread builds no pydantic model. Encodes to the same JSON as the
     :class:`~ctm_mcp.schemas.log.JointStateMsg` it stands for (same keys in the same order; periodic samples
@@ -60,10 +61,13 @@ class JointSample:
             get = sample.__getitem__
             rows = [get("position"), get("velocity"), get("torque_command"), get("torque_filtered"), get("pwm")]
             t, bx, by, byaw = get("sim_time_s"), get("base_x"), get("base_y"), get("base_yaw")
-            if ([type(r) for r in rows] == _FIVE_LISTS and (type(t) is float or t is None)
+            types = [type(r) for r in rows]
+            if ((types == _FIVE_LISTS or types == _FIVE_ARRAYS) and (type(t) is float or t is None)
                     and (type(bx) is float or bx is None) and (type(by) is float or by is None)
                     and (type(byaw) is float or byaw is None)):
                 try:
+                    # float lists (joint_state_sample()), or the robot's own float64 arrays (arrays=True: one
+                    # copy, no 215 Python floats made and read back)
                     values = np.array(rows, dtype=np.float64)
                 except (TypeError, ValueError):
                     return None
@@ -148,6 +152,8 @@ class JointSample:
 
 _SAMPLE_KEYS = frozenset({"sim_time_s", "names", *_ROUNDED_ARRAYS, "base_x", "base_y", "base_yaw"})
 _FIVE_LISTS = [list] * len(_ROUNDED_ARRAYS)
+_FIVE_ARRAYS = [np.ndarray] * len(_ROUNDED_ARRAYS)
+_LIST, _ARRAY = {list}, {np.ndarray}
 _EMPTY: list = []
 _SCALE = 10.0 ** PERIODIC_DECIMALS
 
@@ -183,9 +189,9 @@ def _sample_head(sample: Any, names_cache: list | None) -> tuple | None:
                 return None
         if names_cache is not None:
             names_cache[:] = [names]
-    for k in fields:
-        if type(sample[k]) is not list:
-            return None
+    kinds = {type(sample[k]) for k in fields}
+    if kinds and kinds != _LIST and kinds != _ARRAY:  # all float lists, or all the robot's arrays
+        return None
     get = sample.get
     t, bx, by, byaw = get("sim_time_s"), get("base_x"), get("base_y"), get("base_yaw")
     for v in (t, bx, by, byaw):

@@ -28,6 +28,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, BinaryIO
 
+import numpy as np
 from mcap.writer import CompressionType
 
 from ctm_mcp.schemas import log as S
@@ -256,7 +257,8 @@ class SessionLog(LogQueue, PartWriter, Decimation):
         """One joint state on ``/robot/joint_states``. The caller picks the rate (>= 50 Hz of sim time in motion).
 
         ``msg``: a :class:`~ctm_mcp.schemas.log.JointStateMsg`, or the mapping of its fields as
-        ``KitchenRobot.joint_state_sample()`` returns it (float lists; keys that are not fields are ignored): the
+        ``KitchenRobot.joint_state_sample()`` returns it (float lists, or with ``arrays=True`` float64 arrays, the
+        dispatcher's way; keys that are not fields are ignored): the
         cheap way from inside the control loop. Such a sample is copied into one array here (a few µs, no pydantic
         model; :class:`~ctm_mcp.server.log_encoding.JointSample`) and rounded and encoded on the writer thread
         into the same message; one that does not fit (a None, a string, ragged arrays) is validated there as a
@@ -269,7 +271,11 @@ class SessionLog(LogQueue, PartWriter, Decimation):
         """
         if type(msg) is dict:  # read into one array now (see JointSample.of); what does not fit: on the writer
             try:
-                msg = JointSample.of(msg, self._producer_names) or msg
+                sample = JointSample.of(msg, self._producer_names)
+                if sample is None:  # validated on the writer as a JointStateMsg, which takes lists, not arrays
+                    msg = {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in msg.items()}
+                else:
+                    msg = sample
             except Exception:  # pragma: no cover - JointSample.of raises nothing; a log call never raises
                 pass
         self._put(_K_MSG, S.TOPIC_JOINT_STATES, msg, (_F_KEEP | _F_FORCE) if force else 0)

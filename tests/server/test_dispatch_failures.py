@@ -58,7 +58,7 @@ def test_robot_failures_become_error_results(session, monkeypatch, behaviour, co
 def test_a_failing_observer_never_breaks_a_motion(session, monkeypatch):
     calls = {"n": 0}
 
-    def broken_sample():
+    def broken_sample(*args, **kwargs):
         calls["n"] += 1
         raise RuntimeError("sensor unplugged")
 

@@ -60,14 +60,20 @@ def test_exact_rounding_is_pythons_round_even_at_halves_and_large_values():
     assert math.isnan(odd[0]) and odd[1] == math.inf and odd[2] == -math.inf
 
 
+@pytest.mark.parametrize("rows", ["lists", "arrays", "arrays, names cached"])
 @pytest.mark.parametrize("rounded", [True, False])
-def test_a_joint_sample_encodes_as_its_joint_state_message(rounded: bool):
+def test_a_joint_sample_encodes_as_its_joint_state_message(rounded: bool, rows: str):
+    """The robot's sample as float lists or as float64 arrays (``joint_state_sample(arrays=True)``, the
+    dispatcher's way), through the first-sample path or the cached-names one: the same message."""
     rng = np.random.default_rng(1)
     sample = _sample(rng, 1.25)
     sample["velocity"][3] = float("nan")
     sample["pwm"][0] = float("inf")
     sample["base_yaw"] = float("nan")
-    fast = JointSample.of(sample, [])
+    given = sample if rows == "lists" else {
+        k: np.array(v, dtype=np.float64) if k in ("position", "velocity", "torque_command", "torque_filtered",
+                                                 "pwm") else v for k, v in sample.items()}
+    fast = JointSample.of(given, [sample["names"]] if rows.endswith("cached") else [])
     assert fast is not None
     JointSample.prepare([fast], 1e-2)
     msg = JointStateMsg(**sample)
