@@ -176,11 +176,17 @@ def isotonic_knots(p_success: np.ndarray, success: np.ndarray, prior: float = 1.
     return _strict_knots(mean_x, rate)
 
 
+#: The least step between two knots, in x and in y: the model holds them in float32 (spacing 6e-8 near 1), where
+#: closer knots could tie and the map would no longer be strictly increasing.
+KNOT_GAP = 1e-6
+
+
 def _strict_knots(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """(0, 0), the points strictly inside the unit square that keep x and y strictly increasing, and (1, 1)."""
+    """(0, 0), the points strictly inside the unit square that keep x and y strictly increasing by at least
+    :data:`KNOT_GAP`, and (1, 1)."""
     xs, ys = [0.0], [0.0]
     for xi, yi in zip(np.asarray(x, np.float64), np.asarray(y, np.float64), strict=True):
-        if xs[-1] < xi < 1.0 and ys[-1] < yi < 1.0:
+        if xs[-1] + KNOT_GAP < xi < 1.0 - KNOT_GAP and ys[-1] + KNOT_GAP < yi < 1.0 - KNOT_GAP:
             xs.append(float(xi))
             ys.append(float(yi))
     xs.append(1.0)

@@ -92,7 +92,7 @@ def _overconfident_middle(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np
 
 def test_the_maps_are_strictly_increasing_from_corner_to_corner_and_isotonic_fixes_a_bent_reliability() -> None:
     from ctm_mcp.ctm.calibration import check_knots
-    from ctm_mcp.ctm.training.calibrate import apply_knots, fit_platt, fit_success_map, out_of_fold_ece
+    from ctm_mcp.ctm.training.calibrate import apply_knots, fit_platt, fit_success_map, out_of_fold_ece, platt_knots
     from ctm_mcp.ctm.training.metrics import expected_calibration_error
 
     p, success, scenes = _overconfident_middle(4_000, 0)
@@ -111,6 +111,12 @@ def test_the_maps_are_strictly_increasing_from_corner_to_corner_and_isotonic_fix
     a, b = fit_platt(q, rng.random(20_000) < 1 / (1 + np.exp(-z)))
     assert a == pytest.approx(2.0, rel=0.1) and b == pytest.approx(-1.0, abs=0.1)
     assert fit_platt(q[:0], q[:0] > 0) == (1.0, 0.0)
+    # P(success) values a float32 apart, and a steep Platt fit: the knots stay strictly increasing in float32
+    close = np.repeat(0.6 + np.arange(200) * 1e-9, 5)
+    for knots in (fit_success_map(close, np.arange(1000) % 3 > 0, "isotonic"), fit_success_map(
+            np.concatenate([p, close]), np.concatenate([success, np.arange(1000) % 3 > 0]), "isotonic"),
+            platt_knots(25.0, -3.0)):
+        check_knots(torch.as_tensor(knots, dtype=torch.float32))
 
 
 def test_the_map_changes_p_success_keeps_the_other_outcomes_shares_and_nothing_the_gate_decides_on(
