@@ -267,6 +267,28 @@ def _trace(d: Dispatcher, tool: str) -> CallTrace:
     return trace if trace is not None else d.begin_call(tool, {})
 
 
+class _LastAnswer:
+    """A query tool's last result and what it was made of (:meth:`Dispatcher.view_key`): asked again with nothing
+    changed (an idle robot polled, or twice between two snapshots of a motion), it answers with a copy of that
+    result instead of building the report, its JSON and its text again."""
+
+    __slots__ = ("_key", "_result")
+
+    def __init__(self) -> None:
+        self._key: tuple | None = None
+        self._result: CallToolResult | None = None
+
+    def get(self, key: tuple) -> CallToolResult | None:
+        last = self._key
+        if last is None or self._result is None or last[0] is not key[0] or last[1:] != key[1:]:
+            return None
+        return self._result.model_copy()   # a result of its own per call (the SDK may stamp it)
+
+    def put(self, key: tuple, result: CallToolResult) -> CallToolResult:
+        self._key, self._result = key, result
+        return result.model_copy()
+
+
 def _tool_handlers(d: Dispatcher) -> dict[str, Any]:
     async def guarded(tool: str, run: Any) -> CallToolResult:
         try:
@@ -274,10 +296,17 @@ def _tool_handlers(d: Dispatcher) -> dict[str, Any]:
         except ToolRejection as exc:
             return error_result(exc.failure)
 
+    scene_answer, state_answer = _LastAnswer(), _LastAnswer()
+
     async def query_scene(args: T.QuerySceneArgs, ctx: Context) -> CallToolResult:
         async def run() -> CallToolResult:
-            report = await d.query_scene()
-            return ok_result(report, _sentence(T.TOOL_QUERY_SCENE, report))
+            view = await d.scene_view()
+            key = d.view_key(*view)
+            cached = scene_answer.get(key)
+            if cached is not None:
+                return cached
+            report = d._scene_report(*view)
+            return scene_answer.put(key, ok_result(report, _sentence(T.TOOL_QUERY_SCENE, report)))
         return await guarded(T.TOOL_QUERY_SCENE, run)
 
     def motion(tool: MotionTool) -> Any:
@@ -301,8 +330,13 @@ def _tool_handlers(d: Dispatcher) -> dict[str, Any]:
 
     async def get_robot_state(args: T.RobotStateArgs, ctx: Context) -> CallToolResult:
         async def run() -> CallToolResult:
-            report = await d.robot_state()
-            return ok_result(report, _sentence(T.TOOL_GET_ROBOT_STATE, report))
+            view = await d.robot_state_view()
+            key = d.view_key(*view)
+            cached = state_answer.get(key)
+            if cached is not None:
+                return cached
+            report = d._robot_state_report(*view)
+            return state_answer.put(key, ok_result(report, _sentence(T.TOOL_GET_ROBOT_STATE, report)))
         return await guarded(T.TOOL_GET_ROBOT_STATE, run)
 
     async def assess(args: T.AssessArgs, ctx: Context) -> CallToolResult:

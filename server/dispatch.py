@@ -158,14 +158,22 @@ class Dispatcher(DispatcherViews):
     # ------------------------------------------------------------------------------------------- queries
 
     async def query_scene(self) -> T.SceneReport:
-        if self._lock().locked():
-            return self._scene_report(self._scene_cache, stale=True)
-        return self._scene_report(await self._idle_scene(), stale=False)
+        return self._scene_report(*await self.scene_view())
 
     async def robot_state(self) -> T.RobotStateReport:
+        return self._robot_state_report(*await self.robot_state_view())
+
+    async def scene_view(self) -> tuple[SceneState | None, bool]:
+        """The scene a ``query_scene`` answers from, and whether it is stale (the last snapshot of a motion)."""
         if self._lock().locked():
-            return self._robot_state_report(self._robot_state_cache, stale=True)
-        return self._robot_state_report(await self._idle_robot_state(), stale=False)
+            return self._scene_cache, True
+        return await self._idle_scene(), False
+
+    async def robot_state_view(self) -> tuple[RobotState | None, bool]:
+        """The robot state a ``get_robot_state`` answers from, and whether it is stale."""
+        if self._lock().locked():
+            return self._robot_state_cache, True
+        return await self._idle_robot_state(), False
 
     # ------------------------------------------------------------------------------------------- e-stop
 

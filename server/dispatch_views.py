@@ -75,6 +75,12 @@ class DispatcherViews:
 
     # ------------------------------------------------------------------------------------------- reports
 
+    def view_key(self, state: SceneState | RobotState | None, stale: bool) -> tuple:
+        """Everything a query's report is made of besides ``state`` (a snapshot, never changed once taken): two
+        answers with the same snapshot (``is``) and the same key are the same report, word for word."""
+        sim_time = self._sim_time_s if stale or state is None else None  # a fresh report takes the snapshot's
+        return (state, stale, self.estop_latched, self._running, sim_time, self._scene_text, self._seed)
+
     def _summary(self, scene: SceneState | None = None) -> T.RobotSummary:
         scene = scene or self._scene_cache
         if scene is None:  # before the first snapshot

@@ -219,3 +219,54 @@ def test_results_are_not_revalidated_and_the_text_carries_the_structured_json(se
     assert validated == []
     sentence, _, body = r.content[-1].text.partition("\n")
     assert sentence.startswith("Robot at") and json.loads(body) == r.structured_content
+
+
+def test_a_query_asked_again_with_nothing_changed_answers_with_a_copy_of_its_last_result(session, monkeypatch):
+    """An idle robot polled: the report, its JSON and its text are built once per snapshot and state (the e-stop,
+    the running tool, a stale answer's time), and every answer is a result object of its own."""
+    d = session.dispatcher
+    built: list[str] = []
+    for name in ("_scene_report", "_robot_state_report"):
+        real = getattr(d, name)
+        monkeypatch.setattr(d, name, lambda *a, _real=real, _n=name: (built.append(_n), _real(*a))[1])
+
+    async def go() -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        async with Client(build_server(d)) as c:
+            first = await c.call_tool("query_scene", {})
+            again = await c.call_tool("query_scene", {})
+            state1 = await c.call_tool("get_robot_state", {})
+            state2 = await c.call_tool("get_robot_state", {})
+            out["idle_builds"] = list(built)
+            out["same"] = (first.structured_content == again.structured_content
+                           and first.content[0].text == again.content[0].text
+                           and state1.structured_content == state2.structured_content)
+            await c.call_tool("stop", {})                 # the e-stop is in the report: built again
+            out["latched"] = (await c.call_tool("query_scene", {})).structured_content["robot"]["estop_latched"]
+            await c.call_tool("resume", {})
+            out["released"] = (await c.call_tool("query_scene", {})).structured_content["robot"]["estop_latched"]
+            d.thread.call(d.robot.sim.step, 3)            # the sim stepped: a new snapshot, a new report
+            out["stepped"] = (await c.call_tool("query_scene", {})).structured_content["sim_time_s"]
+            out["first_time"] = first.structured_content["sim_time_s"]
+            out["builds"] = list(built)
+        return out
+
+    out = anyio.run(go)
+    assert out["idle_builds"] == ["_scene_report", "_robot_state_report"] and out["same"]
+    assert out["latched"] is True and out["released"] is False
+    assert out["stepped"] > out["first_time"]
+    assert out["builds"].count("_scene_report") == 4      # first, latched, released, stepped
+
+
+def test_each_answer_from_the_last_result_is_an_object_of_its_own():
+    from ctm_mcp.server.app import _LastAnswer
+    from mcp_types import TextContent
+
+    memo, state = _LastAnswer(), object()
+    result = CallToolResult(content=[TextContent(type="text", text="x")], structured_content={"a": 1})
+    key = (state, False, False, None, None, "scene", 0)
+    first = memo.put(key, result)
+    again = memo.get((state, False, False, None, None, "scene", 0))
+    assert again is not None and again is not first and again.structured_content == {"a": 1}
+    assert memo.get((object(), False, False, None, None, "scene", 0)) is None   # another snapshot, equal or not
+    assert memo.get((state, False, True, None, None, "scene", 0)) is None       # the e-stop latched since
