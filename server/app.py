@@ -298,16 +298,19 @@ def _tool_handlers(d: Dispatcher) -> dict[str, Any]:
 
     scene_answer, state_answer = _LastAnswer(), _LastAnswer()
 
+    async def answer(tool: str, last: _LastAnswer, view_fn: Any, report_fn: Any) -> CallToolResult:
+        """A query's result: the last one again while nothing it was made of changed, else built afresh."""
+        view = await view_fn()
+        key = d.view_key(*view)
+        cached = last.get(key)
+        if cached is not None:
+            return cached
+        report = report_fn(*view)
+        return last.put(key, ok_result(report, _sentence(tool, report)))
+
     async def query_scene(args: T.QuerySceneArgs, ctx: Context) -> CallToolResult:
-        async def run() -> CallToolResult:
-            view = await d.scene_view()
-            key = d.view_key(*view)
-            cached = scene_answer.get(key)
-            if cached is not None:
-                return cached
-            report = d._scene_report(*view)
-            return scene_answer.put(key, ok_result(report, _sentence(T.TOOL_QUERY_SCENE, report)))
-        return await guarded(T.TOOL_QUERY_SCENE, run)
+        return await guarded(T.TOOL_QUERY_SCENE, lambda: answer(T.TOOL_QUERY_SCENE, scene_answer, d.scene_view,
+                                                                   d._scene_report))
 
     def motion(tool: MotionTool) -> Any:
         async def handler(args: BaseModel, ctx: Context) -> CallToolResult:
@@ -329,15 +332,8 @@ def _tool_handlers(d: Dispatcher) -> dict[str, Any]:
         return await guarded(T.TOOL_LOOK, run)
 
     async def get_robot_state(args: T.RobotStateArgs, ctx: Context) -> CallToolResult:
-        async def run() -> CallToolResult:
-            view = await d.robot_state_view()
-            key = d.view_key(*view)
-            cached = state_answer.get(key)
-            if cached is not None:
-                return cached
-            report = d._robot_state_report(*view)
-            return state_answer.put(key, ok_result(report, _sentence(T.TOOL_GET_ROBOT_STATE, report)))
-        return await guarded(T.TOOL_GET_ROBOT_STATE, run)
+        return await guarded(T.TOOL_GET_ROBOT_STATE, lambda: answer(T.TOOL_GET_ROBOT_STATE, state_answer,
+                                                                       d.robot_state_view, d._robot_state_report))
 
     async def assess(args: T.AssessArgs, ctx: Context) -> CallToolResult:
         async def run() -> CallToolResult:
