@@ -56,7 +56,7 @@ def interpolate(p: torch.Tensor, knots: torch.Tensor) -> torch.Tensor:
 def remap_success(probs: torch.Tensor, knots: torch.Tensor) -> torch.Tensor:
     """``probs`` (…, C) with P(success) replaced by g(P(success)) and the other outcomes rescaled to fill the rest
     in the same proportions (evenly when P(success) was 1)."""
-    if knots.shape[1] == 2 and bool((knots == identity_knots().to(knots.dtype)).all()):
+    if knots.shape[1] == 2:  # (0, 0) and (1, 1) alone (check_knots): the identity
         return probs
     p_s = probs[..., SUCCESS]
     g = interpolate(p_s, knots)

@@ -111,19 +111,18 @@ class FloatingKitchenRobot(KitchenRobot):
         roll, pitch, yaw = body.pelvis_rpy()
         omega_world = body.pelvis_angular_velocity_world()
         tau = body.torque_command()
-        zeros = [0.0] * 6
-        sample = {
+        zeros = np.zeros(6)
+        rows = (np.concatenate((d.qpos[a:a + 3], (roll, pitch, yaw), d.qpos[jm.mj_q])),
+                np.concatenate((d.qvel[dadr:dadr + 3], omega_world, d.qvel[jm.mj_v])),
+                np.concatenate((zeros, tau)), np.concatenate((zeros, tau)),
+                np.concatenate((zeros, d.ctrl[jm.mj_actuator])))
+        if not arrays:
+            rows = tuple(r.tolist() for r in rows)
+        return {
             "sim_time_s": body.time_s, "names": [*FLOATING_BASE_JOINTS, *jm.names],
-            "position": [*map(float, d.qpos[a:a + 3]), roll, pitch, yaw, *d.qpos[jm.mj_q].tolist()],
-            "velocity": [*map(float, d.qvel[dadr:dadr + 3]), *map(float, omega_world), *d.qvel[jm.mj_v].tolist()],
-            "torque_command": zeros + tau.tolist(), "torque_filtered": zeros + tau.tolist(),
-            "pwm": zeros + d.ctrl[jm.mj_actuator].tolist(),
-            "base_x": float(d.qpos[a]), "base_y": float(d.qpos[a + 1]), "base_yaw": yaw,
+            "position": rows[0], "velocity": rows[1], "torque_command": rows[2], "torque_filtered": rows[3],
+            "pwm": rows[4], "base_x": float(d.qpos[a]), "base_y": float(d.qpos[a + 1]), "base_yaw": yaw,
         }
-        if arrays:  # the same numbers (the floating body is not the one the log's speed is measured on)
-            for key in ("position", "velocity", "torque_command", "torque_filtered", "pwm"):
-                sample[key] = np.asarray(sample[key], dtype=np.float64)
-        return sample
 
     def balance_state(self) -> dict[str, list[float]]:
         """The IMU and the foot forces, as the robot state reports them."""

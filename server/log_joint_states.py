@@ -61,8 +61,8 @@ class JointSample:
             get = sample.__getitem__
             rows = [get("position"), get("velocity"), get("torque_command"), get("torque_filtered"), get("pwm")]
             t, bx, by, byaw = get("sim_time_s"), get("base_x"), get("base_y"), get("base_yaw")
-            types = [type(r) for r in rows]
-            if ((types == _FIVE_LISTS or types == _FIVE_ARRAYS) and (type(t) is float or t is None)
+            kinds = {type(r) for r in rows}
+            if ((kinds == _LIST or kinds == _ARRAY) and (type(t) is float or t is None)
                     and (type(bx) is float or bx is None) and (type(by) is float or by is None)
                     and (type(byaw) is float or byaw is None)):
                 try:
@@ -151,9 +151,7 @@ class JointSample:
 
 
 _SAMPLE_KEYS = frozenset({"sim_time_s", "names", *_ROUNDED_ARRAYS, "base_x", "base_y", "base_yaw"})
-_FIVE_LISTS = [list] * len(_ROUNDED_ARRAYS)
-_FIVE_ARRAYS = [np.ndarray] * len(_ROUNDED_ARRAYS)
-_LIST, _ARRAY = {list}, {np.ndarray}
+_LIST, _ARRAY = {list}, {np.ndarray}  # a sample's five rows: all float lists, or all the robot's arrays
 _EMPTY: list = []
 _SCALE = 10.0 ** PERIODIC_DECIMALS
 
@@ -190,7 +188,7 @@ def _sample_head(sample: Any, names_cache: list | None) -> tuple | None:
         if names_cache is not None:
             names_cache[:] = [names]
     kinds = {type(sample[k]) for k in fields}
-    if kinds and kinds != _LIST and kinds != _ARRAY:  # all float lists, or all the robot's arrays
+    if kinds and kinds != _LIST and kinds != _ARRAY:
         return None
     get = sample.get
     t, bx, by, byaw = get("sim_time_s"), get("base_x"), get("base_y"), get("base_yaw")

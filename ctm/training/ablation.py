@@ -156,7 +156,7 @@ def build_table(weights: Path, train_paths: list[Path], test_path: Path, *, mode
                 split_seed: int = 0, threads: int = 1, mlp_settings: MLPSettings | None = None,
                 progress: bool = True, rows_from: Path | None = None) -> GateTable:
     """Every row of the table (see the module docstring). ``rows_from``: an earlier table of the same test file
-    whose call-only MLP row is copied when this run trains none (:func:`_copy_stateless_rows`)."""
+    whose call-only MLP row is copied when this run trains none (:func:`~.gate_table.copy_stateless_rows`)."""
     t0 = time.perf_counter()
     torch.set_num_threads(threads)
     say = (lambda msg: print(msg, file=sys.stderr, flush=True)) if progress else (lambda msg: None)

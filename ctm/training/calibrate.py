@@ -34,6 +34,7 @@ import math
 import numpy as np
 import torch
 
+from ..calibration import identity_knots
 from ..config import OUTCOMES
 from ..model import ContinuousThoughtMachine
 from ..runtime import CTMGate
@@ -167,7 +168,7 @@ def isotonic_knots(p_success: np.ndarray, success: np.ndarray, prior: float = 1.
     block's mean P(success), with the ends (0, 0) and (1, 1). Identity knots when there is no data."""
     p = np.asarray(p_success, np.float64)
     if len(p) == 0:
-        return np.array([[0.0, 1.0], [0.0, 1.0]])
+        return _identity()
     order = np.argsort(p, kind="mergesort")
     p, y = p[order], np.asarray(success, np.float64)[order]
     rate, n, mean_x = _pool(y, np.ones_like(y), p)
@@ -179,6 +180,10 @@ def isotonic_knots(p_success: np.ndarray, success: np.ndarray, prior: float = 1.
 #: The least step between two knots, in x and in y: the model holds them in float32 (spacing 6e-8 near 1), where
 #: closer knots could tie and the map would no longer be strictly increasing.
 KNOT_GAP = 1e-6
+
+
+def _identity() -> np.ndarray:
+    return identity_knots().numpy().astype(np.float64)
 
 
 def _strict_knots(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -197,7 +202,7 @@ def _strict_knots(x: np.ndarray, y: np.ndarray) -> np.ndarray:
 def fit_success_map(p_success: np.ndarray, success: np.ndarray, family: str) -> np.ndarray:
     """Knots (2, K) of the map of P(success) of ``family`` (one of :data:`SUCCESS_MAPS`) fitted on these calls."""
     if family == "identity":
-        return np.array([[0.0, 1.0], [0.0, 1.0]])
+        return _identity()
     if family == "platt":
         return platt_knots(*fit_platt(p_success, success))
     if family == "isotonic":
@@ -300,8 +305,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--families takes a comma-separated subset of {','.join(SUCCESS_MAPS)}")
     torch.set_num_threads(args.threads)
     payload = read_weights_file(args.weights)
-    meta = dict(payload.get("metadata") or {})
-    val_ids = set(int(i) for i in meta.get("val_scene_ids") or [])
+    metadata = dict(payload.get("metadata") or {})
+    val_ids = set(int(i) for i in metadata.get("val_scene_ids") or [])
     if not val_ids:
         p.error(f"{args.weights} records no validation scenes (val_scene_ids); it cannot be calibrated again")
     model = load_weights(args.weights)
@@ -314,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
     if missing:
         print(f"ctm-mcp-calibrate: note: {len(missing)} validation scenes have no calls in --data "
               f"(a scene without a feasible call has none): {missing[:10]}", file=sys.stderr)
-    previous = meta.get("calibration") or {}
+    previous = metadata.get("calibration") or {}
     result = calibrate_on(model, data, np.arange(len(data.label)),
                           None if args.keep_gamma else args.max_success_refused, families)
     if "val_nll_before" in previous:
@@ -324,7 +329,6 @@ def main(argv: list[str] | None = None) -> int:
               + ("" if same else " (the data differs from the validation scenes it was trained beside)"),
               file=sys.stderr)
         result["matches_training_validation"] = same
-    metadata = dict(meta)
     metadata["calibration"] = result
     metadata["calibration_data_files"] = [str(d) for d in args.data]
     metadata["calibration_data_file_sha256"] = [file_sha256(d) for d in args.data]

@@ -203,8 +203,9 @@ def copy_stateless_rows(path: Path, rows: list[Row], test_sha: str, n_bootstrap:
     if not copied:
         return rows, mlp_report
     merged = list(rows)
+    old_keys = [r.key for r in old.rows]
     for row in copied:                     # right after the row it followed in the earlier table (else first)
-        before = [r.key for r in old.rows[: [r.key for r in old.rows].index(row.key)]]
+        before = set(old_keys[: old_keys.index(row.key)])
         at = max((i + 1 for i, r in enumerate(merged) if r.key in before), default=0)
         merged.insert(at, row)
     notes.append(f"row(s) {', '.join(r.key for r in copied)} copied from {path} (the same test file, bootstrap and "
