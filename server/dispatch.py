@@ -155,26 +155,6 @@ class Dispatcher(DispatcherViews):
             sim_time_s=L.SimSpanS(start=trace.sim_start_s, end=self._sim_time_s),
         ))
 
-    # ------------------------------------------------------------------------------------------- queries
-
-    async def query_scene(self) -> T.SceneReport:
-        return self._scene_report(*await self.scene_view())
-
-    async def robot_state(self) -> T.RobotStateReport:
-        return self._robot_state_report(*await self.robot_state_view())
-
-    async def scene_view(self) -> tuple[SceneState | None, bool]:
-        """The scene a ``query_scene`` answers from, and whether it is stale (the last snapshot of a motion)."""
-        if self._lock().locked():
-            return self._scene_cache, True
-        return await self._idle_scene(), False
-
-    async def robot_state_view(self) -> tuple[RobotState | None, bool]:
-        """The robot state a ``get_robot_state`` answers from, and whether it is stale."""
-        if self._lock().locked():
-            return self._robot_state_cache, True
-        return await self._idle_robot_state(), False
-
     # ------------------------------------------------------------------------------------------- e-stop
 
     def stop(self) -> T.StopReport:
