@@ -274,6 +274,8 @@ def calibrate_on(model: ContinuousThoughtMachine, data: GateDataset, index: np.n
                     "gamma_met": gamma is not None,
                     "val_success_refused": float(np.mean(~executed[success])) if success.any() else None,
                     "val_non_success_refused": float(np.mean(~executed[~success])) if (~success).any() else None})
+    else:
+        out["gamma"] = model.config.gamma  # kept as it was
     return out
 
 
@@ -293,6 +295,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--weights", type=Path, required=True, help="the trained weights file (.pt)")
     p.add_argument("--data", type=Path, nargs="+", required=True,
                    help="dataset .npz files holding the weights' validation scenes (and no other)")
+    p.add_argument("--fresh-data", type=Path, nargs="+", default=[], metavar="NPZ",
+                   help="more calibration calls, from scenes that neither training nor testing saw: each scene id "
+                        "must be at least --fresh-from (and no validation scene)")
+    p.add_argument("--fresh-from", type=int, default=None, metavar="ID",
+                   help="the first scene id past the training data (the training parts covered the scenes below it)")
     p.add_argument("--out", type=Path, required=True, help="weights file to write (may be --weights)")
     p.add_argument("--max-success-refused", type=float, default=MAX_SUCCESS_REFUSED, metavar="F")
     p.add_argument("--keep-gamma", action="store_true", help="keep the file's γ")
@@ -315,6 +322,16 @@ def main(argv: list[str] | None = None) -> int:
     if not present <= val_ids:
         p.error(f"--data holds scenes that are not the weights' validation scenes: {sorted(present - val_ids)[:10]}; "
                 "calibrating on training or test scenes is not allowed")
+    fresh_ids: list[int] = []
+    if args.fresh_data:
+        if args.fresh_from is None:
+            p.error("--fresh-data needs --fresh-from: the first scene id the training data did not reach")
+        fresh = GateDataset.load_many(args.fresh_data, model.config)
+        fresh_ids = sorted(set(int(i) for i in np.unique(fresh.scene_id)))
+        bad = [i for i in fresh_ids if i < args.fresh_from or i in val_ids]
+        if bad:
+            p.error(f"--fresh-data holds scenes below --fresh-from {args.fresh_from} or validation scenes: {bad[:10]}")
+        data = GateDataset.load_many([*args.data, *args.fresh_data], model.config)
     missing = sorted(val_ids - present)
     if missing:
         print(f"ctm-mcp-calibrate: note: {len(missing)} validation scenes have no calls in --data "
@@ -322,7 +339,7 @@ def main(argv: list[str] | None = None) -> int:
     previous = metadata.get("calibration") or {}
     result = calibrate_on(model, data, np.arange(len(data.label)),
                           None if args.keep_gamma else args.max_success_refused, families)
-    if "val_nll_before" in previous:
+    if "val_nll_before" in previous and not fresh_ids:
         same = abs(previous["val_nll_before"] - result["val_nll_before"]) < 1e-6
         print(f"ctm-mcp-calibrate: the uncalibrated validation NLL is {result['val_nll_before']:.6f}; the file's "
               f"training recorded {previous['val_nll_before']:.6f}"
@@ -330,8 +347,10 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         result["matches_training_validation"] = same
     metadata["calibration"] = result
-    metadata["calibration_data_files"] = [str(d) for d in args.data]
-    metadata["calibration_data_file_sha256"] = [file_sha256(d) for d in args.data]
+    files = [*args.data, *args.fresh_data]
+    metadata["calibration_data_files"] = [str(d) for d in files]
+    metadata["calibration_data_file_sha256"] = [file_sha256(d) for d in files]
+    metadata["calibration_fresh_scene_ids"] = fresh_ids  # calibration scenes beyond the validation split
     metadata["calibrated_from_sha256"] = payload["sha256"]
     digest = save_weights(model, args.out, metadata)
     print(json.dumps({k: v for k, v in result.items() if k != "success_map_knots"}, indent=2))

@@ -30,7 +30,7 @@ def test_the_fit_recovers_the_temperature_the_labels_were_drawn_at() -> None:
 def test_the_temperature_changes_the_probabilities_and_nothing_the_gate_decides_on(config, inputs) -> None:
     model = ContinuousThoughtMachine(config)
     with torch.no_grad():
-        model.head.W_c.weight.normal_()
+        model.head.W_c.weight.normal_(generator=torch.Generator().manual_seed(0))  # not the global RNG: order-free
     before = CTMGate(model).decide(inputs, deadline_s=10.0)
     with torch.no_grad():
         model.output_temperature.fill_(3.0)
@@ -125,7 +125,7 @@ def test_the_map_changes_p_success_keeps_the_other_outcomes_shares_and_nothing_t
 
     model = ContinuousThoughtMachine(config)
     with torch.no_grad():
-        model.head.W_c.weight.normal_()
+        model.head.W_c.weight.normal_(generator=torch.Generator().manual_seed(0))  # not the global RNG: order-free
     before = CTMGate(model).decide(inputs, deadline_s=10.0)
     knots = torch.tensor([[0.0, 0.3, 0.9, 1.0], [0.0, 0.05, 0.5, 1.0]])
     model.set_calibration(1.0, knots)
@@ -212,3 +212,42 @@ def test_ctm_mcp_calibrate_refits_on_the_validation_scenes_only_and_keeps_every_
         one = type(x)(**{k: (v[i : i + 1] if isinstance(v, torch.Tensor) else v) for k, v in vars(x).items()})
         va, vb = a.decide(one, deadline_s=10.0), b.decide(one, deadline_s=10.0)
         assert (va.predicted, va.certainty, va.slabs) == (vb.predicted, vb.certainty, vb.slabs)
+
+
+def test_ctm_mcp_calibrate_takes_fresh_scenes_past_the_training_data_and_no_others(
+        config, make_dataset, tmp_path, capsys) -> None:
+    from ctm_mcp.ctm import weights_metadata
+    from ctm_mcp.ctm.training import write_dataset
+    from ctm_mcp.ctm.training.calibrate import main as calibrate_main
+    from ctm_mcp.ctm.training.train_cli import main as train_main
+
+    data = make_dataset(config, 48)
+    top = int(data.scene_id.max()) + 1
+
+    def write(path, idx, shift=0):
+        write_dataset(path, rgbd=data.rgbd[idx], proprio=data.proprio[idx], tactile=data.tactile[idx],
+                      call=data.call[idx], label=data.label[idx], scene_id=data.scene_id[idx] + shift)
+
+    write(tmp_path / "d.npz", np.arange(len(data.label)))
+    (tmp_path / "c.json").write_text(config.model_dump_json())
+    assert train_main(["--data", str(tmp_path / "d.npz"), "--out", str(tmp_path / "w.pt"), "--config",
+                       str(tmp_path / "c.json"), "--epochs", "1", "--no-progress"]) == 0
+    meta = weights_metadata(tmp_path / "w.pt")
+    write(tmp_path / "val.npz", np.flatnonzero(np.isin(data.scene_id, meta["val_scene_ids"])))
+    write(tmp_path / "fresh.npz", np.arange(len(data.label)), shift=top)  # the same calls, as unseen scene ids
+    base = ["--weights", str(tmp_path / "w.pt"), "--data", str(tmp_path / "val.npz")]
+    with pytest.raises(SystemExit):                                  # without saying where training stopped
+        calibrate_main([*base, "--fresh-data", str(tmp_path / "fresh.npz"), "--out", str(tmp_path / "x.pt")])
+    assert "--fresh-from" in capsys.readouterr().err
+    with pytest.raises(SystemExit):                                  # scenes the training data reached
+        calibrate_main([*base, "--fresh-data", str(tmp_path / "fresh.npz"), "--fresh-from", str(top + 1),
+                        "--out", str(tmp_path / "x.pt")])
+    assert "below --fresh-from" in capsys.readouterr().err
+    assert calibrate_main([*base, "--fresh-data", str(tmp_path / "fresh.npz"), "--fresh-from", str(top),
+                           "--keep-gamma", "--out", str(tmp_path / "w2.pt")]) == 0
+    new = weights_metadata(tmp_path / "w2.pt")
+    n_val = int(np.isin(data.scene_id, meta["val_scene_ids"]).sum())
+    assert new["calibration"]["val_calls"] == n_val + len(data.label)
+    assert new["calibration_fresh_scene_ids"] == sorted(set((data.scene_id + top).tolist()))
+    assert new["calibration"]["gamma"] == pytest.approx(meta["calibration"]["gamma"])
+    assert len(new["calibration_data_files"]) == 2
