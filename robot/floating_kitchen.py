@@ -20,6 +20,7 @@ carries the floating base's full pose in the same message as the planar base's t
 
 from __future__ import annotations
 
+import functools
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -104,25 +105,28 @@ class FloatingKitchenRobot(KitchenRobot):
 
     # --- queries -------------------------------------------------------------------------------------------------
 
-    def joint_state_sample(self, arrays: bool = False) -> dict[str, Any]:
+    def joint_state_rows(self) -> tuple[float, list[str], np.ndarray, tuple[float, float, float]]:
+        """As the planar body's, the floating base's six coordinates first: the pelvis's x, y, z and roll, pitch,
+        yaw; its world linear and angular velocity; no torque or PWM."""
         body = self.sim
         d, jm = body.data, body.jmap
         a, dadr = jm.base_qadr, jm.base_dadr
         roll, pitch, yaw = body.pelvis_rpy()
-        omega_world = body.pelvis_angular_velocity_world()
         tau = body.torque_command()
-        zeros = np.zeros(6)
-        rows = (np.concatenate((d.qpos[a:a + 3], (roll, pitch, yaw), d.qpos[jm.mj_q])),
-                np.concatenate((d.qvel[dadr:dadr + 3], omega_world, d.qvel[jm.mj_v])),
-                np.concatenate((zeros, tau)), np.concatenate((zeros, tau)),
-                np.concatenate((zeros, d.ctrl[jm.mj_actuator])))
-        if not arrays:
-            rows = tuple(r.tolist() for r in rows)
-        return {
-            "sim_time_s": body.time_s, "names": [*FLOATING_BASE_JOINTS, *jm.names],
-            "position": rows[0], "velocity": rows[1], "torque_command": rows[2], "torque_filtered": rows[3],
-            "pwm": rows[4], "base_x": float(d.qpos[a]), "base_y": float(d.qpos[a + 1]), "base_yaw": yaw,
-        }
+        values = np.zeros((5, len(self._joint_names)))
+        values[0, 0:3] = d.qpos[a:a + 3]
+        values[0, 3:6] = roll, pitch, yaw
+        values[0, 6:] = d.qpos[jm.mj_q]
+        values[1, 0:3] = d.qvel[dadr:dadr + 3]
+        values[1, 3:6] = body.pelvis_angular_velocity_world()
+        values[1, 6:] = d.qvel[jm.mj_v]
+        values[2, 6:] = values[3, 6:] = tau
+        values[4, 6:] = d.ctrl[jm.mj_actuator]
+        return body.time_s, self._joint_names, values, (float(d.qpos[a]), float(d.qpos[a + 1]), yaw)
+
+    @functools.cached_property
+    def _joint_names(self) -> list[str]:
+        return [*FLOATING_BASE_JOINTS, *self.sim.jmap.names]
 
     def balance_state(self) -> dict[str, list[float]]:
         """The IMU and the foot forces, as the robot state reports them."""

@@ -11,6 +11,7 @@ which a second thread may call while a motion runs.
 from __future__ import annotations
 
 import difflib
+import functools
 import math
 import threading
 from collections.abc import Callable, Mapping
@@ -310,8 +311,11 @@ class KitchenRobot:
                           {h: sim.held[h] for h in HANDS}, _LOCATION_STATES, tuple(objects), sim.time_s)
 
     def object_poses(self) -> dict[str, list[float]]:
-        return {n: [*map(float, self.sim.object_position(n)), *map(float, self.sim.object_quat(n))]
-                for n in self.sim.object_names}
+        """Each object's [x, y, z, qw, qx, qy, qz] in the world (read at the scene rate inside the control loop)."""
+        sim = self.sim
+        ids = [sim.object_body[n] for n in sim.object_names]
+        rows = np.hstack((sim.data.xpos[ids], sim.data.xquat[ids])).tolist()
+        return dict(zip(sim.object_names, rows, strict=True))
 
     def pelvis_pose(self) -> list[float]:
         """The pelvis in the world frame: x, y, z (m) and the quaternion w, x, y, z."""
@@ -324,20 +328,34 @@ class KitchenRobot:
                     "held_by": held.get(n)} for n in self.sim.object_names}
 
     def joint_state_sample(self, arrays: bool = False) -> dict[str, Any]:
-        """The joint-state message's fields now: float lists, or with ``arrays`` float64 arrays of their own (the
-        session log's way, from inside the control loop: no Python float per number)."""
-        sim, c = self.sim, self.sim.controller
-        q = sim.pin_q()
-        v = np.zeros(sim.pmodel.nv)
-        sim.jmap.mj_to_pin_v(sim.data.qvel, v)
-        base = sim.base_pose()
-        rows = (q, v, c.tau_cmd.copy(), c.tau_filtered.copy(), c.pwm.copy()) if arrays else \
-            (q.tolist(), v.tolist(), c.tau_cmd.tolist(), c.tau_filtered.tolist(), c.pwm.tolist())
+        """The joint-state message's fields now: float lists, or with ``arrays`` float64 arrays (rows of one array
+        of their own: no Python float per number). From :meth:`joint_state_rows`."""
+        t, names, values, (bx, by, byaw) = self.joint_state_rows()
+        rows = tuple(values) if arrays else values.tolist()
         return {
-            "sim_time_s": sim.time_s, "names": list(sim.jmap.names), "position": rows[0], "velocity": rows[1],
+            "sim_time_s": t, "names": list(names), "position": rows[0], "velocity": rows[1],
             "torque_command": rows[2], "torque_filtered": rows[3], "pwm": rows[4],
-            "base_x": float(base[0]), "base_y": float(base[1]), "base_yaw": float(base[2]),
+            "base_x": bx, "base_y": by, "base_yaw": byaw,
         }
+
+    def joint_state_rows(self) -> tuple[float, list[str], np.ndarray, tuple[float, float, float]]:
+        """The joint-state message's numbers in one go (the session log's way, from inside the control loop): sim
+        time, the joint names (the same list object on every call: do not change it), a fresh ``(5, n)`` float64
+        array of position, velocity, commanded torque, filtered torque and PWM (Pinocchio's order), and the base's
+        (x, y, yaw)."""
+        sim, c = self.sim, self.sim.controller
+        jm = sim.jmap
+        names = self._joint_names
+        values = np.empty((5, len(names)))
+        jm.mj_to_pin_q(sim.data.qpos, values[0])
+        jm.mj_to_pin_v(sim.data.qvel, values[1])
+        values[2], values[3], values[4] = c.tau_cmd, c.tau_filtered, c.pwm
+        x, y, yaw = sim.data.qpos[jm.mj_q[:3]].tolist()  # sim.base_pose(), without its array
+        return sim.time_s, names, values, (x, y, yaw)
+
+    @functools.cached_property
+    def _joint_names(self) -> list[str]:
+        return list(self.sim.jmap.names)
 
     def robot_state(self) -> RobotState:
         """The joints, the base and the normal force on each hand link in contact."""

@@ -33,10 +33,10 @@ class DispatcherViews:
             if self.log is None:  # only the time is read (the queries' snapshots are the scene tick's)
                 self._sim_time_s = _float(robot.sim_time_s, self._sim_time_s)
                 return
-            sample = robot.joint_state_sample(arrays=True)
-            self._sim_time_s = _float(sample.get("sim_time_s"), self._sim_time_s)
-            # the sample as it is: the log validates and encodes it on its writer thread, not in the control loop
-            self.log.log_joint_state(sample, force=force)
+            t, names, values, base = robot.joint_state_rows()
+            self._sim_time_s = _float(t, self._sim_time_s)
+            # the numbers as they are: the log rounds and encodes them on its writer, not in the control loop
+            self.log.log_joint_rows(t, names, values, base, force=force)
         except Exception:
             self._telemetry_failed("joint state")
 

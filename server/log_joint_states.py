@@ -87,6 +87,20 @@ class JointSample:
             values = values.reshape(len(fields), 0)
         return cls(t, names, fields, values, base)
 
+    @classmethod
+    def of_rows(cls, sim_time_s: Any, names: Any, values: Any, base: Any, names_cache: list) -> JointSample | None:
+        """The fast form of ``KitchenRobot.joint_state_rows()``'s four parts, taken as they are (the array is the
+        robot's fresh one: no copy, no dict), or None where they do not fit: a name list other than the one
+        ``names_cache`` holds (the general way validates it first), an array that is not ``(5, len(names))``
+        float64, a time or base coordinate that is not a float."""
+        if (names_cache and names is names_cache[0] and type(values) is np.ndarray and values.dtype == _F64
+                and values.shape == (len(_ROUNDED_ARRAYS), len(names)) and (type(sim_time_s) is float or sim_time_s is None)
+                and type(base) is tuple and len(base) == 3):
+            bx, by, byaw = base
+            if type(bx) is float and type(by) is float and type(byaw) is float:
+                return cls(sim_time_s, names, _ROUNDED_ARRAYS, values, base)
+        return None
+
     @staticmethod
     def prepare(samples: list[JointSample], idle_velocity: float | None = None) -> None:
         """Round a batch of samples, and say whether each is still (every velocity under ``idle_velocity``), in
@@ -151,7 +165,8 @@ class JointSample:
 
 
 _SAMPLE_KEYS = frozenset({"sim_time_s", "names", *_ROUNDED_ARRAYS, "base_x", "base_y", "base_yaw"})
-_LIST, _ARRAY = {list}, {np.ndarray}  # a sample's five rows: all float lists, or all the robot's arrays
+_LIST, _ARRAY = {list}, {np.ndarray}
+_F64 = np.dtype(np.float64)  # a sample's five rows: all float lists, or all the robot's arrays
 _EMPTY: list = []
 _SCALE = 10.0 ** PERIODIC_DECIMALS
 

@@ -42,6 +42,7 @@ from ctm_mcp.server.log_encoding import (
     image_messages,
     pose_transform,
 )
+from ctm_mcp.server.log_joint_states import _ROUNDED_ARRAYS
 from ctm_mcp.server.log_parts import PartWriter, _open_unique
 from ctm_mcp.server.log_queue import (
     _F_FLUSH,
@@ -279,6 +280,22 @@ class SessionLog(LogQueue, PartWriter, Decimation):
             except Exception:  # pragma: no cover - JointSample.of raises nothing; a log call never raises
                 pass
         self._put(_K_MSG, S.TOPIC_JOINT_STATES, msg, (_F_KEEP | _F_FORCE) if force else 0)
+
+    def log_joint_rows(self, sim_time_s: float | None, names: list[str], values: np.ndarray,
+                       base: tuple[float, float, float], *, force: bool = False) -> None:
+        """:meth:`log_joint_state` of ``KitchenRobot.joint_state_rows()``'s parts, the dispatcher's way from inside
+        the control loop: kept as they are (:meth:`JointSample.of_rows`; do not change the array after the call).
+        What does not fit goes the general way, as the mapping of the message's fields."""
+        sample = JointSample.of_rows(sim_time_s, names, values, base, self._producer_names)
+        if sample is not None:
+            self._put(_K_MSG, S.TOPIC_JOINT_STATES, sample, (_F_KEEP | _F_FORCE) if force else 0)
+            return
+        try:
+            msg: Any = {"sim_time_s": sim_time_s, "names": names, **dict(zip(_ROUNDED_ARRAYS, values, strict=True)),
+                        "base_x": base[0], "base_y": base[1], "base_yaw": base[2]}
+        except Exception:  # not rows at all: the writer validates it, and writes its error record
+            msg = {"sim_time_s": sim_time_s, "names": names, "position": values}
+        self.log_joint_state(msg, force=force)
 
     def log_objects(
         self,

@@ -101,6 +101,41 @@ def test_what_does_not_fit_the_fast_path_is_left_to_the_writer():
         assert JointSample.of(s, []) is None, s
 
 
+def test_joint_rows_log_what_the_sample_logs_and_what_does_not_fit_goes_the_general_way(tmp_path: Path):
+    """``log_joint_rows`` (the robot's ``joint_state_rows()``, the dispatcher's way): the same messages as the
+    sample mapping; a name list the log has not validated, a wrong shape, an int time or an odd base go the general
+    way (validated on the writer: names made strings as ``JointStateMsg`` makes them), and rows that are not rows
+    are an error record, not a crash."""
+    rng = np.random.default_rng(4)
+    samples = [_sample(rng, 0.01 * i) for i in range(6)]
+    names = list(NAMES)
+
+    def rows(s: dict) -> tuple:
+        return (s["sim_time_s"], names, np.array([s[k] for k in FIELDS]), (s["base_x"], s["base_y"], s["base_yaw"]))
+
+    cache = [names]
+    assert JointSample.of_rows(*rows(samples[0]), cache) is not None
+    assert JointSample.of_rows(*rows(samples[0]), [list(NAMES)]) is None      # an equal list, not the validated one
+    t, n, v, b = rows(samples[0])
+    for odd in ((t, n, v[:4], b), (t, n, v.astype(np.float32), b), (1, n, v, b), (t, n, v, (1, 2.0, 3.0)),
+                (t, n, v, [b[0], b[1], b[2]])):
+        assert JointSample.of_rows(*odd, cache) is None
+    a = SessionLog.open(tmp_path / "a", {}, register_atexit=False)
+    r = SessionLog.open(tmp_path / "r", {}, register_atexit=False)
+    for i, s in enumerate(samples):
+        a.log_joint_state(dict(s), force=i == 5)
+        r.log_joint_rows(*rows(s), force=i == 5)
+    r.log_joint_rows(0.07, ["a", 3], np.zeros((5, 2)), (0.0, 0.0, 0.0))       # validated: the names as strings
+    r.log_joint_rows(0.08, names, "not rows", (0.0, 0.0, 0.0))
+    a.close()
+    r.close()
+    got, want = _messages(r.path)[S.TOPIC_JOINT_STATES], _messages(a.path)[S.TOPIC_JOINT_STATES]
+    strip = lambda m: {k: v for k, v in m.items() if k != "timestamp"}  # noqa: E731
+    assert [strip(m) for m in got[:6]] == [strip(m) for m in want]
+    assert got[6]["names"] == ["a", "3"] and got[6]["position"] == [0.0, 0.0]
+    assert len(got) == 8 and r.errors == 1 and r.dropped == 0
+
+
 def test_joint_states_logged_as_samples_read_back_as_messages(tmp_path: Path):
     """Periodic samples rounded to 1e-6 exactly as round(), forced ones bit for bit, the ones that do not fit
     through JointStateMsg, still ones decimated as before (idle_hz)."""
