@@ -2,7 +2,7 @@
 
 A :class:`MotionTool` has
 
-* its names: the tool (the vocabulary's), the skill it runs, its argument model (``schemas/tools.py``), the argument
+* its names: the tool (the vocabulary's), the skill it runs, its argument model (``schemas/tool_args.py``), the argument
   that names what it acts on (its *subject*) and the kinds of names that argument takes, its *effect* on the world
   (move the base, pick up, put down), its MCP title and description;
 * :meth:`~MotionTool.bind`: the arguments validated against the world, once, into a typed :class:`MotionCall`
@@ -18,7 +18,7 @@ A :class:`MotionTool` has
 
 The dispatcher, the sensors, the re-run of a log, the data generator and the symbolic executor go through the
 registry (:data:`ctm_mcp.robot.tools.REGISTRY`). Adding a motion tool: its name in the vocabulary
-(``MotionToolName``), its argument model in ``schemas/tools.py``, one file here and one line in the registry.
+(``MotionToolName``), its argument model in ``schemas/tool_args.py``, one file here and one line in the registry.
 
 Modules here import nothing heavy at import time (no MuJoCo, no Pinocchio): the evaluation reads the tools without a
 simulation; what runs on one is imported when it runs.
