@@ -232,17 +232,18 @@ def out_of_fold_ece(p_success: np.ndarray, success: np.ndarray, scene_id: np.nda
 
 def calibrate_on(model: ContinuousThoughtMachine, data: GateDataset, index: np.ndarray,
                  max_success_refused: float | None = MAX_SUCCESS_REFUSED,
-                 families: tuple[str, ...] = SUCCESS_MAPS) -> dict[str, float | None]:
+                 families: tuple[str, ...] = SUCCESS_MAPS,
+                 temperature: float | None = None) -> dict[str, float | None]:
     """Fit the output temperature on ``data[index]`` (the validation scenes) in session mode, then the map of
     P(success) of the family (of ``families``) with the least out-of-fold ECE over those scenes, refitted on all of
-    them, and set both in the model; unless ``max_success_refused`` is None, choose γ there (:func:`choose_gamma`)
+    them (``temperature``: keep that T instead of fitting one), and set both in the model; unless ``max_success_refused`` is None, choose γ there (:func:`choose_gamma`)
     and set it in the model's config. Returns T, the map's family and knots, the validation NLL and ECE of
     P(success) before and after, each family's out-of-fold ECE, and what the gate refuses there at the chosen γ."""
     model.set_calibration()
     verdicts = gate_verdicts(CTMGate(model), data, index, mode="session")
     probs = np.array([[v.probabilities[o] for o in OUTCOMES] for v in verdicts], dtype=np.float64)
     y = data.label[index].astype(np.int64)
-    t = fit_temperature(probs, y)
+    t = fit_temperature(probs, y) if temperature is None else float(temperature)
     log_p = np.log(np.clip(probs, 1e-12, 1.0))
     scaled = np.exp(scaled_log_probs(log_p, t))
     success = y == SUCCESS
@@ -303,6 +304,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True, help="weights file to write (may be --weights)")
     p.add_argument("--max-success-refused", type=float, default=MAX_SUCCESS_REFUSED, metavar="F")
     p.add_argument("--keep-gamma", action="store_true", help="keep the file's γ")
+    p.add_argument("--keep-temperature", action="store_true",
+                   help="keep the file's T and fit only the map of P(success): the order of P(success) over calls "
+                        "(its AUROC) stays exactly the file's (a new T can reorder calls with three outcomes)")
     p.add_argument("--families", default=",".join(SUCCESS_MAPS),
                    help=f"maps of P(success) to choose among (default {','.join(SUCCESS_MAPS)})")
     p.add_argument("--threads", type=int, default=1)
@@ -337,8 +341,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ctm-mcp-calibrate: note: {len(missing)} validation scenes have no calls in --data "
               f"(a scene without a feasible call has none): {missing[:10]}", file=sys.stderr)
     previous = metadata.get("calibration") or {}
+    kept_t = float(model.output_temperature) if args.keep_temperature else None
     result = calibrate_on(model, data, np.arange(len(data.label)),
-                          None if args.keep_gamma else args.max_success_refused, families)
+                          None if args.keep_gamma else args.max_success_refused, families, kept_t)
+    result["temperature_kept"] = kept_t is not None
     if "val_nll_before" in previous and not fresh_ids:
         same = abs(previous["val_nll_before"] - result["val_nll_before"]) < 1e-6
         print(f"ctm-mcp-calibrate: the uncalibrated validation NLL is {result['val_nll_before']:.6f}; the file's "

@@ -208,6 +208,7 @@ def copy_stateless_rows(path: Path, rows: list[Row], test_sha: str, n_bootstrap:
         before = set(old_keys[: old_keys.index(row.key)])
         at = max((i + 1 for i, r in enumerate(merged) if r.key in before), default=0)
         merged.insert(at, row)
+    notes[:] = [n for n in notes if not n.startswith("no training files")]  # the row is there, copied
     notes.append(f"row(s) {', '.join(r.key for r in copied)} copied from {path} (the same test file, bootstrap and "
                  "full-CTM AUROC): they read nothing of the CTM")
     return merged, mlp_report if mlp_report is not None else old.mlp

@@ -318,6 +318,8 @@ def test_gate_table_cli_end_to_end(make_config, make_dataset, tmp_path, capsys) 
     again = {r["key"]: r for r in json.loads((tmp_path / "recal" / "gate_table.json").read_text())["rows"]}
     assert again["call_mlp"] == rows["call_mlp"] and again["full"]["auroc"] == rows["full"]["auroc"]
     assert list(again)[:2] == ["symbolic", "call_mlp"]
+    notes = json.loads((tmp_path / "recal" / "gate_table.json").read_text())["notes"]
+    assert any("copied from" in n for n in notes) and not any("has no row" in n for n in notes)
     # a different network ranks the calls otherwise: its table takes no rows from this one
     other = ContinuousThoughtMachine(config)
     save_weights(other, tmp_path / "other.pt", {"val_scene_ids": [], "train_settings": {}})

@@ -244,10 +244,12 @@ def test_ctm_mcp_calibrate_takes_fresh_scenes_past_the_training_data_and_no_othe
                         "--out", str(tmp_path / "x.pt")])
     assert "below --fresh-from" in capsys.readouterr().err
     assert calibrate_main([*base, "--fresh-data", str(tmp_path / "fresh.npz"), "--fresh-from", str(top),
-                           "--keep-gamma", "--out", str(tmp_path / "w2.pt")]) == 0
+                           "--keep-gamma", "--keep-temperature", "--out", str(tmp_path / "w2.pt")]) == 0
     new = weights_metadata(tmp_path / "w2.pt")
     n_val = int(np.isin(data.scene_id, meta["val_scene_ids"]).sum())
     assert new["calibration"]["val_calls"] == n_val + len(data.label)
     assert new["calibration_fresh_scene_ids"] == sorted(set((data.scene_id + top).tolist()))
     assert new["calibration"]["gamma"] == pytest.approx(meta["calibration"]["gamma"])
     assert len(new["calibration_data_files"]) == 2
+    assert new["calibration"]["temperature"] == pytest.approx(meta["calibration"]["temperature"], rel=1e-6)
+    assert new["calibration"]["temperature_kept"] is True
