@@ -2,7 +2,7 @@
 
     python bench/bench_robot.py [--repeats 3] [--solver daqp-direct|daqp|proxqp] [--no-log-figure]
                                 [--log-cpus one|all|both] [--log-writer process|thread|both]
-                                [--base planar|floating]
+                                [--base planar|floating] [--joint-state-hz HZ]
 
 Prints the simulated and wall time of each skill, the real-time factor of the whole sequence (best of the
 repeats), and the mean time per control step spent in MuJoCo's step, in Pinocchio, in the arm QP (per solve and
@@ -81,13 +81,15 @@ def run_once(solver: str) -> dict:
     }
 
 
-def run_session(log_dir: Path | None, base: str = "planar", writer: str = "process") -> dict:
+def run_session(log_dir: Path | None, base: str = "planar", writer: str = "process",
+                joint_state_hz: float = 100.0) -> dict:
     """The sequence through a ``RobotSession`` (what the server runs): each skill a call on the robot thread, the
     telemetry observers installed; the MCAP session log written to ``log_dir`` (None: no log). The wall time is the
     motions' (the log is closed, and its tail flushed, after the clock stops)."""
     from ctm_mcp.server.session import RobotSession
 
     session = RobotSession.open(scene="coke on table, pepsi on table", seed=0, base=base, log_dir=log_dir,
+                                joint_state_hz=joint_state_hz,
                                 log_options={"idle_hz": 5.0,    # the server's default --log-idle-hz
                                              "writer": writer})
     try:
@@ -111,7 +113,8 @@ def run_session(log_dir: Path | None, base: str = "planar", writer: str = "proce
 
 
 def log_on_off(repeats: int, one_cpu: bool = True, base: str = "planar",
-               writers: tuple[str, ...] = ("process", "thread")) -> tuple[dict, dict[str, dict]]:
+               writers: tuple[str, ...] = ("process", "thread"),
+               joint_state_hz: float = 100.0) -> tuple[dict, dict[str, dict]]:
     """Best of ``repeats`` each, the log off and on with each of ``writers`` (the server's default, a writer
     process, and a writer thread in this process), interleaved (so that a slow stretch of the machine hits all of
     them); pinned to one CPU unless ``one_cpu`` is false (a writer process inherits the pinning: it then shares the
@@ -126,8 +129,8 @@ def log_on_off(repeats: int, one_cpu: bool = True, base: str = "planar",
             keys = ["off", *writers]
             for i in range(repeats):
                 for key in keys[i % len(keys):] + keys[:i % len(keys)]:  # each repeat in another order
-                    runs[key].append(run_session(None, base) if key == "off"
-                                     else run_session(Path(tmp) / f"run{i}-{key}", base, key))
+                    runs[key].append(run_session(None, base, joint_state_hz=joint_state_hz) if key == "off"
+                                     else run_session(Path(tmp) / f"run{i}-{key}", base, key, joint_state_hz))
     finally:
         os.sched_setaffinity(0, cpus)
     best = {}
@@ -173,6 +176,8 @@ def main() -> None:
     parser.add_argument("--log-writer", choices=("process", "thread", "both"), default="both",
                         help="the session log's writer to compare against no log (default both)")
     parser.add_argument("--base", choices=("planar", "floating"), default="planar", help="the robot's body")
+    parser.add_argument("--joint-state-hz", type=float, default=100.0, metavar="HZ",
+                        help="the joint-state rate of the session runs (the server's --joint-state-hz; default 100)")
     args = parser.parse_args()
     if args.base == "floating":
         floating_main(args)
@@ -223,9 +228,11 @@ def log_figure(args: argparse.Namespace) -> None:
         return
     writers = ("process", "thread") if args.log_writer == "both" else (args.log_writer,)
     for one_cpu in ((True, False) if args.log_cpus == "both" else (args.log_cpus == "one",)):
-        off, on = log_on_off(args.repeats, one_cpu=one_cpu, base=args.base, writers=writers)
+        off, on = log_on_off(args.repeats, one_cpu=one_cpu, base=args.base, writers=writers,
+                             joint_state_hz=args.joint_state_hz)
         cpus = "one CPU" if one_cpu else f"{len(os.sched_getaffinity(0))} CPUs"
-        print(f"\nthrough a RobotSession (robot thread, telemetry observers), {cpus}, best of {args.repeats}:")
+        print(f"\nthrough a RobotSession (robot thread, telemetry observers; joint states at "
+              f"{args.joint_state_hz:g} Hz), {cpus}, best of {args.repeats}:")
         print(f"  {'MCAP log':<16} {'sim s':>7} {'wall s':>7} {'× real time':>11} {'log MB':>7} {'share of wall':>13}")
         rows = [("off", off)] + [(f"on, {w} writer", r) for w, r in on.items()]
         for label, r in rows:
