@@ -130,8 +130,8 @@ def test_train_cli(config, make_dataset, tmp_path, capsys) -> None:
                      str(tmp_path / "c.json"), "--epochs", "1", "--no-progress", "--test-fraction", "0.2",
                      "--set", "gamma=0.5", "--keep-gamma"])
     assert rc == 0 and (tmp_path / "w2_heldout.json").is_file()
-    assert load_weights(tmp_path / "w2.pt").config.gamma == 0.5 and "gamma" not in weights_metadata(
-        tmp_path / "w2.pt")["calibration"]
+    kept = weights_metadata(tmp_path / "w2.pt")["calibration"]
+    assert load_weights(tmp_path / "w2.pt").config.gamma == 0.5 == kept["gamma"] and "gamma_before" not in kept
 
 
 def test_the_best_validation_epoch_is_kept(config, make_dataset) -> None:
