@@ -20,7 +20,6 @@ carries the floating base's full pose in the same message as the planar base's t
 
 from __future__ import annotations
 
-import functools
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -124,9 +123,9 @@ class FloatingKitchenRobot(KitchenRobot):
         values[4, 6:] = d.ctrl[jm.mj_actuator]
         return body.time_s, self._joint_names, values, (float(d.qpos[a]), float(d.qpos[a + 1]), yaw)
 
-    @functools.cached_property
-    def _joint_names(self) -> list[str]:
-        return [*FLOATING_BASE_JOINTS, *self.sim.jmap.names]
+    @staticmethod
+    def _joint_names_of(jm: Any) -> list[str]:
+        return [*FLOATING_BASE_JOINTS, *jm.names]
 
     def balance_state(self) -> dict[str, list[float]]:
         """The IMU and the foot forces, as the robot state reports them."""

@@ -11,7 +11,6 @@ which a second thread may call while a motion runs.
 from __future__ import annotations
 
 import difflib
-import functools
 import math
 import threading
 from collections.abc import Callable, Mapping
@@ -353,9 +352,18 @@ class KitchenRobot:
         x, y, yaw = sim.data.qpos[jm.mj_q[:3]].tolist()  # sim.base_pose(), without its array
         return sim.time_s, names, values, (x, y, yaw)
 
-    @functools.cached_property
+    @property
     def _joint_names(self) -> list[str]:
-        return list(self.sim.jmap.names)
+        """The joint-state message's names, one list per joint map (a reset's new simulation brings its own)."""
+        jm = self.sim.jmap
+        cached = self.__dict__.get("_names_of")
+        if cached is None or cached[0] is not jm:
+            cached = self.__dict__["_names_of"] = (jm, self._joint_names_of(jm))
+        return cached[1]
+
+    @staticmethod
+    def _joint_names_of(jm: Any) -> list[str]:
+        return list(jm.names)
 
     def robot_state(self) -> RobotState:
         """The joints, the base and the normal force on each hand link in contact."""

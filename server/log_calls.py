@@ -75,6 +75,9 @@ class LogCalls:
         the control loop: kept as they are (:meth:`JointSample.of_rows`; do not change the array after the call).
         What does not fit goes the general way, as the mapping of the message's fields."""
         sample = JointSample.of_rows(sim_time_s, names, values, base, self._producer_names)
+        if sample is None and self._producer_names and type(names) is list and names == self._producer_names[0]:
+            self._producer_names = [names]  # the same names in a new list (a new robot): validated, kept from now
+            sample = JointSample.of_rows(sim_time_s, names, values, base, self._producer_names)
         if sample is not None:
             self._put(_K_MSG, S.TOPIC_JOINT_STATES, sample, (_F_KEEP | _F_FORCE) if force else 0)
             return

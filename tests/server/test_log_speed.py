@@ -125,6 +125,9 @@ def test_joint_rows_log_what_the_sample_logs_and_what_does_not_fit_goes_the_gene
     for i, s in enumerate(samples):
         a.log_joint_state(dict(s), force=i == 5)
         r.log_joint_rows(*rows(s), force=i == 5)
+    again = list(NAMES)                                                       # a new robot: an equal new list
+    r.log_joint_rows(*rows(samples[5])[:1], again, *rows(samples[5])[2:])
+    assert r._producer_names[0] is again                                      # taken as the validated one
     r.log_joint_rows(0.07, ["a", 3], np.zeros((5, 2)), (0.0, 0.0, 0.0))       # validated: the names as strings
     r.log_joint_rows(0.08, names, "not rows", (0.0, 0.0, 0.0))
     a.close()
@@ -132,8 +135,9 @@ def test_joint_rows_log_what_the_sample_logs_and_what_does_not_fit_goes_the_gene
     got, want = _messages(r.path)[S.TOPIC_JOINT_STATES], _messages(a.path)[S.TOPIC_JOINT_STATES]
     strip = lambda m: {k: v for k, v in m.items() if k != "timestamp"}  # noqa: E731
     assert [strip(m) for m in got[:6]] == [strip(m) for m in want]
-    assert got[6]["names"] == ["a", "3"] and got[6]["position"] == [0.0, 0.0]
-    assert len(got) == 8 and r.errors == 1 and r.dropped == 0
+    assert got[6]["sim_time_s"] == samples[5]["sim_time_s"] and got[6]["names"] == NAMES
+    assert got[7]["names"] == ["a", "3"] and got[7]["position"] == [0.0, 0.0]
+    assert len(got) == 9 and r.errors == 1 and r.dropped == 0
 
 
 def test_joint_states_logged_as_samples_read_back_as_messages(tmp_path: Path):
