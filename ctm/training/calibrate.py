@@ -19,7 +19,8 @@ read (``runtime.py`` calibrates only the reported probabilities), so the gate re
 before; g being strictly increasing, the order of P(success) over calls (its AUROC) is T's. What changes is how far
 P(success), the SayCan planner's "can" and ``assess``'s answer can be taken at their word. The held-out test set is
 never read here: T and g are model choices, made on validation like the epoch. ``ctm-mcp-calibrate`` (:func:`main`)
-refits both on a trained file's own validation scenes, generated again.
+refits both on a trained file's own validation scenes, generated again, and on fresh scenes past the training data
+if given (``--fresh-data``: an isotonic map wants more calls than a validation split holds).
 
 The policy's γ is chosen there too (:func:`choose_gamma`): the largest γ at which the gate refuses at most a given
 share of the validation calls that succeed (default 4 %, under the thinking-layer issue's 5 % with room for the
@@ -236,8 +237,8 @@ def calibrate_on(model: ContinuousThoughtMachine, data: GateDataset, index: np.n
                  temperature: float | None = None) -> dict[str, float | None]:
     """Fit the output temperature on ``data[index]`` (the validation scenes) in session mode, then the map of
     P(success) of the family (of ``families``) with the least out-of-fold ECE over those scenes, refitted on all of
-    them (``temperature``: keep that T instead of fitting one), and set both in the model; unless ``max_success_refused`` is None, choose γ there (:func:`choose_gamma`)
-    and set it in the model's config. Returns T, the map's family and knots, the validation NLL and ECE of
+    them (``temperature``: keep that T instead of fitting one), and set both in the model; unless
+    ``max_success_refused`` is None, choose γ there (:func:`choose_gamma`) and set it in the model's config. Returns T, the map's family and knots, the validation NLL and ECE of
     P(success) before and after, each family's out-of-fold ECE, and what the gate refuses there at the chosen γ."""
     model.set_calibration()
     verdicts = gate_verdicts(CTMGate(model), data, index, mode="session")
