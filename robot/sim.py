@@ -2,7 +2,8 @@
 
 One control step = controller → ``mj_step`` (2 ms) → monitors. The monitors turn what MuJoCo reports into named
 exceptions that unwind the running skill: a stop request, an unsafe contact, sustained torque saturation, or a
-diverging physics (NaN, MuJoCo's instability warnings), after which the last good snapshot is restored.
+diverging physics (NaN, MuJoCo's instability warnings), after which the last good snapshot is restored. The contact
+rules are :mod:`~ctm_mcp.robot.contact_monitor`'s (a base of :class:`Simulation`).
 """
 
 from __future__ import annotations
