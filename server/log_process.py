@@ -43,6 +43,9 @@ from ctm_mcp.server.log_writer import SessionLog
 _log = logging.getLogger("ctm_mcp.server.mcap_log")
 
 _LEN = struct.Struct("<Q")
+#: The counters the writer process keeps (its part writer's and its decimation's) and this process reads: each answer
+#: carries them all, under their attribute names, and sets them here.
+_MIRRORED = ("_counts", "_decimated", "_suppressed", "_telemetry_stopped")
 _PROTOCOL = pickle.HIGHEST_PROTOCOL
 #: Seconds the writer process is given to finalise the file after the close.
 FINALISE_TIMEOUT_S = 10.0
@@ -211,13 +214,11 @@ class ProcessSessionLog(SessionLog):
         return out
 
     def _apply(self, reply: Mapping[str, Any]) -> None:
-        self._counts = dict(reply["counts"])
+        for name in _MIRRORED:  # the writer's own counters, as its answer has them
+            setattr(self, name, reply[name])
         self._child_errors = int(reply["errors"])
         if reply.get("last_error"):
             self.last_error = reply["last_error"]
-        self._decimated = int(reply["decimated"])
-        self._suppressed = int(reply["suppressed"])
-        self._telemetry_stopped = bool(reply["telemetry_stopped"])
         self._paths = [Path(p) for p in reply["paths"]]
         self._path = self._paths[-1]
         self._bytes = int(reply["bytes"])
@@ -306,10 +307,9 @@ def main() -> int:
         closing = log._handle_batch(items)
         if closing:
             log._finish_writing()
-        reply = {"counts": log._counts, "errors": log._errors - parent_errors,
+        reply = {**{name: getattr(log, name) for name in _MIRRORED}, "errors": log._errors - parent_errors,
                  "last_error": log.last_error if log.last_error != last_error else None,
-                 "decimated": log._decimated, "suppressed": log._suppressed,
-                 "telemetry_stopped": log._telemetry_stopped, "paths": [str(p) for p in log._paths],
+                 "paths": [str(p) for p in log._paths],
                  "bytes": log._bytes_done + (0 if closing else log._stream.pos), "sinks": written if want_sinks else None}
         try:
             _send(out, reply)
