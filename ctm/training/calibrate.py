@@ -298,10 +298,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", type=Path, nargs="+", required=True,
                    help="dataset .npz files holding the weights' validation scenes (and no other)")
     p.add_argument("--fresh-data", type=Path, nargs="+", default=[], metavar="NPZ",
-                   help="more calibration calls, from scenes that neither training nor testing saw: each scene id "
-                        "must be at least --fresh-from (and no validation scene)")
+                   help="more calibration calls, from scenes that neither training nor testing saw: no training or "
+                        "validation scene of the weights (a file that records no training scenes needs --fresh-from)")
     p.add_argument("--fresh-from", type=int, default=None, metavar="ID",
-                   help="the first scene id past the training data (the training parts covered the scenes below it)")
+                   help="for weights that record no training scenes: the first scene id past the training data (the "
+                        "training parts covered the scenes below it)")
     p.add_argument("--out", type=Path, required=True, help="weights file to write (may be --weights)")
     p.add_argument("--max-success-refused", type=float, default=MAX_SUCCESS_REFUSED, metavar="F")
     p.add_argument("--keep-gamma", action="store_true", help="keep the file's γ")
@@ -329,13 +330,16 @@ def main(argv: list[str] | None = None) -> int:
                 "calibrating on training or test scenes is not allowed")
     fresh_ids: list[int] = []
     if args.fresh_data:
-        if args.fresh_from is None:
-            p.error("--fresh-data needs --fresh-from: the first scene id the training data did not reach")
+        train_ids = set(int(i) for i in metadata.get("train_scene_ids") or [])
+        if not train_ids and args.fresh_from is None:
+            p.error(f"{args.weights} records no training scenes: --fresh-data needs --fresh-from, the first scene "
+                    "id the training data did not reach")
         fresh = GateDataset.load_many(args.fresh_data, model.config)
         fresh_ids = sorted(set(int(i) for i in np.unique(fresh.scene_id)))
-        bad = [i for i in fresh_ids if i < args.fresh_from or i in val_ids]
+        bad = [i for i in fresh_ids if i in train_ids or i in val_ids
+               or (args.fresh_from is not None and i < args.fresh_from)]
         if bad:
-            p.error(f"--fresh-data holds scenes below --fresh-from {args.fresh_from} or validation scenes: {bad[:10]}")
+            p.error(f"--fresh-data holds training or validation scenes (or scenes below --fresh-from): {bad[:10]}")
         data = GateDataset.load_many([*args.data, *args.fresh_data], model.config)
     missing = sorted(val_ids - present)
     if missing:

@@ -108,6 +108,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                              progress=not args.no_progress)
     metadata = {"data_files": [str(p) for p in data_paths],
                 "data_file_sha256": [file_sha256(p) for p in data_paths],
+                "train_scene_ids": scenes(train_idx),  # what ctm-mcp-calibrate --fresh-data must not hold
                 "val_scene_ids": scenes(val_idx), "val_fraction": args.val_fraction,
                 "split_seed": args.split_seed, "test_fraction": args.test_fraction}
     if len(test_idx):

@@ -235,15 +235,31 @@ def test_ctm_mcp_calibrate_takes_fresh_scenes_past_the_training_data_and_no_othe
     meta = weights_metadata(tmp_path / "w.pt")
     write(tmp_path / "val.npz", np.flatnonzero(np.isin(data.scene_id, meta["val_scene_ids"])))
     write(tmp_path / "fresh.npz", np.arange(len(data.label)), shift=top)  # the same calls, as unseen scene ids
+    train_only = np.flatnonzero(np.isin(data.scene_id, meta["train_scene_ids"]))
+    write(tmp_path / "trained.npz", train_only)
+    assert meta["train_scene_ids"] and not set(meta["train_scene_ids"]) & set(meta["val_scene_ids"])
     base = ["--weights", str(tmp_path / "w.pt"), "--data", str(tmp_path / "val.npz")]
-    with pytest.raises(SystemExit):                                  # without saying where training stopped
-        calibrate_main([*base, "--fresh-data", str(tmp_path / "fresh.npz"), "--out", str(tmp_path / "x.pt")])
+    with pytest.raises(SystemExit):                                  # scenes the network was trained on
+        calibrate_main([*base, "--fresh-data", str(tmp_path / "trained.npz"), "--out", str(tmp_path / "x.pt")])
+    assert "training or validation scenes" in capsys.readouterr().err
+    # a file that does not record its training scenes (the shipped one) needs to be told where they stopped
+    from ctm_mcp.ctm import load_weights, save_weights
+    from ctm_mcp.ctm.weights import read_weights_file
+
+    old_meta = {k: v for k, v in (read_weights_file(tmp_path / "w.pt").get("metadata") or {}).items()
+                if k != "train_scene_ids"}
+    save_weights(load_weights(tmp_path / "w.pt"), tmp_path / "old.pt", old_meta)
+    old = ["--weights", str(tmp_path / "old.pt"), "--data", str(tmp_path / "val.npz")]
+    with pytest.raises(SystemExit):
+        calibrate_main([*old, "--fresh-data", str(tmp_path / "fresh.npz"), "--out", str(tmp_path / "x.pt")])
     assert "--fresh-from" in capsys.readouterr().err
-    with pytest.raises(SystemExit):                                  # scenes the training data reached
-        calibrate_main([*base, "--fresh-data", str(tmp_path / "fresh.npz"), "--fresh-from", str(top + 1),
+    with pytest.raises(SystemExit):
+        calibrate_main([*old, "--fresh-data", str(tmp_path / "fresh.npz"), "--fresh-from", str(top + 1),
                         "--out", str(tmp_path / "x.pt")])
     assert "below --fresh-from" in capsys.readouterr().err
-    assert calibrate_main([*base, "--fresh-data", str(tmp_path / "fresh.npz"), "--fresh-from", str(top),
+    assert calibrate_main([*old, "--fresh-data", str(tmp_path / "fresh.npz"), "--fresh-from", str(top),
+                           "--keep-gamma", "--keep-temperature", "--out", str(tmp_path / "x.pt")]) == 0
+    assert calibrate_main([*base, "--fresh-data", str(tmp_path / "fresh.npz"),
                            "--keep-gamma", "--keep-temperature", "--out", str(tmp_path / "w2.pt")]) == 0
     new = weights_metadata(tmp_path / "w2.pt")
     n_val = int(np.isin(data.scene_id, meta["val_scene_ids"]).sum())
