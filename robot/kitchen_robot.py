@@ -326,11 +326,11 @@ class KitchenRobot:
         return {n: {"kind": self.sim.scene.objects[n].kind.name, "location": object_location(self.sim, n),
                     "held_by": held.get(n)} for n in self.sim.object_names}
 
-    def joint_state_sample(self, arrays: bool = False) -> dict[str, Any]:
-        """The joint-state message's fields now: float lists, or with ``arrays`` float64 arrays (rows of one array
-        of their own: no Python float per number). From :meth:`joint_state_rows`."""
+    def joint_state_sample(self) -> dict[str, Any]:
+        """The joint-state message's fields now, as float lists (from :meth:`joint_state_rows`, the session log's
+        way)."""
         t, names, values, (bx, by, byaw) = self.joint_state_rows()
-        rows = tuple(values) if arrays else values.tolist()
+        rows = values.tolist()
         return {
             "sim_time_s": t, "names": list(names), "position": rows[0], "velocity": rows[1],
             "torque_command": rows[2], "torque_filtered": rows[3], "pwm": rows[4],

@@ -310,7 +310,7 @@ def _tool_handlers(d: Dispatcher) -> dict[str, Any]:
 
     async def query_scene(args: T.QuerySceneArgs, ctx: Context) -> CallToolResult:
         return await guarded(T.TOOL_QUERY_SCENE, lambda: answer(T.TOOL_QUERY_SCENE, scene_answer, d.scene_view,
-                                                                   d._scene_report))
+                                                                   d.scene_report))
 
     def motion(tool: MotionTool) -> Any:
         async def handler(args: BaseModel, ctx: Context) -> CallToolResult:
@@ -333,7 +333,7 @@ def _tool_handlers(d: Dispatcher) -> dict[str, Any]:
 
     async def get_robot_state(args: T.RobotStateArgs, ctx: Context) -> CallToolResult:
         return await guarded(T.TOOL_GET_ROBOT_STATE, lambda: answer(T.TOOL_GET_ROBOT_STATE, state_answer,
-                                                                       d.robot_state_view, d._robot_state_report))
+                                                                       d.robot_state_view, d.robot_state_report))
 
     async def assess(args: T.AssessArgs, ctx: Context) -> CallToolResult:
         async def run() -> CallToolResult:

@@ -76,10 +76,10 @@ class DispatcherViews:
     # ------------------------------------------------------------------------------------------- queries
 
     async def query_scene(self) -> T.SceneReport:
-        return self._scene_report(*await self.scene_view())
+        return self.scene_report(*await self.scene_view())
 
     async def robot_state(self) -> T.RobotStateReport:
-        return self._robot_state_report(*await self.robot_state_view())
+        return self.robot_state_report(*await self.robot_state_view())
 
     async def scene_view(self) -> tuple[SceneState | None, bool]:
         """The scene a ``query_scene`` answers from, and whether it is stale (the last snapshot of a motion)."""
@@ -111,7 +111,7 @@ class DispatcherViews:
             holding=T.Holding(**scene.holding), estop_latched=self.estop_latched, busy=self._running,
         )
 
-    def _scene_report(self, scene: SceneState | None, stale: bool) -> T.SceneReport:
+    def scene_report(self, scene: SceneState | None, stale: bool) -> T.SceneReport:
         # A stale answer's time is the latest the control loop has reported, a fresh one's the read's own.
         sim_time_s = self._sim_time_s if stale or scene is None else _float(scene.sim_time_s, self._sim_time_s)
         return T.SceneReport(
@@ -124,7 +124,7 @@ class DispatcherViews:
             scene=self._scene_text or "", seed=int(self._seed or 0), sim_time_s=sim_time_s, stale=stale,
         )
 
-    def _robot_state_report(self, state: RobotState | None, stale: bool) -> T.RobotStateReport:
+    def robot_state_report(self, state: RobotState | None, stale: bool) -> T.RobotStateReport:
         if state is None:  # before the first snapshot
             return T.RobotStateReport(sim_time_s=self._sim_time_s, joint_names=[], position=[], velocity=[],
                                       torque_command=[], torque_filtered=[], pwm=[],

@@ -46,8 +46,8 @@ class LogCalls:
         """One joint state on ``/robot/joint_states``. The caller picks the rate (>= 50 Hz of sim time in motion).
 
         ``msg``: a :class:`~ctm_mcp.schemas.log.JointStateMsg`, or the mapping of its fields as
-        ``KitchenRobot.joint_state_sample()`` returns it (float lists, or with ``arrays=True`` float64 arrays, the
-        dispatcher's way; keys that are not fields are ignored): the
+        ``KitchenRobot.joint_state_sample()`` returns it (float lists, or float64 arrays; keys that are not fields
+        are ignored): the
         cheap way from inside the control loop. Such a sample is copied into one array here (a few µs, no pydantic
         model; :class:`~ctm_mcp.server.log_encoding.JointSample`) and rounded and encoded on the writer thread
         into the same message; one that does not fit (a None, a string, ragged arrays) is validated there as a

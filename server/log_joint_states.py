@@ -24,7 +24,7 @@ _ROUNDED_ARRAYS = ("position", "velocity", "torque_command", "torque_filtered", 
 
 class JointSample:
     """A joint state as the robot handed it over (``KitchenRobot.joint_state_sample()``: a dict of float lists, or
-    of float64 arrays with ``arrays=True``),
+    of float64 arrays; or ``joint_state_rows()``, :meth:`of_rows`),
     read on the writer thread into a ``(k, n)`` float array: what :meth:`SessionLog.log_joint_state` turns a
     mapping into, so the robot thread builds no pydantic model. Encodes to the same JSON as the
     :class:`~ctm_mcp.schemas.log.JointStateMsg` it stands for (same keys in the same order; periodic samples
@@ -66,7 +66,7 @@ class JointSample:
                     and (type(bx) is float or bx is None) and (type(by) is float or by is None)
                     and (type(byaw) is float or byaw is None)):
                 try:
-                    # float lists (joint_state_sample()), or the robot's own float64 arrays (arrays=True: one
+                    # float lists (joint_state_sample()), or float64 arrays (log_joint_rows' general way: one
                     # copy, no 215 Python floats made and read back)
                     values = np.array(rows, dtype=np.float64)
                 except (TypeError, ValueError):

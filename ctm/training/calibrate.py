@@ -238,8 +238,9 @@ def calibrate_on(model: ContinuousThoughtMachine, data: GateDataset, index: np.n
     """Fit the output temperature on ``data[index]`` (the validation scenes) in session mode, then the map of
     P(success) of the family (of ``families``) with the least out-of-fold ECE over those scenes, refitted on all of
     them (``temperature``: keep that T instead of fitting one), and set both in the model; unless
-    ``max_success_refused`` is None, choose γ there (:func:`choose_gamma`) and set it in the model's config. Returns T, the map's family and knots, the validation NLL and ECE of
-    P(success) before and after, each family's out-of-fold ECE, and what the gate refuses there at the chosen γ."""
+    ``max_success_refused`` is None, choose γ there (:func:`choose_gamma`) and set it in the model's config.
+    Returns T, the map's family and knots, the validation NLL and ECE of P(success) before and after, each family's
+    out-of-fold ECE, and what the gate refuses there at the chosen γ."""
     model.set_calibration()
     verdicts = gate_verdicts(CTMGate(model), data, index, mode="session")
     probs = np.array([[v.probabilities[o] for o in OUTCOMES] for v in verdicts], dtype=np.float64)

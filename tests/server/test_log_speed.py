@@ -63,8 +63,8 @@ def test_exact_rounding_is_pythons_round_even_at_halves_and_large_values():
 @pytest.mark.parametrize("rows", ["lists", "arrays", "arrays, names cached"])
 @pytest.mark.parametrize("rounded", [True, False])
 def test_a_joint_sample_encodes_as_its_joint_state_message(rounded: bool, rows: str):
-    """The robot's sample as float lists or as float64 arrays (``joint_state_sample(arrays=True)``, the
-    dispatcher's way), through the first-sample path or the cached-names one: the same message."""
+    """The robot's sample as float lists or as float64 arrays (``log_joint_rows``' general way), through the
+    first-sample path or the cached-names one: the same message."""
     rng = np.random.default_rng(1)
     sample = _sample(rng, 1.25)
     sample["velocity"][3] = float("nan")

@@ -226,7 +226,7 @@ def test_a_query_asked_again_with_nothing_changed_answers_with_a_copy_of_its_las
     the running tool, a stale answer's time), and every answer is a result object of its own."""
     d = session.dispatcher
     built: list[str] = []
-    for name in ("_scene_report", "_robot_state_report"):
+    for name in ("scene_report", "robot_state_report"):
         real = getattr(d, name)
         monkeypatch.setattr(d, name, lambda *a, _real=real, _n=name: (built.append(_n), _real(*a))[1])
 
@@ -252,10 +252,10 @@ def test_a_query_asked_again_with_nothing_changed_answers_with_a_copy_of_its_las
         return out
 
     out = anyio.run(go)
-    assert out["idle_builds"] == ["_scene_report", "_robot_state_report"] and out["same"]
+    assert out["idle_builds"] == ["scene_report", "robot_state_report"] and out["same"]
     assert out["latched"] is True and out["released"] is False
     assert out["stepped"] > out["first_time"]
-    assert out["builds"].count("_scene_report") == 4      # first, latched, released, stepped
+    assert out["builds"].count("scene_report") == 4      # first, latched, released, stepped
 
 
 def test_each_answer_from_the_last_result_is_an_object_of_its_own():
