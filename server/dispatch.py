@@ -43,7 +43,7 @@ from ctm_mcp.robot.tools import MotionTool, motion_tool
 from ctm_mcp.schemas import log as L
 from ctm_mcp.schemas import tools as T
 from ctm_mcp.schemas.vocabulary import MOTION_TOOLS
-from ctm_mcp.server.failures import ToolRejection, failure, outcome_failure_code, robot_error_failure
+from ctm_mcp.server.failures import ToolRejection, failure
 from ctm_mcp.server.dispatch_views import DispatcherViews
 from ctm_mcp.server.foxglove_scene import FoxgloveScene
 from ctm_mcp.server.gate import GateUnavailableError, MotionGate, NoGate, checks_assessment
@@ -51,10 +51,10 @@ from ctm_mcp.server.jobs import (
     CallTrace,
     JobToken,
     LookFrame,
+    MotionResult,
     ProgressSink,
     _float,
     _Latched,
-    _MotionResult,
     _png,
     _ProgressBridge,
     damp_if_halted,
@@ -245,16 +245,16 @@ class Dispatcher(DispatcherViews):
         bridge = _ProgressBridge(progress)
         call_id = trace.call_id
 
-        def job(token: JobToken) -> _MotionResult:
+        def job(token: JobToken) -> MotionResult:
             result = self._motion_on_robot(call_id, tool, args, bridge, token)
             trace.partial_result = self._partial(tool.name, result)
             return result
 
-        result: _MotionResult = await self._exclusive_job(
+        result: MotionResult = await self._exclusive_job(
             tool.name, bool(getattr(args, "wait", False)), job, stoppable=True, needs_release=True, progress=bridge)
         return self._motion_report(tool.name, result)
 
-    def _partial(self, tool: str, result: _MotionResult) -> dict[str, Any] | None:
+    def _partial(self, tool: str, result: MotionResult) -> dict[str, Any] | None:
         """The logged result of a motion (also of one whose call was cancelled): the report, or the failure."""
         if result.gate_record is not None and self.log is not None:
             self.log.log_gate(result.gate_record)
@@ -266,8 +266,8 @@ class Dispatcher(DispatcherViews):
             return None
 
     def _motion_on_robot(self, call_id: int, tool: MotionTool, args: BaseModel, bridge: _ProgressBridge,
-                         token: JobToken) -> _MotionResult:
-        out = _MotionResult()
+                         token: JobToken) -> MotionResult:
+        out = MotionResult()
         if not self._arm_on_robot(token):
             out.refused = True
             out.error = _Latched()
@@ -353,30 +353,10 @@ class Dispatcher(DispatcherViews):
         """The latest gate decision with its per-slab trace and, once known, the call's outcome."""
         return self.gate.last_trace()
 
-    def _motion_report(self, tool: str, result: _MotionResult) -> T.MotionReport:
+    def _motion_report(self, tool: str, result: MotionResult) -> T.MotionReport:
         summary = (result.summary or self._summary()).model_copy(
             update={"busy": self._running, "estop_latched": self.estop_latched})
-        gate = result.verdict.report() if result.verdict is not None else None
-        if isinstance(result.error, _Latched):
-            raise failure(tool, "estop_latched", f"{tool} refused: the emergency stop is latched.")
-        if result.refused:
-            v = result.verdict
-            raise failure(tool, "refused_by_gate", f"{tool} refused by the gate: {v.message if v else ''}".strip(),
-                          gate=gate)
-        if result.error is not None:
-            raise robot_error_failure(tool, result.error)
-        o = result.outcome
-        report = T.MotionReport(
-            skill=o.skill, success=bool(o.success), reason=o.reason.value, outcome=o.outcome_class,
-            message=str(o.message), duration_s=round(o.duration_s, 4), final_error=round(o.final_error, 5),
-            details=L.to_jsonable(o.details or {}), robot=summary, sim_time_s=result.sim_time_s, gate=gate,
-        )
-        if report.success:
-            return report
-        reason = report.reason
-        code = outcome_failure_code(o.reason, report.outcome)
-        raise failure(tool, code, f"{tool} did not succeed ({reason}): {report.message}", hint_key=reason,
-                      motion=report)
+        return result.report(tool, summary)
 
     # ------------------------------------------------------------------------------------------- look
 

@@ -1,5 +1,6 @@
 """What the dispatcher passes between the event loop and the robot thread: a call in flight, a job's cancellation
-token, a motion's result, the progress bridge, and the small conversions they need."""
+token, a motion's result (and the tool report or failure it becomes), the progress bridge, and the small
+conversions they need."""
 
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ import numpy as np
 from ctm_mcp.schemas import log as L
 from ctm_mcp.schemas import tools as T
 from ctm_mcp.schemas.vocabulary import HALTED_REASONS
+from ctm_mcp.server.failures import failure, outcome_failure_code, robot_error_failure
 from ctm_mcp.server.gate import GateVerdict
 
 _log = logging.getLogger("ctm_mcp.server.dispatch")
@@ -45,7 +47,9 @@ class LookFrame:
 
 
 @dataclass
-class _MotionResult:
+class MotionResult:
+    """How a motion call ended on the robot thread: its outcome, or the error it raised, or the gate's refusal."""
+
     outcome: Any = None  # SkillOutcome
     error: BaseException | None = None
     verdict: GateVerdict | None = None
@@ -53,6 +57,32 @@ class _MotionResult:
     summary: T.RobotSummary | None = None
     sim_time_s: float = 0.0
     gate_record: L.GateMsg | None = None
+
+    def report(self, tool: str, summary: T.RobotSummary) -> T.MotionReport:
+        """The tool's report of a motion that succeeded; raises :class:`ToolRejection` for every other ending (the
+        e-stop latched, refused by the gate, an error, an outcome that did not succeed). ``summary``: the robot as
+        the report shows it."""
+        gate = self.verdict.report() if self.verdict is not None else None
+        if isinstance(self.error, _Latched):
+            raise failure(tool, "estop_latched", f"{tool} refused: the emergency stop is latched.")
+        if self.refused:
+            v = self.verdict
+            raise failure(tool, "refused_by_gate", f"{tool} refused by the gate: {v.message if v else ''}".strip(),
+                          gate=gate)
+        if self.error is not None:
+            raise robot_error_failure(tool, self.error)
+        o = self.outcome
+        report = T.MotionReport(
+            skill=o.skill, success=bool(o.success), reason=o.reason.value, outcome=o.outcome_class,
+            message=str(o.message), duration_s=round(o.duration_s, 4), final_error=round(o.final_error, 5),
+            details=L.to_jsonable(o.details or {}), robot=summary, sim_time_s=self.sim_time_s, gate=gate,
+        )
+        if report.success:
+            return report
+        reason = report.reason
+        code = outcome_failure_code(o.reason, report.outcome)
+        raise failure(tool, code, f"{tool} did not succeed ({reason}): {report.message}", hint_key=reason,
+                      motion=report)
 
 
 def _float(v: Any, default: float = 0.0) -> float:
