@@ -179,6 +179,8 @@ def _sentence(tool: str, report: BaseModel) -> str:
     if isinstance(report, (T.StopReport, T.ResumeReport)):
         return report.message
     if isinstance(report, T.AssessReport):
+        if report.source == "checks":   # the call cannot be made: the CTM is not asked, the checks say why
+            return f"The precondition checks would refuse {report.tool} ({report.reason}): {report.message}"
         return (f"The gate would {report.decision} {report.tool}: it predicts {report.predicted} "
                 f"(P(success) {report.p_success:.2f}, certainty {report.certainty:.2f}).")
     return f"{tool}: done."

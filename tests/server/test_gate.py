@@ -112,8 +112,12 @@ def test_assess_judges_without_moving_or_thinking_on(gated):
     # Infeasible: answered by the checks, with their reason; the thinking layer is not asked.
     assert report["source"] == "checks" and report["reason"] == "unreachable" and report["decision"] == "refuse"
     assert report["p_success"] == 0.0 and report["predicted"] == "infeasible" and report["slabs"] == 0
+    # the sentence says who refuses, and passes on the checks' advice
+    assert far.content[0].text.startswith("The precondition checks would refuse grasp (unreachable): ")
+    assert report["message"] in far.content[0].text
     home = gated.call("assess", {"tool": "move_to", "arguments": {"target": "user"}})
     judged = home.structured_content
+    assert home.content[0].text.startswith(f"The gate would {judged['decision']} move_to: it predicts ")
     assert judged["source"] == "gate" and judged["slabs"] >= 1 and 0.0 <= judged["p_success"] <= 1.0
     assert abs(sum(judged["probabilities"].values()) - 1.0) < 1e-3
     assert _scene(gated)["sim_time_s"] == before["sim_time_s"]
