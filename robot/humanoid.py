@@ -52,6 +52,8 @@ from .sim import MotionStopped, contact_partners
 from .walking import Fell, WalkingMixin, WalkResult  # noqa: F401  (Fell and WalkResult: part of this module's API)
 
 FALL_PELVIS_HEIGHT_M = 0.55
+#: A guarded reach (``reach(until=...)``) asks its guard every this many physics steps (10 ms).
+GUARD_STEPS = 5
 _LEGS_AND_WAIST = 15             # the first actuated joints in Pinocchio's order: both legs, then the waist
 
 
@@ -400,16 +402,22 @@ class FloatingRobot(WalkingMixin):
         return result.q[self.ik[hand].q_idx].copy()
 
     def reach(self, hand: str, position: np.ndarray, rotation: np.ndarray | None = None,
-              duration_s: float = 1.5) -> float:
+              duration_s: float = 1.5, until: Callable[[], bool] | None = None) -> float:
         """Move a palm to a world pose while standing, along a straight line and turning at an even rate (smooth in
-        time); returns the final position error."""
+        time); returns the final position error. ``until`` guards the move: asked every GUARD_STEPS steps, once it
+        is true the palm stops where it is (a set-down that has touched the surface)."""
         bal = self.balance
         start = bal.data.oMf[bal.palm_ids[hand]]
         p0, R0 = start.translation.copy(), start.rotation.copy()
         turn = pin.log3(R0.T @ (R0 if rotation is None else rotation))     # the rotation to make, in the palm frame
-        for s in self._ramp(duration_s):
+        for k, s in enumerate(self._ramp(duration_s)):
             bal.set_hand(hand, HandTask(p0 + s * (np.asarray(position) - p0), R0 @ pin.exp3(s * turn)))
             self.step()
+            if until is not None and k % GUARD_STEPS == 0 and until():
+                here = bal.data.oMf[bal.palm_ids[hand]]
+                # the integral of the hand task stays: it carries the load the model does not know
+                bal.reference.hands[hand] = HandTask(here.translation.copy(), here.rotation.copy())
+                break
         self.settle(0.3)
         return float(np.linalg.norm(bal.data.oMf[bal.palm_ids[hand]].translation - position))
 

@@ -152,6 +152,28 @@ def _slipped(robot: FloatingRobot, obj: str, hand: str) -> ManipulationResult:
     return ManipulationResult(False, f"{obj} slipped out of the {hand} hand on the way", reason=Reason.SLIPPED)
 
 
+class _SetDownGuard:
+    """A set-down's guard: true once the held ``obj`` or a link of ``hand`` touches anything but the robot and the
+    object: the surface, or an object already standing where this one goes down."""
+
+    def __init__(self, robot: FloatingRobot, hand: str, obj: str) -> None:
+        m = robot.model
+        self.data = robot.data
+        body = m.geom_bodyid
+        root = m.body_rootid[robot.pelvis]
+        self.moving = np.array([m.body(int(body[g])).name.startswith(f"{hand}_hand_") for g in range(m.ngeom)])
+        self.moving[int(robot.object_geom[obj])] = True
+        self.ours = np.array([bool(m.body_rootid[body[g]] == root) for g in range(m.ngeom)])
+        self.ours[int(robot.object_geom[obj])] = True
+        self.touched = False
+
+    def __call__(self) -> bool:
+        pairs = self.data.contact.geom[: self.data.ncon]
+        a, b = pairs[:, 0], pairs[:, 1]
+        self.touched = bool(((self.moving[a] & ~self.ours[b]) | (self.moving[b] & ~self.ours[a])).any())
+        return self.touched
+
+
 def place(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> ManipulationResult:
     """Set the held ``obj`` down on ``where``, the surface the robot stands at with the hand over it, open the hand
     and withdraw it."""
@@ -172,7 +194,13 @@ def place(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> Ma
     robot.reach(hand, over, R, duration_s=1.0)
     down = robot.balance.data.oMf[robot.balance.palm_ids[hand]].translation.copy()
     down[2] -= float(d.xpos[body][2]) - (loc.height_m + kind.half_height_m) - 0.005
-    robot.reach(hand, down, R, duration_s=1.2)
+    # Down until the object, or a finger wrapped below it, touches the surface (or an object already there):
+    # pressing on, the hand task (its integral action winding up against what it pressed on) pushed the body back
+    # off its feet (the two-handed places at the user that fell).
+    guard = _SetDownGuard(robot, hand, obj)
+    robot.reach(hand, down, R, duration_s=1.2, until=guard)
+    if guard.touched:                       # the hand withdraws from where it stopped
+        down = robot.balance.data.oMf[robot.balance.palm_ids[hand]].translation.copy()
     _fingers(robot, hand, OPEN_FINGERS[hand], GRIP_TORQUE_NM)
     robot.settle(0.6)
     _fingers(robot, hand, OPEN_FINGERS[hand], None)

@@ -27,3 +27,13 @@ def test_the_interval_is_over_tasks_and_inside_zero_one():
     lo, hi = wilson(3, 5)
     assert 0.0 <= lo < 0.6 < hi <= 1.0
     assert wilson(0, 0) == (0.0, 1.0)
+
+
+@pytest.mark.slow
+def test_a_two_handed_delivery_sets_both_down_without_falling():
+    # Task 23: a coke in the right hand and a pepsi in the left, both set down at the user's tray. A finger wrapped
+    # below the can touched the tray before the can did, and the hand task pressing on pushed the body back off its
+    # feet (the place fell); the set-down now stops where the hand or the object first touches anything.
+    episode = run_task(get_task(23))
+    assert all(c.success for c in episode.calls), episode.calls
+    assert episode.success
