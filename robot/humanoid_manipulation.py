@@ -310,6 +310,15 @@ def walk_to_pose(robot: FloatingRobot, goal: Pose2D, progress: Progress | None =
         if result.stopped:
             return SkillOutcome("navigate", False, Reason.STOPPED, f"stopped on request, standing; {message}",
                                 final_error=result.final_error_m)
+        lost = [(h, robot.held[h]) for h in HANDS if robot.held[h] is not None
+                and not robot.hand_contacts(h, robot.held[h])]
+        if lost:
+            # What a hand carried left it on the way: the walk did not do what was asked, whatever its arrival.
+            for h, _ in lost:
+                robot.held[h] = None
+            what = " and ".join(f"{obj} slipped out of the {h} hand" for h, obj in lost)
+            return SkillOutcome("navigate", False, Reason.SLIPPED, f"{what} on the way; {message}",
+                                final_error=result.final_error_m)
         return SkillOutcome("navigate", bool(result.reached), Reason.REACHED if result.reached else Reason.MISSED,
                             ("arrived, " if result.reached else "did not arrive: ") + message,
                             final_error=result.final_error_m)

@@ -18,6 +18,7 @@ from ctm_mcp.robot import model as M
 from ctm_mcp.robot.catalog import LOCATIONS
 from ctm_mcp.robot.humanoid import Fell, FloatingRobot
 from ctm_mcp.robot.kitchen import standoff_pose
+from ctm_mcp.robot.outcome import Reason
 from ctm_mcp.robot.sim import MotionStopped
 from ctm_mcp.robot.skills.grasp import LIFT_M
 
@@ -264,6 +265,19 @@ def test_an_object_is_picked_up_and_placed_at_every_surface_while_standing(scene
     assert put.success, put.message
     assert not r.hand_contacts(hand, obj)
     assert r.fallen() is None and r.balance.timings.failures == 0 and r.balance.support_polygon_margin() > 0.03
+
+
+def test_a_walk_that_loses_what_a_hand_carries_says_so():
+    # The planar body's monitors end a drive that drops its load (slipped); the floating walk checks the hands when
+    # it has arrived: a hand that no longer touches what it held ends the walk as slipped, and holds nothing.
+    r = FloatingRobot("robot at table, apple on close counter")
+    assert HM.grasp(r, "apple", "right").success
+    HM._fingers(r, "right", HM.OPEN_FINGERS["right"], None)     # the grip let go: the apple drops
+    r.settle(0.5)
+    out = HM.walk_to_location(r, "user")
+    assert not out.success and out.reason is Reason.SLIPPED, out.message
+    assert out.message.startswith("apple slipped out of the right hand on the way")
+    assert r.held["right"] is None and r.fallen() is None
 
 
 @pytest.mark.slow
