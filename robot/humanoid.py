@@ -134,9 +134,13 @@ class FloatingRobot(WalkingMixin):
         feet = {m.body(name).id for name in FOOT_BODIES}
         self._floor_geom = int(m.geom("floor").id)
         self._foot_body = [m.body(name).id for name in FOOT_BODIES]
+        #: Per geom: the robot's own (a link of its body tree), and each hand's (its ``<hand>_hand_*`` links).
+        self.robot_geom = m.body_rootid[m.geom_bodyid] == root
+        self.hand_geom = {h: np.array([m.body(int(b)).name.startswith(f"{h}_hand_") for b in m.geom_bodyid])
+                          for h in HANDS}
         # Per geom: would its touching the floor be a fall (a robot link that is not a sole)? As Python bools: the
         # fall test runs every step over a handful of contacts, where a loop beats NumPy's per-call cost.
-        self._falls_on_floor = [bool(m.body_rootid[m.geom_bodyid[g]] == root) and int(m.geom_bodyid[g]) not in feet
+        self._falls_on_floor = [bool(self.robot_geom[g]) and int(m.geom_bodyid[g]) not in feet
                                 for g in range(m.ngeom)]
 
     def _place(self, pose: Pose2D) -> None:
@@ -415,8 +419,8 @@ class FloatingRobot(WalkingMixin):
             self.step()
             if until is not None and k % GUARD_STEPS == 0 and until():
                 here = bal.data.oMf[bal.palm_ids[hand]]
-                # the integral of the hand task stays: it carries the load the model does not know
-                bal.reference.hands[hand] = HandTask(here.translation.copy(), here.rotation.copy())
+                # set_hand keeps the hand task's integral: it carries the load the model does not know
+                bal.set_hand(hand, HandTask(here.translation.copy(), here.rotation.copy()))
                 break
         self.settle(0.3)
         return float(np.linalg.norm(bal.data.oMf[bal.palm_ids[hand]].translation - position))

@@ -157,14 +157,10 @@ class _SetDownGuard:
     object: the surface, or an object already standing where this one goes down."""
 
     def __init__(self, robot: FloatingRobot, hand: str, obj: str) -> None:
-        m = robot.model
         self.data = robot.data
-        body = m.geom_bodyid
-        root = m.body_rootid[robot.pelvis]
-        self.moving = np.array([m.body(int(body[g])).name.startswith(f"{hand}_hand_") for g in range(m.ngeom)])
-        self.moving[int(robot.object_geom[obj])] = True
-        self.ours = np.array([bool(m.body_rootid[body[g]] == root) for g in range(m.ngeom)])
-        self.ours[int(robot.object_geom[obj])] = True
+        self.moving = robot.hand_geom[hand].copy()
+        self.ours = robot.robot_geom.copy()
+        self.moving[robot.object_geom[obj]] = self.ours[robot.object_geom[obj]] = True
         self.touched = False
 
     def __call__(self) -> bool:
