@@ -6,6 +6,7 @@ robot's ``MjSpec`` before compilation, so one compiled model holds robot and wor
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -51,8 +52,14 @@ def surface_frame(loc: Location) -> tuple[np.ndarray, np.ndarray, float, float]:
     """The front-edge midpoint, the inward normal, and the surface's depth and width as seen from the robot.
 
     The robot approaches a location facing ``approach_yaw_rad``; the edge it stands at is the one that heading
-    points into.
+    points into. Worked out once per location (a ``Location`` is frozen): the scene snapshot asks for it a dozen
+    times at 20 Hz inside the control loop. The two arrays are read-only; derive new ones from them.
     """
+    return _surface_frame(loc)
+
+
+@functools.lru_cache(maxsize=256)
+def _surface_frame(loc: Location) -> tuple[np.ndarray, np.ndarray, float, float]:
     inward = heading(loc.approach_yaw_rad)
     hx, hy = loc.half_extents_m
     # Half-extent along the inward direction, and along the edge.
@@ -60,6 +67,7 @@ def surface_frame(loc: Location) -> tuple[np.ndarray, np.ndarray, float, float]:
     width_half = abs(inward[1]) * hx + abs(inward[0]) * hy
     center = np.array(loc.center_xy_m)
     edge_mid = center - inward * depth_half
+    edge_mid.flags.writeable = inward.flags.writeable = False
     return edge_mid, inward, 2 * depth_half, 2 * width_half
 
 
