@@ -130,9 +130,16 @@ def ok_result(report: BaseModel, sentence: str, extra: list[Any] | None = None) 
     return CallToolResult(content=[*(extra or []), _text(sentence, content)], structured_content=content)
 
 
+def failure_sentence(message: str, hint: str) -> str:
+    """The first line of a failure's text block: the message as a sentence (a full stop added where it has none),
+    then the hint."""
+    end = "" if message.rstrip().endswith((".", "!", "?")) else "."
+    return f"Error: {message.rstrip()}{end} Try: {hint}"
+
+
 def error_result(fail: T.ToolFailure) -> CallToolResult:
     content = _json(fail)
-    sentence = f"Error: {fail.message} Try: {fail.hint}"
+    sentence = failure_sentence(fail.message, fail.hint)
     return CallToolResult(content=[_text(sentence, content)], structured_content=content, is_error=True)
 
 

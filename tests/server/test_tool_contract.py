@@ -17,6 +17,7 @@ from mcp.server.mcpserver import MCPServer
 from pydantic import TypeAdapter, ValidationError
 
 from ctm_mcp.schemas import tools as T
+from ctm_mcp.server.app import failure_sentence
 from ctm_mcp.server.config import AUTH_TOKEN_ENV, ConfigError, ServerConfig, is_loopback, load_config
 from ctm_mcp.server.gate import GateUnavailableError, MotionGate, NoGate, make_gate
 
@@ -299,7 +300,7 @@ def _call(server: MCPServer, *calls: tuple[str, dict]) -> list:
 def _failure(result, code: str) -> dict:
     text = result.content[-1].text
     assert result.is_error and result.structured_content["error"] == code, text
-    assert text == (f"Error: {result.structured_content['message']} Try: {result.structured_content['hint']}\n"
+    assert text == (failure_sentence(result.structured_content["message"], result.structured_content["hint"]) + "\n"
                     + json.dumps(result.structured_content, separators=(",", ":")))
     return result.structured_content
 

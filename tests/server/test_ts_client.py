@@ -20,6 +20,7 @@ from pathlib import Path
 
 import pytest
 
+from ctm_mcp.server.app import failure_sentence
 from server_harness import server_env, start_http_server
 
 TS_DIR = Path(__file__).resolve().parents[1] / "ts_client"
@@ -120,7 +121,7 @@ def test_failures_are_error_results_the_ts_client_accepts(run, name):
     assert failure["message"] and failure["hint"]
     # The text block, for clients that read only text: the sentence with our message and hint, then the same JSON.
     sentence, _, body = step["text"].partition("\n")
-    assert sentence == f"Error: {failure['message']} Try: {failure['hint']}"
+    assert sentence == failure_sentence(failure["message"], failure["hint"])
     assert json.loads(body) == failure
     assert step["contentTypes"] == ["text"]
 
