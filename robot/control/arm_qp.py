@@ -4,17 +4,24 @@ from __future__ import annotations
 
 from ctypes import c_int
 from dataclasses import dataclass
+from types import ModuleType
 
 import daqp
 import numpy as np
-from qpsolvers import Problem, available_solvers, solve_problem
 
 # Solvers are named as qpsolvers names them ("daqp", "proxqp", ...) and solved through qpsolvers, or "daqp-direct":
 # DAQP's own binding, called with the problem written in place into arrays prepared once. That is the default: the
 # solve itself is ~6 µs on this 14-variable problem, and qpsolvers' per-call checks and packing cost more than the
-# solve (bench/bench_robot.py prints what each path costs). Both paths hand DAQP the same problem.
+# solve (bench/bench_robot.py prints what each path costs). Both paths hand DAQP the same problem. qpsolvers (and
+# the SciPy it pulls in, half a second of every server start) is imported only when a solver through it is asked for.
 DIRECT_DAQP = "daqp-direct"
 DEFAULT_SOLVER = DIRECT_DAQP
+
+
+def _qpsolvers() -> ModuleType:
+    import qpsolvers
+
+    return qpsolvers
 
 
 @dataclass
@@ -40,9 +47,9 @@ class ArmInverseDynamicsQP:
                  posture_weight: float = 1e-3, torque_weight: float = 1e-5, qdd_limit: float = 400.0) -> None:
         self.n = len(effort_limits)
         self.tau_max = np.asarray(effort_limits, dtype=float)
-        if solver != DIRECT_DAQP and solver not in available_solvers:
+        if solver != DIRECT_DAQP and solver not in _qpsolvers().available_solvers:
             raise ValueError(f"QP solver {solver!r} is not installed; available: {DIRECT_DAQP}, "
-                             f"{', '.join(available_solvers)}")
+                             f"{', '.join(_qpsolvers().available_solvers)}")
         self.solver = solver
         self.W = np.diag(task_weight if task_weight is not None else [1.0, 1.0, 1.0, 0.3, 0.3, 0.3])
         self.w_post = posture_weight
@@ -114,8 +121,9 @@ class ArmInverseDynamicsQP:
         crossed = self._lb[:n] > self._ub[:n]
         self._lb[:n][crossed] = -self.qdd_limit
         self._ub[:n][crossed] = self.qdd_limit
-        problem = Problem(self._P, self._q, A=self._A, b=-h_eff, lb=self._lb, ub=self._ub)
-        solution = solve_problem(problem, solver=self.solver)
+        qpsolvers = _qpsolvers()
+        problem = qpsolvers.Problem(self._P, self._q, A=self._A, b=-h_eff, lb=self._lb, ub=self._ub)
+        solution = qpsolvers.solve_problem(problem, solver=self.solver)
         if not (solution.found and solution.x is not None):
             return self._infeasible(h_eff)
         return ArmQPResult(solution.x[:n], solution.x[n:], True)
