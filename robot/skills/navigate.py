@@ -4,17 +4,19 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..kitchen import Pose2D
+from ..catalog import LOCATIONS
+from ..kitchen import STANDOFF_M, Pose2D, standoff_pose
 from ..motion import (
     BASE_TOLERANCE_M,
     BASE_YAW_TOLERANCE_RAD,
     Progress,
+    location_of_base,
     move_base,
     wrap_angle,
 )
 from ..outcome import Reason, SkillOutcome
 from ..sim import Simulation
-from .common import SkillFailed, refusal, run_skill
+from .common import SkillFailed, base_coords, refusal, run_skill
 from .posture import travel_posture
 
 
@@ -62,8 +64,27 @@ def check_navigation(sim: Simulation, goal: Pose2D) -> SkillOutcome | None:
     return refusal("navigate", plan_navigation, sim, goal)
 
 
+#: How far inside the stand-off line the base may stand before a drive first backs out to it (a grasp or a place
+#: steps in to 0.17 m from the edge and back out to 0.45 m when it ends).
+STEP_OUT_MARGIN_M = 0.02
+
+
+def step_out(sim: Simulation) -> None:
+    """Back out to the stand-off line if the base stands inside it, facing a location: what a grasp or a place halted
+    on contact leaves (its step toward the surface not undone). Travelling from there swings the arm to its travel
+    posture through the surface's edge; from the stand-off line the arm has room. Nothing moves otherwise."""
+    loc = location_of_base(sim)
+    if loc is None:
+        return
+    c = base_coords(sim, loc)
+    if c.depth_m > -STANDOFF_M + STEP_OUT_MARGIN_M:
+        move_base(sim, [sim.base_pose(), standoff_pose(LOCATIONS[loc], c.lateral_m, STANDOFF_M).as_array()],
+                  speed_mps=0.25)
+
+
 def navigate(sim: Simulation, goal: Pose2D, progress: Progress | None = None) -> SkillOutcome:
-    """Drive to ``goal``: arms to their travel posture, then along an A* path around the furniture.
+    """Drive to ``goal``: out to the stand-off line first if a halted grasp or place left the base inside it
+    (:func:`step_out`), arms to their travel posture, then along an A* path around the furniture.
 
     A goal outside the room is refused (``unreachable``) and one with no free path is refused (``no_path``), both
     before anything moves. A goal that lies inside furniture is driven toward, not refused: the contact monitor then
@@ -72,6 +93,7 @@ def navigate(sim: Simulation, goal: Pose2D, progress: Progress | None = None) ->
     """
 
     def body() -> SkillOutcome:
+        step_out(sim)
         start, target, waypoints = plan_navigation(sim, goal)
         travel_posture(sim)
         error = move_base(sim, [start] + waypoints, progress)

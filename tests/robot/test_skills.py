@@ -159,3 +159,29 @@ def test_objects_beside_a_held_start_leave_the_hand_room():
     start = robot.sim.scene.objects
     gap = np.linalg.norm(start["apple"].position[:2] - start["coke"].position[:2])
     assert gap >= start["apple"].kind.footprint_radius_m + start["coke"].kind.footprint_radius_m + 0.09
+
+
+def test_a_drive_after_a_halted_grasp_backs_out_before_it_swings_the_arm(monkeypatch):
+    """A grasp halted after it stepped in toward the table (here the e-stop, at a fixed sim time, so the state is the
+    same every run) leaves the base 17-24 cm from the edge with the arm out. The next drive first backs out to the
+    stand-off line; without that, the arm's swing to its travel posture hits the table (the hazard suite's drives
+    that all collided after a collision)."""
+    import importlib
+
+    from ctm_mcp.robot.skills.common import base_coords
+    navigate_module = importlib.import_module("ctm_mcp.robot.skills.navigate")
+
+    robot = KitchenRobot("robot at table, coke on table", seed=0)
+    robot.request_stop_at(robot.sim_time_s + 7.0)
+    assert robot.grasp("coke", hand="left").reason == Reason.STOPPED
+    robot.request_stop_at(None)
+    robot.clear_stop()
+    assert base_coords(robot.sim, "table").depth_m > -navigate_module.STANDOFF_M + 0.1    # stepped in
+    halted = robot.snapshot()
+
+    outcome = robot.navigate(target="user")
+    assert outcome.success, outcome.message
+
+    robot.restore(halted)
+    monkeypatch.setattr(navigate_module, "step_out", lambda sim: None)
+    assert robot.navigate(target="user").reason == Reason.COLLISION    # what the step out prevents
