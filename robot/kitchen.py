@@ -48,6 +48,7 @@ def heading(yaw_rad: float) -> np.ndarray:
     return np.array([math.cos(yaw_rad), math.sin(yaw_rad)])
 
 
+@functools.lru_cache(maxsize=256)
 def surface_frame(loc: Location) -> tuple[np.ndarray, np.ndarray, float, float]:
     """The front-edge midpoint, the inward normal, and the surface's depth and width as seen from the robot.
 
@@ -55,11 +56,6 @@ def surface_frame(loc: Location) -> tuple[np.ndarray, np.ndarray, float, float]:
     points into. Worked out once per location (a ``Location`` is frozen): the scene snapshot asks for it a dozen
     times at 20 Hz inside the control loop. The two arrays are read-only; derive new ones from them.
     """
-    return _surface_frame(loc)
-
-
-@functools.lru_cache(maxsize=256)
-def _surface_frame(loc: Location) -> tuple[np.ndarray, np.ndarray, float, float]:
     inward = heading(loc.approach_yaw_rad)
     hx, hy = loc.half_extents_m
     # Half-extent along the inward direction, and along the edge.

@@ -11,9 +11,9 @@ from ctm_mcp.schemas.vocabulary import HAND_AUTO, HAND_FILL_ORDER
 
 from ..catalog import LOCATIONS
 from ..exceptions import SimulationDivergedError
-from ..kitchen import surface_frame
+from ..kitchen import STANDOFF_M, standoff_pose, surface_frame
 from ..model import HANDS
-from ..motion import HandMissed, IKFailed, hold_still, surface_coords
+from ..motion import HandMissed, IKFailed, hold_still, move_base, surface_coords
 from ..outcome import Reason, SkillOutcome
 from ..sim import (
     ContactPolicy,
@@ -171,3 +171,11 @@ def lateral_limit(loc_name: str) -> float:
 
 def base_coords(sim: Simulation, loc_name: str):
     return surface_coords(LOCATIONS[loc_name], sim.base_pose()[:2])
+
+
+def back_to_standoff(sim: Simulation, loc_name: str) -> None:
+    """Drive the base straight back (or forward) to the stand-off line of ``loc_name``, keeping its lateral place:
+    how a grasp that failed, and a drive that starts stepped in, leave the surface."""
+    c = base_coords(sim, loc_name)
+    move_base(sim, [sim.base_pose(), standoff_pose(LOCATIONS[loc_name], c.lateral_m, STANDOFF_M).as_array()],
+              speed_mps=0.25)

@@ -31,7 +31,7 @@ from ..scene import NOMINAL_OBJECT_IN_BASE_M, grasp_offset
 from ..sim import ContactPolicy, Simulation
 from .common import (
     SkillFailed,
-    base_coords,
+    back_to_standoff,
     free_hand,
     lateral_limit,
     object_location,
@@ -212,7 +212,5 @@ def _back_off(sim: Simulation, hand: str, opened: bool) -> None:
         pass
     loc = location_of_base(sim)
     if loc is not None:
-        c = base_coords(sim, loc)
-        move_base(sim, [sim.base_pose(), standoff_pose(LOCATIONS[loc], c.lateral_m, STANDOFF_M).as_array()],
-                  speed_mps=0.25)
+        back_to_standoff(sim, loc)
     move_arm(sim, hand, sim.rest_arm(hand))

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..catalog import LOCATIONS
-from ..kitchen import STANDOFF_M, Pose2D, standoff_pose
+from ..kitchen import STANDOFF_M, Pose2D
 from ..motion import (
     BASE_TOLERANCE_M,
     BASE_YAW_TOLERANCE_RAD,
@@ -16,7 +15,7 @@ from ..motion import (
 )
 from ..outcome import Reason, SkillOutcome
 from ..sim import Simulation
-from .common import SkillFailed, base_coords, refusal, run_skill
+from .common import SkillFailed, back_to_standoff, base_coords, refusal, run_skill
 from .posture import travel_posture
 
 
@@ -76,10 +75,8 @@ def step_out(sim: Simulation) -> None:
     loc = location_of_base(sim)
     if loc is None:
         return
-    c = base_coords(sim, loc)
-    if c.depth_m > -STANDOFF_M + STEP_OUT_MARGIN_M:
-        move_base(sim, [sim.base_pose(), standoff_pose(LOCATIONS[loc], c.lateral_m, STANDOFF_M).as_array()],
-                  speed_mps=0.25)
+    if base_coords(sim, loc).depth_m > -STANDOFF_M + STEP_OUT_MARGIN_M:
+        back_to_standoff(sim, loc)
 
 
 def navigate(sim: Simulation, goal: Pose2D, progress: Progress | None = None) -> SkillOutcome:
