@@ -221,10 +221,11 @@ class SessionLog(LogCalls, LogQueue, PartWriter, Decimation):
     def compression(self) -> str:
         return {CompressionType.ZSTD: "zstd", CompressionType.LZ4: "lz4"}.get(self._compression, "none")
 
-    def counts(self) -> dict[str, int]:
+    def counts(self, timeout_s: float = 5.0) -> dict[str, int]:
         """Messages written per topic, all parts together (every topic, zero included), once what was logged
-        before this call is written (waits for the writer thread at most 1 s)."""
-        self.sync(1.0)
+        before this call is written (waits for the writer at most ``timeout_s``; a writer process that is still
+        starting, about 0.7 s on an idle machine, answers once it has started)."""
+        self.sync(timeout_s)
         return dict(self._counts)
 
     def stats(self) -> dict[str, Any]:
