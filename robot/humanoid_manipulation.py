@@ -152,21 +152,44 @@ def _slipped(robot: FloatingRobot, obj: str, hand: str) -> ManipulationResult:
     return ManipulationResult(False, f"{obj} slipped out of the {hand} hand on the way", reason=Reason.SLIPPED)
 
 
+#: A standing object (a cylinder or a box) tilted in the hand more than this when it first touches the surface is
+#: lowered on, so that it rights itself on its bottom instead of being let go on its rim and falling over.
+SET_DOWN_MAX_TILT_DEG = 8.0
+
+
 class _SetDownGuard:
     """A set-down's guard: true once the held ``obj`` or a link of ``hand`` touches anything but the robot and the
-    object: the surface, or an object already standing where this one goes down."""
+    object: the surface, or an object already standing where this one goes down. A standing object that touches only
+    the surface ``where`` while tilted more than SET_DOWN_MAX_TILT_DEG does not stop it: released on its rim, a tilted
+    can fell over (the coke set down on the far counter)."""
 
-    def __init__(self, robot: FloatingRobot, hand: str, obj: str) -> None:
+    def __init__(self, robot: FloatingRobot, hand: str, obj: str, where: str) -> None:
+        m = robot.model
         self.data = robot.data
         self.moving = robot.hand_geom[hand].copy()
         self.ours = robot.robot_geom.copy()
         self.moving[robot.object_geom[obj]] = self.ours[robot.object_geom[obj]] = True
+        self.obj_geom = robot.object_geom[obj]
+        self.body = int(m.geom_bodyid[self.obj_geom])
+        self.stands = robot.scene.objects[obj].kind.shape != "sphere"
+        prefix = where.replace(" ", "_") + "/"
+        self.surface = np.array([(m.geom(g).name or "").startswith(prefix) for g in range(m.ngeom)])
         self.touched = False
+        self.righted = 0   # control steps on which a tilted object's touch was passed over
+
+    def tilt_deg(self) -> float:
+        return float(np.degrees(np.arccos(np.clip(self.data.xmat[self.body][8], -1.0, 1.0))))
 
     def __call__(self) -> bool:
         pairs = self.data.contact.geom[: self.data.ncon]
         a, b = pairs[:, 0], pairs[:, 1]
-        self.touched = bool(((self.moving[a] & ~self.ours[b]) | (self.moving[b] & ~self.ours[a])).any())
+        hit = (self.moving[a] & ~self.ours[b]) | (self.moving[b] & ~self.ours[a])
+        self.touched = bool(hit.any())
+        if self.touched and self.stands and self.tilt_deg() > SET_DOWN_MAX_TILT_DEG:
+            on_surface = ((a == self.obj_geom) & self.surface[b]) | ((b == self.obj_geom) & self.surface[a])
+            if not (hit & ~on_surface).any():
+                self.righted += 1
+                self.touched = False
         return self.touched
 
 
@@ -193,7 +216,7 @@ def place(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> Ma
     # Down until the object, or a finger wrapped below it, touches the surface (or an object already there):
     # pressing on, the hand task (its integral action winding up against what it pressed on) pushed the body back
     # off its feet (the two-handed places at the user that fell).
-    guard = _SetDownGuard(robot, hand, obj)
+    guard = _SetDownGuard(robot, hand, obj, where)
     robot.reach(hand, down, R, duration_s=1.2, until=guard)
     if guard.touched:                       # the hand withdraws from where it stopped
         down = robot.balance.data.oMf[robot.balance.palm_ids[hand]].translation.copy()
