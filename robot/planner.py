@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import heapq
 import math
 from dataclasses import dataclass
@@ -56,6 +57,24 @@ class FloorMap:
             dy = np.maximum(np.abs(Y - fp.center_xy[1]) - fp.half_xy[1], 0.0)
             blocked |= dx**2 + dy**2 < robot_radius_m**2
         self.blocked = blocked
+
+    def with_obstacles(self, discs: list[tuple[np.ndarray, float]]) -> FloorMap:
+        """A copy that also keeps the base clear of each disc on the floor (its centre and radius, grown by the robot
+        radius): an object lying on the floor, which the legs would kick."""
+        out = copy.copy(self)
+        out.blocked = self.blocked.copy()
+        for centre, radius in discs:
+            reach = radius + self.radius
+            lo = np.maximum(np.floor((np.asarray(centre) - reach - self.origin) / self.res).astype(int), 0)
+            hi = np.minimum(np.ceil((np.asarray(centre) + reach - self.origin) / self.res).astype(int) + 1,
+                            self.shape)
+            if np.any(hi <= lo):
+                continue
+            xs = self.origin[0] + np.arange(lo[0], hi[0]) * self.res
+            ys = self.origin[1] + np.arange(lo[1], hi[1]) * self.res
+            X, Y = np.meshgrid(xs, ys, indexing="ij")
+            out.blocked[lo[0]:hi[0], lo[1]:hi[1]] |= (X - centre[0]) ** 2 + (Y - centre[1]) ** 2 < reach**2
+        return out
 
     def in_room(self, xy: np.ndarray) -> bool:
         cx, cy = ROOM_CENTER_M

@@ -15,17 +15,38 @@ from ..motion import (
 )
 from ..outcome import Reason, SkillOutcome
 from ..sim import Simulation
-from .common import SkillFailed, back_to_standoff, base_coords, refusal, run_skill
+from .common import SkillFailed, back_to_standoff, base_coords, object_location, refusal, run_skill
 from .posture import travel_posture
+
+
+#: An object whose centre is lower than this and that rests on no location lies on the floor.
+FLOOR_OBJECT_MAX_Z_M = 0.25
+
+
+def floor_objects(sim: Simulation) -> list[tuple[np.ndarray, float]]:
+    """The objects lying on the floor (knocked off a surface or dropped): each one's floor position and footprint
+    radius."""
+    held = set(sim.held.values())
+    out = []
+    for name in sim.object_names:
+        pos = sim.object_position(name)
+        if name not in held and pos[2] < FLOOR_OBJECT_MAX_Z_M and object_location(sim, name) is None:
+            out.append((pos[:2].copy(), sim.scene.objects[name].kind.footprint_radius_m))
+    return out
 
 
 def plan_navigation(sim: Simulation, goal: Pose2D) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
     """The drive's preconditions and its waypoints: raises :class:`SkillFailed` with ``unreachable`` (outside the
     room) or ``no_path`` before anything moves. A goal inside furniture is not refused here (see :func:`navigate`).
-    Reads the world and changes nothing (:func:`check_navigation`)."""
-    floor = sim.floor
+    The path also goes around objects lying on the floor, but for one within the robot's radius of the start or the
+    goal, which it cannot keep clear of. Reads the world and changes nothing (:func:`check_navigation`)."""
     start = sim.base_pose()
     target = goal.as_array()
+    floor = sim.floor
+    around = [(xy, r) for xy, r in floor_objects(sim)
+              if min(np.linalg.norm(xy - start[:2]), np.linalg.norm(xy - target[:2])) >= floor.radius + r]
+    if around:
+        floor = floor.with_obstacles(around)
     if not floor.in_room(target[:2]):
         raise SkillFailed(Reason.UNREACHABLE, f"({goal.x_m:.2f}, {goal.y_m:.2f}) is outside the kitchen")
     waypoints: list[np.ndarray] = []

@@ -161,6 +161,59 @@ def test_objects_beside_a_held_start_leave_the_hand_room():
     assert gap >= start["apple"].kind.footprint_radius_m + start["coke"].kind.footprint_radius_m + 0.09
 
 
+def test_a_drive_goes_around_an_object_lying_on_the_floor(monkeypatch):
+    """An apple lies on the floor halfway along the straight line from the table to the user (as one knocked off a
+    surface lies; put there for the test, then left to settle). The drive goes around it and leaves it where it lies.
+    Planned without the floor objects, the base centre passes within 2 cm of it and a knee hits it, as the legs
+    kicked such objects in the hazard suite."""
+    import importlib
+
+    import mujoco
+
+    from ctm_mcp.robot.kitchen import standoff_pose
+    navigate_module = importlib.import_module("ctm_mcp.robot.skills.navigate")
+
+    robot = KitchenRobot("robot at table, apple on close counter", seed=0)
+    sim = robot.sim
+    a = standoff_pose(LOCATIONS["table"]).as_array()[:2]
+    b = standoff_pose(LOCATIONS["user"]).as_array()[:2]
+    mid = (a + b) / 2
+    body = sim.model.body("apple")
+    adr = sim.model.jnt_qposadr[body.jntadr[0]]
+    sim.data.qpos[adr:adr + 3] = [mid[0], mid[1], sim.scene.objects["apple"].kind.half_height_m + 0.002]
+    sim.data.qvel[sim.model.jnt_dofadr[body.jntadr[0]]:][:6] = 0.0
+    mujoco.mj_forward(sim.model, sim.data)
+    sim.settle(0.5)
+    lying = sim.object_position("apple").copy()
+    assert [xy.round(3).tolist() for xy, _ in navigate_module.floor_objects(sim)] == [lying[:2].round(3).tolist()]
+
+    goal = robot.resolve_navigation_goal("user", None, None, None)
+    _, _, around = navigate_module.plan_navigation(sim, goal)
+    with monkeypatch.context() as m:
+        m.setattr(navigate_module, "floor_objects", lambda sim: [])
+        _, _, straight = navigate_module.plan_navigation(sim, goal)
+    assert len(straight) == 1 and _distance_to_path(lying[:2], [a, *[w[:2] for w in straight]]) < 0.02
+    assert _distance_to_path(lying[:2], [a, *[w[:2] for w in around]]) >= sim.floor.radius
+
+    before = robot.snapshot()
+    outcome = robot.navigate(target="user")
+    assert outcome.success, outcome.message
+    assert np.linalg.norm(sim.object_position("apple")[:2] - lying[:2]) < 0.01      # not kicked
+
+    robot.restore(before)
+    monkeypatch.setattr(navigate_module, "floor_objects", lambda sim: [])
+    kicked = robot.navigate(target="user")                          # what going around prevents
+    assert kicked.reason == Reason.COLLISION and "apple" in kicked.message, kicked.message
+
+
+def _distance_to_path(p: np.ndarray, points: list[np.ndarray]) -> float:
+    best = np.inf
+    for u, v in zip(points, points[1:]):
+        t = float(np.clip(np.dot(p - u, v - u) / max(float(np.dot(v - u, v - u)), 1e-12), 0.0, 1.0))
+        best = min(best, float(np.linalg.norm(p - (u + t * (v - u)))))
+    return best
+
+
 def test_a_drive_after_a_halted_grasp_backs_out_before_it_swings_the_arm(monkeypatch):
     """A grasp halted after it stepped in toward the table (here the e-stop, at a fixed sim time, so the state is the
     same every run) leaves the base 17-24 cm from the edge with the arm out. The next drive first backs out to the
