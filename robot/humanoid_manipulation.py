@@ -110,18 +110,51 @@ def carry_posture(robot: FloatingRobot, hand: str) -> None:
                                          rot_z(float(robot.base_pose()[2]))))
 
 
-def carry_to(robot: FloatingRobot, where: str, hand: str) -> bool:
-    """Walk to the surface ``where`` with what ``hand`` holds at the carry posture, raise it over the surface's
-    height and step in; False if the walk did not arrive at the location."""
+#: The clearance a set-down keeps between the object's footprint and those of the objects already on the surface
+#: (the planar body's place: ``skills/place.py`` SPOT_GAP_M).
+SPOT_GAP_M = 0.06
+
+
+def place_lateral(robot: FloatingRobot, where: str, hand: str, obj: str) -> float:
+    """Where along the surface ``where`` the pelvis stands to set ``obj`` down from ``hand``: in front of the
+    stand-off pose (0) unless an object already there stands where ``obj`` would go down (the set-down spot,
+    ``place_spot``, is where the hand holds an object it grasps); then the nearest place along the surface whose spot is
+    clear, or 0 if none is."""
+    loc = LOCATIONS[where]
+    if loc.is_bin:
+        return 0.0
+    from .skills.common import object_location
+
+    _, _, depth, width = surface_frame(loc)
+    r = robot.scene.objects[obj].kind.footprint_radius_m
+    others = [(robot.object_position(n)[:2], robot.scene.objects[n].kind.footprint_radius_m)
+              for n in robot.object_names if n != obj and object_location(robot, n) == where]
+    if not others:
+        return 0.0
+    margin = r + 0.02
+    spot_depth = float(np.clip(NOMINAL_OBJECT_IN_BASE_M[0] - STEP_IN_M, margin, depth - margin))
+    offset = side(hand) * NOMINAL_OBJECT_IN_BASE_M[1]        # the spot's lateral less the pelvis's
+    half = max(0.0, width / 2 - max(0.08, r + 0.04))
+    for lateral in sorted(np.linspace(-half, half, 25), key=lambda lat: abs(lat - offset)):
+        p = surface_point(loc, spot_depth, float(lateral))
+        if all(np.linalg.norm(p - q) >= r + r_other + SPOT_GAP_M for q, r_other in others):
+            return float(lateral) - offset
+    return 0.0
+
+
+def carry_to(robot: FloatingRobot, where: str, hand: str, lateral_m: float = 0.0) -> bool:
+    """Walk to the surface ``where`` with what ``hand`` holds at the carry posture, ``lateral_m`` along it from the
+    stand-off pose (:func:`place_lateral`), raise it over the surface's height and step in; False if the walk did
+    not arrive at the location."""
     loc = LOCATIONS[where]
     carry_posture(robot, hand)
-    if not robot.walk_to(standoff_pose(loc)).reached:
+    if not robot.walk_to(standoff_pose(loc, lateral_m)).reached:
         return False
     # Over the bin's rim the hand holds the object high, to let it fall clear of the rim.
     height = max(loc.height_m + READY_HEIGHT_M, BIN_DROP_HEIGHT_M) if loc.is_bin else loc.height_m + READY_HEIGHT_M
     ready = _in_base(robot, [READY_IN_BASE_M, -side(hand) * 0.2], height)
     robot.move_arm(hand, robot.solve_arm(hand, ready, rot_z(float(robot.base_pose()[2]))))
-    step_in(robot, loc, 0.0)     # short of the tolerance, the place's own reach decides (place_spot)
+    step_in(robot, loc, lateral_m)   # short of the tolerance, the place's own reach decides (place_spot)
     return True
 
 
@@ -152,44 +185,54 @@ def _slipped(robot: FloatingRobot, obj: str, hand: str) -> ManipulationResult:
     return ManipulationResult(False, f"{obj} slipped out of the {hand} hand on the way", reason=Reason.SLIPPED)
 
 
-#: A standing object (a cylinder or a box) tilted in the hand more than this when it first touches the surface is
-#: lowered on, so that it rights itself on its bottom instead of being let go on its rim and falling over.
-SET_DOWN_MAX_TILT_DEG = 8.0
+#: A held object tilted in the hand by more than UPRIGHT_TILT_DEG, and less than MAX_UPRIGHT_TILT_DEG (beyond, it
+#: lies in the hand on its side), is turned upright (the palm turned by its tilt) before it goes down.
+MAX_UPRIGHT_TILT_DEG = 45.0
+UPRIGHT_TILT_DEG = 3.0
+
+
+def standing_axis(robot: FloatingRobot, obj: str) -> np.ndarray | None:
+    """The world direction of the axis of ``obj`` that points up when it stands on a face: a cylinder's axis, the
+    box axis nearest the vertical (either way along it), oriented upward; None for a sphere, which stands any way."""
+    shape = robot.scene.objects[obj].kind.shape
+    if shape == "sphere":
+        return None
+    R = robot.data.xmat[robot.model.body(obj).id].reshape(3, 3)
+    i = 2 if shape == "cylinder" else int(np.argmax(np.abs(R[2])))
+    axis = R[:, i].copy()
+    return axis if axis[2] >= 0 else -axis
+
+
+def tilt_deg(axis: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip(axis[2], -1.0, 1.0))))
+
+
+def _uprighting(axis: np.ndarray) -> np.ndarray:
+    """The rotation that turns ``axis`` (a unit vector) onto the vertical, about their common normal."""
+    v = np.cross(axis, [0.0, 0.0, 1.0])
+    s, c = float(np.linalg.norm(v)), float(axis[2])
+    if s < 1e-9:
+        return np.eye(3)
+    k = v / s
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + s * K + (1.0 - c) * (K @ K)
 
 
 class _SetDownGuard:
     """A set-down's guard: true once the held ``obj`` or a link of ``hand`` touches anything but the robot and the
-    object: the surface, or an object already standing where this one goes down. A standing object that touches only
-    the surface ``where`` while tilted more than SET_DOWN_MAX_TILT_DEG does not stop it: released on its rim, a tilted
-    can fell over (the coke set down on the far counter)."""
+    object: the surface, or an object already standing where this one goes down."""
 
-    def __init__(self, robot: FloatingRobot, hand: str, obj: str, where: str) -> None:
-        m = robot.model
+    def __init__(self, robot: FloatingRobot, hand: str, obj: str) -> None:
         self.data = robot.data
         self.moving = robot.hand_geom[hand].copy()
         self.ours = robot.robot_geom.copy()
         self.moving[robot.object_geom[obj]] = self.ours[robot.object_geom[obj]] = True
-        self.obj_geom = robot.object_geom[obj]
-        self.body = int(m.geom_bodyid[self.obj_geom])
-        self.stands = robot.scene.objects[obj].kind.shape != "sphere"
-        prefix = where.replace(" ", "_") + "/"
-        self.surface = np.array([(m.geom(g).name or "").startswith(prefix) for g in range(m.ngeom)])
         self.touched = False
-        self.righted = 0   # control steps on which a tilted object's touch was passed over
-
-    def tilt_deg(self) -> float:
-        return float(np.degrees(np.arccos(np.clip(self.data.xmat[self.body][8], -1.0, 1.0))))
 
     def __call__(self) -> bool:
         pairs = self.data.contact.geom[: self.data.ncon]
         a, b = pairs[:, 0], pairs[:, 1]
-        hit = (self.moving[a] & ~self.ours[b]) | (self.moving[b] & ~self.ours[a])
-        self.touched = bool(hit.any())
-        if self.touched and self.stands and self.tilt_deg() > SET_DOWN_MAX_TILT_DEG:
-            on_surface = ((a == self.obj_geom) & self.surface[b]) | ((b == self.obj_geom) & self.surface[a])
-            if not (hit & ~on_surface).any():
-                self.righted += 1
-                self.touched = False
+        self.touched = bool(((self.moving[a] & ~self.ours[b]) | (self.moving[b] & ~self.ours[a])).any())
         return self.touched
 
 
@@ -202,28 +245,41 @@ def place(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> Ma
     kind = robot.scene.objects[obj].kind
     loc = LOCATIONS[where]
     R = palm.rotation.copy()
+    back = R @ np.array([APPROACH_M, 0.0, 0.0])     # the hand withdraws the way it reached in
     if not robot.hand_contacts(hand, obj):
         return _slipped(robot, obj, hand)
     spot = place_spot(robot, hand, loc, kind.footprint_radius_m)
     if spot is None:
         return ManipulationResult(False, f"the robot stands too far from the {where} to set {obj} down on it",
                                   reason=Reason.MISSED)
-    # Over the spot first (the raised arm holds the object short of the edge), then down onto the surface.
-    over = palm.translation + np.array([spot[0] - d.xpos[body][0], spot[1] - d.xpos[body][1], 0.0])
+    # Over the spot first (the raised arm holds the object short of the edge), then down onto the surface. An object
+    # that sits tilted in the hand (a can grasped off-centre, or shifted on the way: 16-18 degrees after some carries)
+    # is turned upright on the way there, the palm turned by the object's tilt about the palm: set down tilted, it
+    # met the surface on its rim and fell over once let go.
+    held = d.xpos[body] - palm.translation
+    axis = standing_axis(robot, obj)
+    if axis is not None and UPRIGHT_TILT_DEG < tilt_deg(axis) < MAX_UPRIGHT_TILT_DEG:
+        turn = _uprighting(axis)
+        R = turn @ R
+        held_after = turn @ held
+    else:
+        held_after = held
+    over = palm.translation + held - held_after + np.array([spot[0] - d.xpos[body][0], spot[1] - d.xpos[body][1],
+                                                            0.0])
     robot.reach(hand, over, R, duration_s=1.0)
     down = robot.balance.data.oMf[robot.balance.palm_ids[hand]].translation.copy()
     down[2] -= float(d.xpos[body][2]) - (loc.height_m + kind.half_height_m) - 0.005
     # Down until the object, or a finger wrapped below it, touches the surface (or an object already there):
     # pressing on, the hand task (its integral action winding up against what it pressed on) pushed the body back
     # off its feet (the two-handed places at the user that fell).
-    guard = _SetDownGuard(robot, hand, obj, where)
+    guard = _SetDownGuard(robot, hand, obj)
     robot.reach(hand, down, R, duration_s=1.2, until=guard)
     if guard.touched:                       # the hand withdraws from where it stopped
         down = robot.balance.data.oMf[robot.balance.palm_ids[hand]].translation.copy()
     _fingers(robot, hand, OPEN_FINGERS[hand], GRIP_TORQUE_NM)
     robot.settle(0.6)
     _fingers(robot, hand, OPEN_FINGERS[hand], None)
-    robot.reach(hand, down - R @ np.array([APPROACH_M, 0.0, 0.0]), R, duration_s=1.0)
+    robot.reach(hand, down - back, R, duration_s=1.0)
     robot.settle(0.5)
     if robot.hand_contacts(hand, obj):
         return ManipulationResult(False, f"{obj} is still in the {hand} hand", reason=Reason.NOT_PLACED)
@@ -379,7 +435,7 @@ def place_object(robot: FloatingRobot, where: str, hand: str = "auto", progress:
 
     def motion() -> SkillOutcome:
         _reporting(robot, progress, 0.0, 0.4, "stepping in")
-        if not carry_to(robot, where, chosen):
+        if not carry_to(robot, where, chosen, place_lateral(robot, where, chosen, obj)):
             return SkillOutcome("place", False, Reason.MISSED, f"did not arrive at the {where}")
         result = drop_in(robot, obj, where, chosen) if LOCATIONS[where].is_bin else place(robot, obj, where, chosen)
         return _outcome("place", result, Reason.PLACED)

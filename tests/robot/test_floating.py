@@ -315,6 +315,43 @@ def test_a_can_is_fetched_from_the_table_and_set_down_at_another_surface(goal):
     assert r.fallen() is None and r.balance.timings.failures == 0
 
 
+def test_a_set_down_goes_beside_what_stands_at_its_spot_and_stands_upright():
+    # The set-down spot is where the hand holds what it grasps: the second can set down at the same surface went onto
+    # the first and knocked both over (task 22's water bottle onto the lime soda). The walk now stops along the
+    # surface where the spot is clear.
+    r = FloatingRobot("robot at table, coke on table, pepsi on table")
+    assert HM.grasp_object(r, "coke", "right").success
+    assert HM.place_object(r, "table", "right").success
+    coke = r.object_position("coke").copy()
+    assert HM.grasp_object(r, "pepsi", "right").success
+    put = HM.place_object(r, "table", "right")
+    assert put.success, put.message
+    pepsi = r.object_position("pepsi")
+    kinds = r.scene.objects
+    assert np.linalg.norm(r.object_position("coke") - coke) < 0.01                 # not knocked
+    assert np.linalg.norm(pepsi[:2] - coke[:2]) >= (kinds["coke"].kind.footprint_radius_m
+                                                    + kinds["pepsi"].kind.footprint_radius_m + 0.04)
+    for name in ("coke", "pepsi"):
+        assert HM.tilt_deg(HM.standing_axis(r, name)) < 2.0, name
+    assert r.fallen() is None and r.balance.timings.failures == 0
+
+
+def test_a_tilted_hold_is_turned_upright_about_the_common_normal():
+    # The palm turn a set-down makes for an object tilted in the hand (the coke carried to the far counter sat 17
+    # degrees off the vertical; set down so, it met the counter on its rim and fell over once let go).
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        axis = rng.normal(size=3)
+        axis[2] = abs(axis[2]) + 0.2
+        axis /= np.linalg.norm(axis)
+        R = HM._uprighting(axis)
+        assert np.allclose(R @ axis, [0.0, 0.0, 1.0], atol=1e-9)
+        assert np.allclose(R.T @ R, np.eye(3), atol=1e-9) and np.linalg.det(R) == pytest.approx(1.0)
+        normal = np.cross(axis, [0.0, 0.0, 1.0])
+        assert np.allclose(R @ normal, normal, atol=1e-9)            # the turn is about the common normal
+        assert np.degrees(np.arccos(np.clip(np.trace(R) / 2 - 0.5, -1, 1))) == pytest.approx(HM.tilt_deg(axis))
+
+
 @pytest.mark.slow
 def test_a_can_is_carried_to_the_trash_can():
     r = FloatingRobot()
