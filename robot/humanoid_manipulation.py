@@ -119,7 +119,8 @@ def place_lateral(robot: FloatingRobot, where: str, hand: str, obj: str) -> floa
     """Where along the surface ``where`` the pelvis stands to set ``obj`` down from ``hand``: in front of the
     stand-off pose (0) unless an object already there stands where ``obj`` would go down (the set-down spot,
     ``place_spot``, is where the hand holds an object it grasps); then the nearest place along the surface whose spot is
-    clear, or 0 if none is."""
+    clear, or 0 if none is. (Set down on a crowded surface, the user's tray, at the spot with the most room between
+    the footprints, task 27's water bottle fell off the tray's edge; at 0 it stands on the apple already there.)"""
     loc = LOCATIONS[where]
     if loc.is_bin:
         return 0.0
@@ -186,9 +187,11 @@ def _slipped(robot: FloatingRobot, obj: str, hand: str) -> ManipulationResult:
 
 
 #: A held object tilted in the hand by more than UPRIGHT_TILT_DEG, and less than MAX_UPRIGHT_TILT_DEG (beyond, it
-#: lies in the hand on its side), is turned upright (the palm turned by its tilt) before it goes down.
+#: lies in the hand on its side), is turned upright (the palm turned by its tilt) before it goes down. Below 8
+#: degrees a hold settles by itself: turning a 3.3 degree hold upright, the thin energy bar stood on its end at 0.7
+#: degrees and toppled off the user's tray, where set down untouched it settled upright.
 MAX_UPRIGHT_TILT_DEG = 45.0
-UPRIGHT_TILT_DEG = 3.0
+UPRIGHT_TILT_DEG = 8.0
 
 
 def standing_axis(robot: FloatingRobot, obj: str) -> np.ndarray | None:
