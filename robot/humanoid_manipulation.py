@@ -32,6 +32,7 @@ from .motion import (
     surface_point,
 )
 from .skills.grasp import APPROACH_M, LIFT_M, READY_HEIGHT_M, READY_IN_BASE_M, grasp_base_lateral, palm_offset, side
+from .skills.place import spot_is_clear, spot_laterals, surface_neighbours
 from .scene import NOMINAL_OBJECT_IN_BASE_M
 from .sim import MotionStopped
 from .skills.posture import CARRY_HEIGHT_M, CARRY_IN_BASE_M
@@ -110,35 +111,26 @@ def carry_posture(robot: FloatingRobot, hand: str) -> None:
                                          rot_z(float(robot.base_pose()[2]))))
 
 
-#: The clearance a set-down keeps between the object's footprint and those of the objects already on the surface
-#: (the planar body's place: ``skills/place.py`` SPOT_GAP_M).
-SPOT_GAP_M = 0.06
-
-
 def place_lateral(robot: FloatingRobot, where: str, hand: str, obj: str) -> float:
     """Where along the surface ``where`` the pelvis stands to set ``obj`` down from ``hand``: in front of the
     stand-off pose (0) unless an object already there stands where ``obj`` would go down (the set-down spot,
-    ``place_spot``, is where the hand holds an object it grasps); then the nearest place along the surface whose spot is
-    clear, or 0 if none is. (Set down on a crowded surface, the user's tray, at the spot with the most room between
-    the footprints, task 27's water bottle fell off the tray's edge; at 0 it stands on the apple already there.)"""
+    ``place_spot``, is where the hand holds an object it grasps); then the nearest place along the surface whose spot
+    is clear (the planar place's test, ``skills/place.py`` ``spot_is_clear``), or 0 if none is. (Set down on a
+    crowded surface, the user's tray, at the spot with the most room between the footprints, task 27's water bottle
+    fell off the tray's edge; at 0 it stands on the apple already there.)"""
     loc = LOCATIONS[where]
     if loc.is_bin:
         return 0.0
-    from .skills.common import object_location
-
-    _, _, depth, width = surface_frame(loc)
-    r = robot.scene.objects[obj].kind.footprint_radius_m
-    others = [(robot.object_position(n)[:2], robot.scene.objects[n].kind.footprint_radius_m)
-              for n in robot.object_names if n != obj and object_location(robot, n) == where]
+    others = surface_neighbours(robot, where, obj)
     if not others:
         return 0.0
-    margin = r + 0.02
+    _, _, depth, _ = surface_frame(loc)
+    r = robot.scene.objects[obj].kind.footprint_radius_m
+    margin = r + 0.02                                         # as place_spot keeps the spot in from the edges
     spot_depth = float(np.clip(NOMINAL_OBJECT_IN_BASE_M[0] - STEP_IN_M, margin, depth - margin))
     offset = side(hand) * NOMINAL_OBJECT_IN_BASE_M[1]        # the spot's lateral less the pelvis's
-    half = max(0.0, width / 2 - max(0.08, r + 0.04))
-    for lateral in sorted(np.linspace(-half, half, 25), key=lambda lat: abs(lat - offset)):
-        p = surface_point(loc, spot_depth, float(lateral))
-        if all(np.linalg.norm(p - q) >= r + r_other + SPOT_GAP_M for q, r_other in others):
+    for lateral in spot_laterals(loc, r, offset):
+        if spot_is_clear(surface_point(loc, spot_depth, float(lateral)), r, others):
             return float(lateral) - offset
     return 0.0
 

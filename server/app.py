@@ -406,8 +406,8 @@ def build_server(dispatcher: Dispatcher, *, name: str = "ctm-mcp", version: str 
         if log is None:
             return json.dumps({"path": None, "closed": True, "counts": {}, "errors": 0, "dropped": 0,
                                "compression": "none"})
-        return T.LogStatus(path=str(log.path.resolve()), closed=log.closed, counts=log.counts(timeout_s=1.0), errors=log.errors,
-                           dropped=log.dropped, compression=log.compression).model_dump_json()
+        return T.LogStatus(path=str(log.path.resolve()), closed=log.closed, counts=log.counts(timeout_s=1.0),
+                           errors=log.errors, dropped=log.dropped, compression=log.compression).model_dump_json()
 
     @server.resource(T.RESOURCE_CTM_LAST_TRACE, name="ctm_last_trace", title="Last gate trace",
                      description="The thinking layer's latest decision: verdict, per-slab certainty, ε and affect "

@@ -148,28 +148,43 @@ def place(sim: Simulation, location: str, hand: str = "auto", progress: Progress
     return run_skill(sim, "place", body)
 
 
+def surface_neighbours(sim: Simulation, location: str, obj: str) -> list[tuple[np.ndarray, float]]:
+    """Each object but ``obj`` resting on ``location``: where it stands on the floor plan and its footprint radius."""
+    return [(sim.object_position(n)[:2], sim.scene.objects[n].kind.footprint_radius_m)
+            for n in sim.object_names if n != obj and object_location(sim, n) == location]
+
+
+def spot_laterals(loc: Location, footprint_m: float, near_m: float) -> list[float]:
+    """The places along ``loc``'s edge a set-down spot may take (kept in from its ends), nearest ``near_m`` first."""
+    _, _, _, width = surface_frame(loc)
+    half = max(0.0, width / 2 - max(0.08, footprint_m + 0.04))
+    return sorted(np.linspace(-half, half, 25), key=lambda lateral: abs(lateral - near_m))
+
+
+def spot_is_clear(p: np.ndarray, footprint_m: float, neighbours: list[tuple[np.ndarray, float]]) -> bool:
+    """Whether an object of ``footprint_m`` set down at ``p`` keeps SPOT_GAP_M from every neighbour's footprint."""
+    return all(np.linalg.norm(p - q) >= footprint_m + r_other + SPOT_GAP_M for q, r_other in neighbours)
+
+
 def _free_spots(sim: Simulation, loc: Location, obj: str, hand: str, held_forward_m: float) -> list[np.ndarray]:
     """Points on the surface clear of the objects already there, nearest the hand first.
 
     Depths are chosen so the palm ends where it grasps from (just past the edge): the object's depth is the palm's
     plus how far ahead of the palm the object is held.
     """
-    _, _, depth, width = surface_frame(loc)
+    _, _, depth, _ = surface_frame(loc)
     kind = sim.scene.objects[obj].kind
     if loc.is_bin:
         # The bin is entered over its near corner: as far in as the arm reaches, never past the middle.
         return [surface_point(loc, min(depth / 2, held_forward_m + BIN_PALM_DEPTH_M + d), 0.0) for d in (0.0, -0.02)]
     r = kind.footprint_radius_m
-    others = [(sim.object_position(n)[:2], sim.scene.objects[n].kind.footprint_radius_m)
-              for n in sim.object_names if n != obj and object_location(sim, n) == loc.name]
+    others = surface_neighbours(sim, loc.name, obj)
     now = surface_coords(loc, sim.palm_pose(hand).translation).lateral_m
-    half = max(0.0, width / 2 - max(0.08, r + 0.04))
-    laterals = sorted(np.linspace(-half, half, 25), key=lambda lateral: abs(lateral - now))
     depths = [d for d in (held_forward_m + p for p in PALM_DEPTHS_M) if r + 0.01 <= d <= depth - r - 0.02]
     spots = []
-    for lateral in laterals:
+    for lateral in spot_laterals(loc, r, now):
         for d in depths:
             p = surface_point(loc, d, float(lateral))
-            if all(np.linalg.norm(p - q) >= r + r_other + SPOT_GAP_M for q, r_other in others):
+            if spot_is_clear(p, r, others):
                 spots.append(p)
     return spots
