@@ -42,6 +42,12 @@ STEP_IN_TOLERANCE_M = 0.05
 BIN_DROP_HEIGHT_M = 0.85
 MAX_EXTRA_REACH_M = 0.06  # how much further than its usual grasp the hand reaches in to set an object down
 BESIDE_IN_BASE_M = 0.30   # the arm first rises beside the body, this far out to the side
+#: A set-down lets go with the fingers open and the thumb's middle joint swung out past its open zero, away from
+#: the object (the right thumb closes toward its lower limits, the left mirrors). Opened only to zero, the thumb
+#: kept touching the 7 cm sponge, which the withdrawing hand dragged along the user's tray (SayCan tasks 3, 28).
+RELEASE_THUMB_RAD = 0.6
+RELEASE_FINGERS = {h: OPEN_FINGERS[h] + np.eye(len(FINGER_JOINTS[h]))[1] * (RELEASE_THUMB_RAD if h == "right"
+                                                                             else -RELEASE_THUMB_RAD) for h in HANDS}
 
 
 @dataclass
@@ -72,6 +78,22 @@ def _raise_over(robot: FloatingRobot, hand: str, surface_height_m: float, yaw: f
     z = surface_height_m + READY_HEIGHT_M
     for xy in ([0.0, -side(hand) * BESIDE_IN_BASE_M], [READY_IN_BASE_M, -side(hand) * 0.2]):
         robot.move_arm(hand, robot.solve_arm(hand, _in_base(robot, xy, z), R))
+
+
+def _clear_of(robot: FloatingRobot, hand: str, surface_height_m: float, yaw: float) -> None:
+    """An empty hand's way out after a set-down, :func:`_raise_over` backwards: straight up to READY_HEIGHT_M above
+    the surface, then beside the body. The walk that follows hands a free arm to the policy, which swings it from
+    wherever it is to its own pose: from over the surface, the arm swept the table and dragged the sponge just set
+    down off it (SayCan task 22). An arm the IK cannot take there stays where it is."""
+    R = rot_z(yaw)
+    z = surface_height_m + READY_HEIGHT_M
+    here = robot.balance.data.oMf[robot.balance.palm_ids[hand]].translation
+    try:
+        beside = robot.solve_arm(hand, _in_base(robot, [0.0, -side(hand) * BESIDE_IN_BASE_M], z), R)
+    except ValueError:
+        return
+    robot.reach(hand, np.array([here[0], here[1], max(float(here[2]), z)]), R, duration_s=0.8)
+    robot.move_arm(hand, beside)
 
 
 def grasp(robot: FloatingRobot, obj: str, hand: str = "right", where: str | None = None) -> ManipulationResult:
@@ -271,14 +293,16 @@ def place(robot: FloatingRobot, obj: str, where: str, hand: str = "right") -> Ma
     robot.reach(hand, down, R, duration_s=1.2, until=guard)
     if guard.touched:                       # the hand withdraws from where it stopped
         down = robot.balance.data.oMf[robot.balance.palm_ids[hand]].translation.copy()
-    _fingers(robot, hand, OPEN_FINGERS[hand], GRIP_TORQUE_NM)
+    _fingers(robot, hand, RELEASE_FINGERS[hand], GRIP_TORQUE_NM)
     robot.settle(0.6)
-    _fingers(robot, hand, OPEN_FINGERS[hand], None)
+    _fingers(robot, hand, RELEASE_FINGERS[hand], None)
     robot.reach(hand, down - back, R, duration_s=1.0)
+    _fingers(robot, hand, OPEN_FINGERS[hand], None)   # the thumb back: every grasp starts from the open hand
     robot.settle(0.5)
     if robot.hand_contacts(hand, obj):
         return ManipulationResult(False, f"{obj} is still in the {hand} hand", reason=Reason.NOT_PLACED)
     robot.held[hand] = None
+    _clear_of(robot, hand, loc.height_m, loc.approach_yaw_rad)
     resting = abs(float(d.xpos[body][2]) - (loc.height_m + kind.half_height_m)) < 0.02
     return ManipulationResult(resting, f"{obj} {'rests' if resting else 'does not rest'} on the {where}",
                               reason=None if resting else Reason.NOT_PLACED)

@@ -336,6 +336,34 @@ def test_a_set_down_goes_beside_what_stands_at_its_spot_and_stands_upright():
     assert r.fallen() is None and r.balance.timings.failures == 0
 
 
+def test_an_emptied_hand_is_raised_clear_of_the_surface_before_the_walk_swings_it():
+    # The walk hands a free arm to the policy, which swings it from wherever it is: from over the table, just after
+    # setting the sponge down with the left hand, it knocked the sponge 8 cm across the table onto its side (task 22's
+    # sponge went off the edge). The hand now goes up and beside the body first.
+    r = FloatingRobot("robot at table, sponge on table")
+    assert HM.grasp_object(r, "sponge", "left").success
+    assert HM.place_object(r, "table", "left").success
+    down = r.object_position("sponge").copy()
+    assert HM.walk_to_location(r, "far counter").success
+    assert np.linalg.norm(r.object_position("sponge") - down) < 0.01
+    assert r.fallen() is None and r.balance.timings.failures == 0
+
+
+@pytest.mark.slow
+def test_the_sponge_carried_from_the_far_counter_is_let_go_on_the_user_tray():
+    # SayCan task 3: the sponge, carried from the far counter, was set down on the user's tray, but the thumb, opened
+    # only to its zero, still touched it and the withdrawing hand dragged it 10 cm back, still in the hand. The
+    # release swings the thumb out past zero (RELEASE_FINGERS).
+    r = FloatingRobot("robot at user, coke on table and sponge on far counter")
+    assert HM.walk_to_location(r, "far counter").success
+    assert HM.grasp_object(r, "sponge", "right").success
+    assert HM.walk_to_location(r, "user").success
+    put = HM.place_object(r, "user", "right")
+    assert put.success, put.message
+    assert not r.hand_contacts("right", "sponge") and r.held["right"] is None
+    assert r.fallen() is None and r.balance.timings.failures == 0
+
+
 def test_a_tilted_hold_is_turned_upright_about_the_common_normal():
     # The palm turn a set-down makes for an object tilted in the hand (the coke carried to the far counter sat 17
     # degrees off the vertical; set down so, it met the counter on its rim and fell over once let go).
