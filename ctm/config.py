@@ -69,6 +69,10 @@ class CTMConfig(BaseModel):
     image_size: int = Field(64, ge=16, description="square RGB-D image side, pixels")
     image_channels: int = Field(4, ge=1, description="RGB + depth")
     vision_dim: int = Field(128, ge=1, description="y_vis")
+    vision_pool: Literal["mean", "fovea"] = Field(
+        "mean", description="how the camera's last feature map is pooled: 'mean' over the whole map; 'fovea' also "
+                            "over its central 4×4 and 2×2 cells (the view is aimed at the call's target), so that "
+                            "what stands right beside the target is not averaged away with the room")
     audio_dim: int = Field(64, ge=1, description="y_aud")
     proprio_latent_dim: int = Field(32, ge=1, description="y_pro (proprio ⊕ tactile)")
     fused_dim: int = Field(256, ge=1, description="f, the fused perception vector")

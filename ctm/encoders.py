@@ -65,25 +65,43 @@ def _down(c_in: int, c_out: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(c_in, c_out, 3, stride=2, padding=1, bias=False), nn.GroupNorm(4, c_out), nn.ReLU())
 
 
-class VisionBackbone(nn.Module):
-    """Residual CNN for the head camera: y_vis = tanh(W_v GAP(CNN(rgbd))).
+def pool_vision(h: torch.Tensor, mode: str) -> torch.Tensor:
+    """The camera's last feature map (B, C, s, s) pooled to a vector: ``mean``, the global average (B, C);
+    ``fovea``, that and the averages over the central 4×4 and 2×2 cells (B, 3C). The view is aimed at the call's
+    target, so the centre is the target and what stands within a few centimetres of it."""
+    g = h.mean(dim=(2, 3))
+    if mode == "mean":
+        return g
+    c = h.shape[-1] // 2
+    return torch.cat([g, h[..., c - 2:c + 2, c - 2:c + 2].mean(dim=(2, 3)),
+                      h[..., c - 1:c + 1, c - 1:c + 1].mean(dim=(2, 3))], dim=1)
 
-    (B, 4, 64, 64) → 32² ×16 → 16² ×32 (+ residual block) → 8² ×64 (+ residual block) → global average → 128.
+
+#: Pooled widths per channel of the vision features, by ``CTMConfig.vision_pool``.
+POOLED_PER_CHANNEL = {"mean": 1, "fovea": 3}
+
+
+class VisionBackbone(nn.Module):
+    """Residual CNN for the head camera: y_vis = tanh(W_v pool(CNN(rgbd))).
+
+    (B, 4, 64, 64) → 32² ×16 → 16² ×32 (+ residual block) → 8² ×64 (+ residual block) → pooled (global average,
+    and with ``vision_pool="fovea"`` the central cells' too, :func:`pool_vision`) → 128.
     Kept this small so one decision fits a few milliseconds on one CPU thread.
     """
 
     def __init__(self, config: CTMConfig) -> None:
         super().__init__()
+        self.pool = config.vision_pool
         self.features = nn.Sequential(
             _down(config.image_channels, 16),
             _down(16, 32), ResidualBlock(32),
             _down(32, 64), ResidualBlock(64),
         )
-        self.proj = tanh_layer_init(nn.Linear(64, config.vision_dim))
+        self.proj = tanh_layer_init(nn.Linear(64 * POOLED_PER_CHANNEL[self.pool], config.vision_dim))
 
     def forward(self, rgbd: torch.Tensor) -> torch.Tensor:
         h = self.features(rgbd - 0.5)          # (B, 64, H/8, W/8); centring the [0, 1] input
-        return torch.tanh(self.proj(h.mean(dim=(2, 3))))  # (B, vision_dim)
+        return torch.tanh(self.proj(pool_vision(h, self.pool)))  # (B, vision_dim)
 
 
 class JointAngleMLP(nn.Module):

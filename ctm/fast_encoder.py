@@ -24,6 +24,7 @@ from .encoders import (
     ResidualBlock,
     SpectroCNN,
     VisionBackbone,
+    pool_vision,
 )
 from .sensors import GateInputs
 
@@ -109,6 +110,7 @@ class FastEncoder:
         self.audio_samples = perception.config.audio_samples
         self.vision = _ConvStack(perception.vision.features)
         self.vision_proj = _linear(perception.vision.proj)
+        self.vision_pool = perception.vision.pool
         self.spectrogram = perception.audio.spectrogram
         self.audio = _ConvStack(perception.audio.features)
         self.audio_proj = _linear(perception.audio.proj)
@@ -136,7 +138,7 @@ class FastEncoder:
         rgbd = inputs.rgbd
         x = torch.empty_like(rgbd, memory_format=torch.channels_last).copy_(rgbd).sub_(self.half)  # centred
         h = self.vision(x)
-        y_vis = torch.addmm(self.vision_proj[0], h.mean(dim=(2, 3)), self.vision_proj[1]).tanh_()
+        y_vis = torch.addmm(self.vision_proj[0], pool_vision(h, self.vision_pool), self.vision_proj[1]).tanh_()
         if inputs.audio is None:
             y_aud = self.silence.expand(rgbd.shape[0], -1)
         else:

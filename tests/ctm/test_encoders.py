@@ -56,6 +56,25 @@ def test_call_input_matters_and_can_be_dropped(config, make_config) -> None:
     assert torch.allclose(enc0(x), enc0(other))
 
 
+def test_the_fovea_pools_the_centre_of_the_view_apart(config, make_config) -> None:
+    # With vision_pool="fovea" the camera's feature map is averaged over the whole map and over its central 4x4 and
+    # 2x2 cells: a change at the target (the centre of the aimed view) weighs more than the same change at the edge,
+    # where the global average alone cannot tell them apart.
+    from ctm_mcp.ctm.encoders import pool_vision
+    h = torch.zeros(1, 2, 8, 8)
+    centre, edge = h.clone(), h.clone()
+    centre[0, 0, 3, 4] = 1.0
+    edge[0, 0, 0, 7] = 1.0
+    assert torch.equal(pool_vision(centre, "mean"), pool_vision(edge, "mean"))
+    pc, pe = pool_vision(centre, "fovea"), pool_vision(edge, "fovea")
+    assert pc.shape == (1, 6)
+    assert torch.allclose(pc[0], torch.tensor([1 / 64, 0.0, 1 / 16, 0.0, 1 / 4, 0.0]))
+    assert torch.allclose(pe[0], torch.tensor([1 / 64, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    enc = PerceptionEncoder(make_config(vision_pool="fovea"))
+    assert enc.vision.proj.in_features == 3 * 64
+    assert enc.vision(GateInputs.random(config, 2).rgbd).shape == (2, config.vision_dim)
+
+
 def test_rgbd_packing_and_input_checks(config) -> None:
     rgb = np.full((16, 16, 3), 200, np.uint8)
     depth = np.full((16, 16), 2.0)
