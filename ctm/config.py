@@ -73,7 +73,9 @@ class CTMConfig(BaseModel):
         "mean", description="how the camera's last feature map is pooled: 'mean' over the whole map; 'fovea' also "
                             "over its central 4×4 and 2×2 cells (the view is aimed at the call's target), so that "
                             "what stands right beside the target is not averaged away with the room")
-    audio_dim: int = Field(64, ge=1, description="y_aud")
+    audio_dim: int = Field(
+        64, ge=0, description="y_aud; 0 drops the microphone branch (the simulation makes no sound: it only ever sees "
+                              "silence, a constant)")
     proprio_latent_dim: int = Field(32, ge=1, description="y_pro (proprio ⊕ tactile)")
     fused_dim: int = Field(256, ge=1, description="f, the fused perception vector")
     proprio_dim: int = Field(93, ge=1, description="joint q (43) + dq (43) + base pose (7) of the G1 by default")

@@ -187,16 +187,19 @@ class PerceptionEncoder(nn.Module):
         super().__init__()
         self.config = config
         self.vision = VisionBackbone(config)
-        self.audio = SpectroCNN(config)
+        self.audio = SpectroCNN(config) if config.audio_dim > 0 else None
         self.proprio = JointAngleMLP(config)
         self.call = CallEncoder(config) if config.call_latent_dim > 0 else None
         self.fusion = FusionDense(config)
 
     def forward(self, inputs: GateInputs) -> torch.Tensor:
-        audio = inputs.audio
-        if audio is None:
-            audio = inputs.rgbd.new_zeros(inputs.batch_size, self.config.audio_samples)  # silence
-        latents = [self.vision(inputs.rgbd), self.audio(audio), self.proprio(inputs.proprio, inputs.tactile)]
+        latents = [self.vision(inputs.rgbd)]
+        if self.audio is not None:
+            audio = inputs.audio
+            if audio is None:
+                audio = inputs.rgbd.new_zeros(inputs.batch_size, self.config.audio_samples)  # silence
+            latents.append(self.audio(audio))
+        latents.append(self.proprio(inputs.proprio, inputs.tactile))
         if self.call is not None:
             latents.append(self.call(inputs.call))
         return self.fusion(latents)  # (B, fused_dim)

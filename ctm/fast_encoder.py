@@ -104,16 +104,19 @@ class FastEncoder:
     def __init__(self, perception: nn.Module) -> None:
         _exact(perception, PerceptionEncoder)
         _exact(perception.vision, VisionBackbone)
-        _exact(perception.audio, SpectroCNN)
+        if perception.audio is not None:
+            _exact(perception.audio, SpectroCNN)
         _exact(perception.proprio, JointAngleMLP)
         _exact(perception.fusion, FusionDense)
         self.audio_samples = perception.config.audio_samples
         self.vision = _ConvStack(perception.vision.features)
         self.vision_proj = _linear(perception.vision.proj)
         self.vision_pool = perception.vision.pool
-        self.spectrogram = perception.audio.spectrogram
-        self.audio = _ConvStack(perception.audio.features)
-        self.audio_proj = _linear(perception.audio.proj)
+        self.audio = self.spectrogram = self.audio_proj = self.silence = None
+        if perception.audio is not None:
+            self.spectrogram = perception.audio.spectrogram
+            self.audio = _ConvStack(perception.audio.features)
+            self.audio_proj = _linear(perception.audio.proj)
         p = perception.proprio
         self.proprio_norm = (p.norm.mean.detach(), p.norm.std.detach())
         self.proprio_mlp = _mlp(p.net)
@@ -125,8 +128,8 @@ class FastEncoder:
         self.fusion = _linear(perception.fusion.linear)
         self.half, self.two, self.six = (torch.tensor(v) for v in (0.5, 2.0, 6.0))
         self.low, self.high = torch.tensor(-10.0), torch.tensor(10.0)              # FeatureNormaliser's clamp
-        # y_aud of an all-zero buffer, exactly as the module computes it
-        self.silence = perception.audio(perception.vision.proj.weight.new_zeros(1, self.audio_samples)).detach()
+        if perception.audio is not None:  # y_aud of an all-zero buffer, exactly as the module computes it
+            self.silence = perception.audio(perception.vision.proj.weight.new_zeros(1, self.audio_samples)).detach()
 
     def _normalised_mlp(self, x: torch.Tensor, norm: tuple, mlp: tuple) -> torch.Tensor:
         """tanh(W_2 relu(W_1 clamp((x − μ)/σ, −10, 10))); x is a fresh tensor (modified in place)."""
@@ -139,15 +142,17 @@ class FastEncoder:
         x = torch.empty_like(rgbd, memory_format=torch.channels_last).copy_(rgbd).sub_(self.half)  # centred
         h = self.vision(x)
         y_vis = torch.addmm(self.vision_proj[0], pool_vision(h, self.vision_pool), self.vision_proj[1]).tanh_()
-        if inputs.audio is None:
-            y_aud = self.silence.expand(rgbd.shape[0], -1)
+        latents = [y_vis]
+        if self.audio is None:
+            pass                                   # no microphone branch (audio_dim 0)
+        elif inputs.audio is None:
+            latents.append(self.silence.expand(rgbd.shape[0], -1))
         else:
             spec = self.spectrogram(inputs.audio).unsqueeze(1).add_(self.two).div_(self.six)
             h = self.audio(spec.contiguous(memory_format=torch.channels_last))
-            y_aud = torch.addmm(self.audio_proj[0], h.mean(dim=(2, 3)), self.audio_proj[1]).tanh_()
-        latents = [y_vis, y_aud,
-                   self._normalised_mlp(torch.cat([inputs.proprio, inputs.tactile], dim=-1), self.proprio_norm,
-                                        self.proprio_mlp)]
+            latents.append(torch.addmm(self.audio_proj[0], h.mean(dim=(2, 3)), self.audio_proj[1]).tanh_())
+        latents.append(self._normalised_mlp(torch.cat([inputs.proprio, inputs.tactile], dim=-1), self.proprio_norm,
+                                            self.proprio_mlp))
         if self.call_mlp is not None:
             latents.append(self._normalised_mlp(inputs.call.clone(), self.call_norm, self.call_mlp))
         return torch.addmm(self.fusion[0], torch.cat(latents, dim=-1), self.fusion[1]).tanh_()

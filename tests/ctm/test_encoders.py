@@ -75,6 +75,18 @@ def test_the_fovea_pools_the_centre_of_the_view_apart(config, make_config) -> No
     assert enc.vision(GateInputs.random(config, 2).rgbd).shape == (2, config.vision_dim)
 
 
+def test_the_microphone_branch_can_be_dropped(config, make_config) -> None:
+    # audio_dim=0: no microphone branch (the simulation makes no sound, so it only ever saw a constant); a buffer
+    # given anyway changes nothing.
+    deaf = make_config(audio_dim=0)
+    enc = PerceptionEncoder(deaf)
+    assert enc.audio is None
+    assert enc.fusion.linear.in_features == deaf.vision_dim + deaf.proprio_latent_dim + deaf.call_latent_dim
+    x = GateInputs.random(config, 2)
+    silent = GateInputs(x.rgbd, x.proprio, x.tactile, x.call, audio=None)
+    assert enc(x).shape == (2, deaf.fused_dim) and torch.equal(enc(x), enc(silent))
+
+
 def test_rgbd_packing_and_input_checks(config) -> None:
     rgb = np.full((16, 16, 3), 200, np.uint8)
     depth = np.full((16, 16), 2.0)
