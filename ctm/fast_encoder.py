@@ -113,10 +113,12 @@ class FastEncoder:
         self.vision_proj = _linear(perception.vision.proj)
         self.vision_pool = perception.vision.pool
         self.audio = self.spectrogram = self.audio_proj = self.silence = None
-        if perception.audio is not None:
+        if perception.audio is not None:  # audio_dim 0: no microphone branch
             self.spectrogram = perception.audio.spectrogram
             self.audio = _ConvStack(perception.audio.features)
             self.audio_proj = _linear(perception.audio.proj)
+            # y_aud of an all-zero buffer, exactly as the module computes it
+            self.silence = perception.audio(perception.vision.proj.weight.new_zeros(1, self.audio_samples)).detach()
         p = perception.proprio
         self.proprio_norm = (p.norm.mean.detach(), p.norm.std.detach())
         self.proprio_mlp = _mlp(p.net)
@@ -128,8 +130,6 @@ class FastEncoder:
         self.fusion = _linear(perception.fusion.linear)
         self.half, self.two, self.six = (torch.tensor(v) for v in (0.5, 2.0, 6.0))
         self.low, self.high = torch.tensor(-10.0), torch.tensor(10.0)              # FeatureNormaliser's clamp
-        if perception.audio is not None:  # y_aud of an all-zero buffer, exactly as the module computes it
-            self.silence = perception.audio(perception.vision.proj.weight.new_zeros(1, self.audio_samples)).detach()
 
     def _normalised_mlp(self, x: torch.Tensor, norm: tuple, mlp: tuple) -> torch.Tensor:
         """tanh(W_2 relu(W_1 clamp((x − μ)/σ, −10, 10))); x is a fresh tensor (modified in place)."""
@@ -143,11 +143,9 @@ class FastEncoder:
         h = self.vision(x)
         y_vis = torch.addmm(self.vision_proj[0], pool_vision(h, self.vision_pool), self.vision_proj[1]).tanh_()
         latents = [y_vis]
-        if self.audio is None:
-            pass                                   # no microphone branch (audio_dim 0)
-        elif inputs.audio is None:
+        if self.audio is not None and inputs.audio is None:
             latents.append(self.silence.expand(rgbd.shape[0], -1))
-        else:
+        elif self.audio is not None:
             spec = self.spectrogram(inputs.audio).unsqueeze(1).add_(self.two).div_(self.six)
             h = self.audio(spec.contiguous(memory_format=torch.channels_last))
             latents.append(torch.addmm(self.audio_proj[0], h.mean(dim=(2, 3)), self.audio_proj[1]).tanh_())
