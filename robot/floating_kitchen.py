@@ -9,7 +9,7 @@ the attributes the two share. What moves differs:
   hand, the robot at the location, the object on a surface and within the arm's reach from the edge;
   :mod:`.floating_checks`);
 * its ``run_floating`` walks, grasps and places with the contact QP and the walking policy
-  (:mod:`.humanoid_manipulation`, whose :func:`~.humanoid_manipulation.run_floating_skill` turns how a motion ended
+  (:mod:`.humanoid_manipulation`; :func:`~.humanoid_skills.run_floating_skill` turns how a motion ended
   into the tools' outcome: a fall is ``fell``, unsafe, the body back at its last standing snapshot; an e-stop is
   ``stopped``).
 
@@ -26,7 +26,7 @@ import numpy as np
 import pinocchio as pin
 
 from .humanoid import FloatingRobot, FloatingSnapshot
-from .humanoid_manipulation import run_floating_skill
+from .humanoid_skills import run_floating_skill
 from .kitchen_robot import KitchenRobot, _reach_target
 from .outcome import Reason, SkillOutcome
 from .scene import Scene
@@ -53,7 +53,7 @@ class FloatingKitchenRobot(KitchenRobot):
         """Nothing to do: the body settled standing when it was built."""
 
     def _pick_up(self, sim: FloatingRobot, obj: str, hand: str) -> SkillOutcome:   # type: ignore[override]
-        from .humanoid_manipulation import grasp_object
+        from .humanoid_skills import grasp_object
 
         return grasp_object(sim, obj, hand)
 

@@ -70,7 +70,7 @@ class Grasp(MotionTool):
 
     def run_floating(self, robot: FloatingKitchenRobot, call: GraspCall, progress: Progress | None = None
                      ) -> SkillOutcome:
-        from ..humanoid_manipulation import grasp_object
+        from ..humanoid_skills import grasp_object
 
         return grasp_object(robot.sim, call.object, call.hand, progress)
 

@@ -73,7 +73,7 @@ class MoveTo(MotionTool):
 
     def run_floating(self, robot: FloatingKitchenRobot, call: MoveToCall, progress: Progress | None = None
                      ) -> SkillOutcome:
-        from ..humanoid_manipulation import walk_to_pose
+        from ..humanoid_skills import walk_to_pose
 
         assert call.goal is not None
         return walk_to_pose(robot.sim, call.goal, progress)

@@ -65,7 +65,7 @@ class Place(MotionTool):
 
     def run_floating(self, robot: FloatingKitchenRobot, call: PlaceCall, progress: Progress | None = None
                      ) -> SkillOutcome:
-        from ..humanoid_manipulation import place_object
+        from ..humanoid_skills import place_object
 
         return place_object(robot.sim, call.location, call.hand, progress)
 

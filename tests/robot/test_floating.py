@@ -14,6 +14,7 @@ import pinocchio as pin
 import pytest
 
 from ctm_mcp.robot import humanoid_manipulation as HM
+from ctm_mcp.robot import humanoid_skills as HS
 from ctm_mcp.robot import model as M
 from ctm_mcp.robot.catalog import LOCATIONS
 from ctm_mcp.robot.humanoid import Fell, FloatingRobot
@@ -274,7 +275,7 @@ def test_a_walk_that_loses_what_a_hand_carries_says_so():
     assert HM.grasp(r, "apple", "right").success
     HM._fingers(r, "right", HM.OPEN_FINGERS["right"], None)     # the grip let go: the apple drops
     r.settle(0.5)
-    out = HM.walk_to_location(r, "user")
+    out = HS.walk_to_location(r, "user")
     assert not out.success and out.reason is Reason.SLIPPED, out.message
     assert out.message.startswith("apple slipped out of the right hand on the way")
     assert r.held["right"] is None and r.fallen() is None
@@ -320,11 +321,11 @@ def test_a_set_down_goes_beside_what_stands_at_its_spot_and_stands_upright():
     # the first and knocked both over (task 22's water bottle onto the lime soda). The walk now stops along the
     # surface where the spot is clear.
     r = FloatingRobot("robot at table, coke on table, pepsi on table")
-    assert HM.grasp_object(r, "coke", "right").success
-    assert HM.place_object(r, "table", "right").success
+    assert HS.grasp_object(r, "coke", "right").success
+    assert HS.place_object(r, "table", "right").success
     coke = r.object_position("coke").copy()
-    assert HM.grasp_object(r, "pepsi", "right").success
-    put = HM.place_object(r, "table", "right")
+    assert HS.grasp_object(r, "pepsi", "right").success
+    put = HS.place_object(r, "table", "right")
     assert put.success, put.message
     pepsi = r.object_position("pepsi")
     kinds = r.scene.objects
@@ -341,10 +342,10 @@ def test_an_emptied_hand_is_raised_clear_of_the_surface_before_the_walk_swings_i
     # setting the sponge down with the left hand, it knocked the sponge 8 cm across the table onto its side (task 22's
     # sponge went off the edge). The hand now goes up and beside the body first.
     r = FloatingRobot("robot at table, sponge on table")
-    assert HM.grasp_object(r, "sponge", "left").success
-    assert HM.place_object(r, "table", "left").success
+    assert HS.grasp_object(r, "sponge", "left").success
+    assert HS.place_object(r, "table", "left").success
     down = r.object_position("sponge").copy()
-    assert HM.walk_to_location(r, "far counter").success
+    assert HS.walk_to_location(r, "far counter").success
     assert np.linalg.norm(r.object_position("sponge") - down) < 0.01
     assert r.fallen() is None and r.balance.timings.failures == 0
 
@@ -355,10 +356,10 @@ def test_the_sponge_carried_from_the_far_counter_is_let_go_on_the_user_tray():
     # only to its zero, still touched it and the withdrawing hand dragged it 10 cm back, still in the hand. The
     # release swings the thumb out past zero (RELEASE_FINGERS).
     r = FloatingRobot("robot at user, coke on table and sponge on far counter")
-    assert HM.walk_to_location(r, "far counter").success
-    assert HM.grasp_object(r, "sponge", "right").success
-    assert HM.walk_to_location(r, "user").success
-    put = HM.place_object(r, "user", "right")
+    assert HS.walk_to_location(r, "far counter").success
+    assert HS.grasp_object(r, "sponge", "right").success
+    assert HS.walk_to_location(r, "user").success
+    put = HS.place_object(r, "user", "right")
     assert put.success, put.message
     assert not r.hand_contacts("right", "sponge") and r.held["right"] is None
     assert r.fallen() is None and r.balance.timings.failures == 0
