@@ -93,11 +93,12 @@ def main() -> None:
 
     sensing: tuple[float, float, float] | None = None
     if args.inputs == "real":
-        from ctm_mcp.ctm.training.robot_inputs import robot_gate_config
-        from ctm_mcp.server.gate.thinking import default_weights_path
+        from ctm_mcp.server.gate.thinking import ThinkingGate
 
-        cfg = robot_gate_config(args.preset)
-        gate = CTMGate.from_weights(default_weights_path(), cfg)
+        # the server's gate: the shipped weights with their own ε0 (ctm-mcp-train chooses it)
+        gate = ThinkingGate("on").gate
+        torch.set_num_threads(args.threads)
+        cfg = gate.config
         reference = CTMGate(gate.model, cfg, fast=False)
         pool, sensing = real_inputs()
     else:

@@ -10,8 +10,8 @@ module              what
 ``dataset``         :class:`GateDataset`: the ``.npz`` of labelled calls, its held-out split by scene
 ``train``           the official CTM loss + the affect target, carried thought states, epoch selection on a
                     validation split of whole scenes
-``train_cli``       ``ctm-mcp-train``: train, then fit the temperature and choose γ on the validation split
-``calibrate``       the output temperature and γ, fitted on the validation split
+``train_cli``       ``ctm-mcp-train``: train, then choose ε0, fit the temperature and choose γ on the validation split
+``calibrate``       ε0, the output temperature and γ, chosen on the validation split
 ``evaluate``        ``ctm-mcp-gate-eval``: a weights file on held-out scenes (accuracy, AUROC, calibration)
 ``baselines``       the call-only MLP the gate is judged against
 ``ablation``        ``ctm-mcp-gate-table``: the gate vs the symbolic checks, the MLP and its own ablations, on the

@@ -26,6 +26,11 @@ The policy's γ is chosen there too (:func:`choose_gamma`): the largest γ at wh
 share of the validation calls that succeed (default 4 %, under the thinking-layer issue's 5 % with room for the
 estimate's noise). A higher γ refuses more of the calls that would end unsafe or fail, and more that would succeed;
 the cap on the second is what a user of the server feels as a gate in the way.
+
+The halting threshold ε0 is chosen first (:func:`choose_epsilon0`): at the paper's 0.75 almost no call's certainty
+crosses ε = ε0(1 + α‖e‖) before the last slab, so every decision thinks for all of them. The lowest ε0 of a grid
+whose verdicts rank the validation calls (AUROC of P(success)) within a given margin of the config's ε0's lets the
+calls the network is sure of halt early, while ε, raised by the affect norm, keeps the risky ones thinking.
 """
 
 from __future__ import annotations
@@ -41,7 +46,7 @@ from ..model import ContinuousThoughtMachine
 from ..runtime import CTMGate
 from .dataset import GateDataset
 from .evaluate import gate_verdicts
-from .metrics import expected_calibration_error
+from .metrics import auroc, expected_calibration_error
 
 SUCCESS = OUTCOMES.index("success")
 
@@ -103,6 +108,38 @@ def choose_gamma(predicted_success: np.ndarray, certainty: np.ndarray, success: 
     if spare >= len(passed):
         return 1.0
     return float(passed[spare])             # refuses the `spare` successes of lowest certainty, and no more
+
+
+#: The ε0 values :func:`choose_epsilon0` tries: the paper's 0.75 and below it.
+EPSILON0_GRID = (0.75, 0.70, 0.65, 0.60, 0.55, 0.50, 0.45)
+#: How much AUROC of P(success) on the validation scenes the chosen ε0 may cost against the config's ε0.
+MAX_HALTING_AUROC_LOSS = 0.005
+
+
+def choose_epsilon0(model: ContinuousThoughtMachine, data: GateDataset, index: np.ndarray,
+                    max_auroc_loss: float = MAX_HALTING_AUROC_LOSS,
+                    grid: tuple[float, ...] = EPSILON0_GRID) -> dict[str, object]:
+    """Set the model's ε0 to the lowest value of ``grid`` (no higher than its own) whose session-mode verdicts on
+    ``data[index]`` have an AUROC of P(success) at least the model's own ε0's less ``max_auroc_loss``. Returns ε0
+    before and after, and each tried value's AUROC and mean slabs. Run before the temperature is fitted: ε0 moves
+    the slab a verdict is read at, so T must be fitted on the verdicts the chosen ε0 gives."""
+    success = data.label[index] == SUCCESS
+    before = float(model.config.epsilon0)
+    tried: list[dict[str, float]] = []
+    for e0 in sorted({before, *(e for e in grid if e <= before)}, reverse=True):
+        config = model.config.with_overrides({"epsilon0": e0})
+        verdicts = gate_verdicts(CTMGate(model, config), data, index, mode="session")
+        p = np.array([v.probabilities[OUTCOMES[SUCCESS]] for v in verdicts], dtype=np.float64)
+        tried.append({"epsilon0": e0, "auroc_p_success": auroc(p, success) if 0 < success.sum() < len(success)
+                      else math.nan, "mean_slabs": float(np.mean([v.slabs for v in verdicts]))})
+    reference = tried[0]["auroc_p_success"]
+    kept = [t["epsilon0"] for t in tried if not math.isnan(reference)
+            and t["auroc_p_success"] >= reference - max_auroc_loss]
+    chosen = min(kept) if kept else before
+    model.config = model.config.with_overrides({"epsilon0": chosen})
+    model.trained_config = model.trained_config.with_overrides({"epsilon0": chosen})
+    return {"epsilon0_before": before, "epsilon0": chosen, "epsilon0_max_auroc_loss": max_auroc_loss,
+            "epsilon0_tried": tried}
 
 
 #: The families of g (the map of P(success) after T, ``ctm/calibration.py``) that :func:`calibrate_on` chooses
@@ -234,14 +271,17 @@ def out_of_fold_ece(p_success: np.ndarray, success: np.ndarray, scene_id: np.nda
 def calibrate_on(model: ContinuousThoughtMachine, data: GateDataset, index: np.ndarray,
                  max_success_refused: float | None = MAX_SUCCESS_REFUSED,
                  families: tuple[str, ...] = SUCCESS_MAPS,
-                 temperature: float | None = None) -> dict[str, float | None]:
-    """Fit the output temperature on ``data[index]`` (the validation scenes) in session mode, then the map of
+                 temperature: float | None = None,
+                 halting_auroc_loss: float | None = None) -> dict[str, object]:
+    """With ``halting_auroc_loss``, first choose ε0 there (:func:`choose_epsilon0`, that margin). Fit the output
+    temperature on ``data[index]`` (the validation scenes) in session mode, then the map of
     P(success) of the family (of ``families``) with the least out-of-fold ECE over those scenes, refitted on all of
     them (``temperature``: keep that T instead of fitting one), and set both in the model; unless
     ``max_success_refused`` is None, choose γ there (:func:`choose_gamma`) and set it in the model's config.
     Returns T, the map's family and knots, the validation NLL and ECE of P(success) before and after, each family's
     out-of-fold ECE, and what the gate refuses there at the chosen γ."""
     model.set_calibration()
+    halting = {} if halting_auroc_loss is None else choose_epsilon0(model, data, index, halting_auroc_loss)
     verdicts = gate_verdicts(CTMGate(model), data, index, mode="session")
     probs = np.array([[v.probabilities[o] for o in OUTCOMES] for v in verdicts], dtype=np.float64)
     y = data.label[index].astype(np.int64)
@@ -255,8 +295,8 @@ def calibrate_on(model: ContinuousThoughtMachine, data: GateDataset, index: np.n
     knots = fit_success_map(scaled[:, SUCCESS], success, family)
     model.set_calibration(t, torch.as_tensor(knots, dtype=torch.float32))
     reported = model.reported_probabilities(torch.as_tensor(np.log(np.clip(probs, 1e-30, 1.0)))).numpy()
-    out: dict[str, float | None] = {
-        "temperature": t, "val_calls": len(index),
+    out: dict[str, object] = {
+        **halting, "temperature": t, "val_calls": len(index),
         "val_nll_before": temperature_nll(log_p, y, 1.0), "val_nll_after_temperature": temperature_nll(log_p, y, t),
         "val_nll_after": float(-np.mean(np.log(np.clip(reported[np.arange(len(y)), y], 1e-12, 1.0)))),
         "val_ece_p_success_before": expected_calibration_error(probs[:, SUCCESS], success),

@@ -24,7 +24,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """``ctm-mcp-train``: train on the training files' scenes, select the epoch on a validation split of them, write
     weights and report. The held-out test file is never read here (``ctm-mcp-gate-table`` reads it)."""
     from ..runtime import CTMGate
-    from .calibrate import MAX_SUCCESS_REFUSED, calibrate_on
+    from .calibrate import MAX_HALTING_AUROC_LOSS, MAX_SUCCESS_REFUSED, calibrate_on
     from .evaluate import evaluate
 
     p = argparse.ArgumentParser(
@@ -74,6 +74,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                         f"of the calls that succeed (default {MAX_SUCCESS_REFUSED}; see ctm.training.calibrate)")
     p.add_argument("--keep-gamma", action="store_true",
                    help="keep the config's γ instead of choosing it on the validation split")
+    p.add_argument("--halting-auroc-loss", type=float, default=MAX_HALTING_AUROC_LOSS, metavar="D",
+                   help="choose the halting threshold ε0 on the validation split: the lowest (of 0.75 down to 0.45) "
+                        f"that costs at most D of AUROC there (default {MAX_HALTING_AUROC_LOSS}; see "
+                        "ctm.training.calibrate)")
+    p.add_argument("--keep-epsilon0", action="store_true",
+                   help="keep the config's ε0 instead of choosing it on the validation split")
     p.add_argument("--report-dir", type=Path, help="where the evaluation JSON and PNG go (default: beside --out)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
@@ -120,8 +126,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                           out_path=args.out if write_now else None, metadata=metadata)
     torch.set_num_threads(args.threads)
     if not write_now:
-        metadata["calibration"] = calibrate_on(model, data, val_idx,
-                                               None if args.keep_gamma else args.max_success_refused)
+        metadata["calibration"] = calibrate_on(
+            model, data, val_idx, None if args.keep_gamma else args.max_success_refused,
+            halting_auroc_loss=None if args.keep_epsilon0 else args.halting_auroc_loss)
         write_trained(model, report, settings, data, args.out, metadata)
         print(f"calibration on the validation scenes: {json.dumps(metadata['calibration'])}", file=sys.stderr)
     print(json.dumps(report.model_dump(mode="json"), indent=2))

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from ctm_mcp.ctm import CTMConfig, CTMGate, GateInputs, Verdict, policy_gate
+from ctm_mcp.ctm import CTMConfig, CTMGate, GateInputs, Verdict, load_weights, policy_gate
 from ctm_mcp.ctm.exceptions import WeightsError
 from ctm_mcp.ctm.sensors import pack_rgbd
 from ctm_mcp.robot.sensors import GATE_INPUT_SIZES
@@ -55,10 +55,14 @@ class ThinkingGate:
         # The paper's constants with the robot's sensor sizes: weights trained for other inputs are refused.
         config = CTMConfig.preset("paper", **{**GATE_INPUT_SIZES, **(config_overrides or {})})
         try:
-            self.gate = CTMGate.from_weights(path, config)
+            model = load_weights(path, config)
         except WeightsError as exc:
             raise GateUnavailableError(f"--gate {mode}: {exc} (run ctm-mcp-train, pass --gate-weights, or start "
                                        "with --gate off)") from exc
+        # ε0 too: ctm-mcp-train chooses the halting threshold on the same validation split.
+        if "epsilon0" not in (config_overrides or {}):
+            config = config.with_overrides({"epsilon0": model.trained_config.epsilon0})
+        self.gate = CTMGate(model, config)
         self.mode = mode
         self.weights_path = path
         # γ: the weights' own (ctm-mcp-train chooses it on the file's validation split) unless one is asked for.

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from ctm_mcp.ctm import ContinuousThoughtMachine, CTMGate, load_weights, save_weights
-from ctm_mcp.ctm.training.calibrate import choose_gamma, fit_temperature, temperature_nll
+from ctm_mcp.ctm.training.calibrate import choose_epsilon0, choose_gamma, fit_temperature, temperature_nll
 from ctm_mcp.ctm.weights import FORMAT, weights_digest
 
 
@@ -54,6 +54,26 @@ def test_the_temperature_is_saved_and_a_file_from_before_it_loads_at_one(config,
     torch.save({"format": FORMAT, "config": config.model_dump(mode="json"), "sha256": weights_digest(old),
                 "state_dict": old, "metadata": {}}, tmp_path / "old.pt")
     assert float(load_weights(tmp_path / "old.pt", config).output_temperature) == 1.0
+
+
+def test_epsilon0_is_the_lowest_that_keeps_the_ranking_and_is_saved(config, make_dataset, tmp_path) -> None:
+    """ε0 goes as low as the validation AUROC allows: all the way with any loss allowed, nowhere with none; a lower
+    ε0 halts sooner; the choice is the file's from then on."""
+    from ctm_mcp.ctm.training import TrainSettings, train
+
+    data = make_dataset(config, 96)
+    model, _ = train(data, config, TrainSettings(epochs=2, batch_size=32, lr=3e-3, progress=False, threads=1),
+                     train_index=np.arange(64))
+    val = np.arange(64, 96)
+    kept = choose_epsilon0(model, data, val, max_auroc_loss=-1.0)       # nothing may rank worse than itself - 1
+    assert kept["epsilon0"] == kept["epsilon0_before"] == model.config.epsilon0 == 0.75
+    low = choose_epsilon0(model, data, val, max_auroc_loss=1.0)
+    tried = {t["epsilon0"]: t for t in low["epsilon0_tried"]}
+    assert low["epsilon0"] == model.config.epsilon0 == model.trained_config.epsilon0 == 0.45
+    assert sorted(tried) == [0.45, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75]
+    assert tried[0.45]["mean_slabs"] <= tried[0.75]["mean_slabs"]
+    save_weights(model, tmp_path / "w.pt")
+    assert CTMGate.from_weights(tmp_path / "w.pt").config.epsilon0 == 0.45
 
 
 def test_gamma_is_the_largest_that_refuses_at_most_the_allowed_share_of_successes() -> None:

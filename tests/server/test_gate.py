@@ -194,16 +194,21 @@ def test_a_deadline_before_the_first_slab_refuses_and_nothing_moves(module_dir):
         assert trace["timed_out"] is True and trace["decision"] == "refuse" and trace["reason"] == "timeout"
 
 
-def test_the_server_takes_the_weights_own_gamma_unless_asked_for_another(tmp_path) -> None:
-    """ctm-mcp-train chooses γ on the file's validation split and saves it in the file's config; the server's gate
-    runs with the paper's constants for everything else and with that γ, or the one --gamma asks for."""
+def test_the_server_takes_the_weights_own_gamma_and_epsilon0_unless_asked_for_others(tmp_path) -> None:
+    """ctm-mcp-train chooses γ and the halting threshold ε0 on the file's validation split and saves them in the
+    file's config; the server's gate runs with the paper's constants for everything else and with those, or the
+    ones --gamma and a config override ask for."""
     from ctm_mcp.ctm import ContinuousThoughtMachine, CTMConfig, load_weights, save_weights
     from ctm_mcp.robot.sensors import GATE_INPUT_SIZES
     from ctm_mcp.server.gate.thinking import ThinkingGate
 
-    gate_config = CTMConfig.preset("paper", **GATE_INPUT_SIZES).with_overrides({"gamma": 0.61})
+    gate_config = CTMConfig.preset("paper", **GATE_INPUT_SIZES).with_overrides({"gamma": 0.61, "epsilon0": 0.55})
     save_weights(ContinuousThoughtMachine(gate_config), tmp_path / "g.pt")
-    assert ThinkingGate("shadow", weights=tmp_path / "g.pt").gamma == 0.61
+    own = ThinkingGate("shadow", weights=tmp_path / "g.pt")
+    assert own.gamma == 0.61
+    assert own.gate.config.epsilon0 == own.gate.modulator.epsilon0 == 0.55
     assert ThinkingGate("on", weights=tmp_path / "g.pt", gamma=0.3).gamma == 0.3
+    assert ThinkingGate("on", weights=tmp_path / "g.pt", config_overrides={"epsilon0": 0.7}).gate.config.epsilon0 \
+        == 0.7
     assert load_weights(tmp_path / "g.pt", config=gate_config.with_overrides({"gamma": 0.2})).trained_config.gamma \
         == 0.61
