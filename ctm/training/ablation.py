@@ -16,9 +16,10 @@ order, one committed decision after another, the thought state carried from call
     sees are exactly 0 (zeroing the raw inputs instead would feed it −μ/σ, an input far outside anything it saw);
     with ``--retrain-ablations touch``, also a CTM retrained with them held at the mean;
 (e) the full CTM forced to read its verdict after exactly 1 slab and after exactly 3 slabs (never halting: the
-    gated carry then uses that slab's state), with its own adaptive halting but its output temperature at 1 (only
-    when the weights carry a fitted one, ``calibrate.py``: the same decisions, the uncalibrated probabilities), and
-    with its own adaptive halting (ε = min(ε0(1 + α‖e‖), ε_cap)): the server's gate, the reference of every Δ.
+    gated carry then uses that slab's state), with its own adaptive halting at the paper's ε0 (only when the weights
+    carry another, chosen on validation: ``calibrate.choose_epsilon0``), with its own adaptive halting but its output
+    temperature at 1 (only when the weights carry a fitted one, ``calibrate.py``: the same decisions, the
+    uncalibrated probabilities), and with its own adaptive halting (ε = min(ε0(1 + α‖e‖), ε_cap)): the server's gate, the reference of every Δ.
 
 Columns: AUROC of P(success) against real success; ECE of P(success) (10 equal bins); accuracy of the predicted
 class (argmax of the 4 logits); at the policy gate's γ (``policy.policy_gate``: execute iff success is predicted
@@ -222,6 +223,13 @@ def build_table(weights: Path, train_paths: list[Path], test_path: Path, *, mode
     preds["slabs_1"] = ("(e) CTM, forced 1 slab", _verdict_predictions(fixed_slab_gate(model, 1), test, index, mode))
     preds["slabs_3"] = ("(e) CTM, forced 3 slabs",
                         _verdict_predictions(fixed_slab_gate(model, config.max_slabs), test, index, mode))
+    paper_epsilon0 = CTMConfig.model_fields["epsilon0"].default
+    if config.epsilon0 != paper_epsilon0:       # ctm-mcp-train chose ε0 on validation (calibrate.choose_epsilon0)
+        say(f"CTM, adaptive halting at ε0 = {paper_epsilon0} …")
+        preds["epsilon0_paper"] = (
+            f"(e) CTM, adaptive halting at the paper's ε0 = {paper_epsilon0} (chosen: {config.epsilon0:.2f})",
+            _verdict_predictions(CTMGate(model, config.with_overrides({"epsilon0": paper_epsilon0})), test, index,
+                                 mode))
     temperature, n_knots = float(model.output_temperature), int(model.success_knots.shape[1])
     if temperature != 1.0 or n_knots > 2:       # what the calibration fitted on validation (calibrate.py) did
         say("CTM, uncalibrated (T = 1, no map of P(success)) …")

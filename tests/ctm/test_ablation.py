@@ -276,7 +276,10 @@ def test_gate_table_cli_end_to_end(make_config, make_dataset, tmp_path, capsys) 
     # ctm-mcp-train fitted an output temperature (and a map of P(success) unless the identity won on validation):
     # the table shows the gate without them too
     mapped = int(load_weights(tmp_path / "w.pt").success_knots.shape[1]) > 2
-    assert keys == ["symbolic", "call_mlp", "no_camera", "no_touch", "slabs_1", "slabs_3", "uncalibrated",
+    # ... and chose ε0 there: unless it kept the paper's, the table shows the gate at the paper's too
+    chosen = load_weights(tmp_path / "w.pt").config.epsilon0 != 0.75
+    assert keys == ["symbolic", "call_mlp", "no_camera", "no_touch", "slabs_1", "slabs_3",
+                    *(["epsilon0_paper"] if chosen else []), "uncalibrated",
                     *(["temperature_only"] if mapped else []), "full"]
     rows = {r["key"]: r for r in table["rows"]}
     same = ("auroc", "non_success_executed", "success_refused", "mean_slabs")  # calibration moves no decision
