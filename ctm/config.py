@@ -73,6 +73,9 @@ class CTMConfig(BaseModel):
         "mean", description="how the camera's last feature map is pooled: 'mean' over the whole map; 'fovea' also "
                             "over its central 4×4 and 2×2 cells (the view is aimed at the call's target), so that "
                             "what stands right beside the target is not averaged away with the room")
+    vision_zoom: bool = Field(
+        False, description="also look at the central half of the view, upsampled to the full size (a 2× digital zoom "
+                           "on the target and what stands beside it), through the same CNN, pooled the same way")
     audio_dim: int = Field(
         64, ge=0, description="y_aud; 0 drops the microphone branch (the simulation makes no sound: it only ever sees "
                               "silence, a constant)")

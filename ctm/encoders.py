@@ -77,6 +77,15 @@ def pool_vision(h: torch.Tensor, mode: str) -> torch.Tensor:
                       h[..., c - 1:c + 1, c - 1:c + 1].mean(dim=(2, 3))], dim=1)
 
 
+def zoom_view(rgbd: torch.Tensor) -> torch.Tensor:
+    """The central half of each view (B, C, s, s), bilinearly upsampled to s × s: a 2× digital zoom on what the
+    camera is aimed at (``CTMConfig.vision_zoom``). No new pixels, but the CNN's 3×3 kernels and its 8×8 map then
+    resolve the centre twice as finely: a gap of one pixel between the target and its neighbour becomes two."""
+    s = rgbd.shape[-1]
+    q = s // 4
+    return F.interpolate(rgbd[..., q:s - q, q:s - q], size=(s, s), mode="bilinear", align_corners=False)
+
+
 #: Pooled widths per channel of the vision features, by ``CTMConfig.vision_pool``.
 POOLED_PER_CHANNEL = {"mean": 1, "fovea": 3}
 
@@ -85,7 +94,8 @@ class VisionBackbone(nn.Module):
     """Residual CNN for the head camera: y_vis = tanh(W_v pool(CNN(rgbd))).
 
     (B, 4, 64, 64) → 32² ×16 → 16² ×32 (+ residual block) → 8² ×64 (+ residual block) → pooled (global average,
-    and with ``vision_pool="fovea"`` the central cells' too, :func:`pool_vision`) → 128.
+    and with ``vision_pool="fovea"`` the central cells' too, :func:`pool_vision`) → 128. With ``vision_zoom``
+    the same CNN also sees the view's centre at twice the scale (:func:`zoom_view`), pooled the same way beside it.
     Kept this small so one decision fits a few milliseconds on one CPU thread.
     """
 
@@ -97,11 +107,17 @@ class VisionBackbone(nn.Module):
             _down(16, 32), ResidualBlock(32),
             _down(32, 64), ResidualBlock(64),
         )
-        self.proj = tanh_layer_init(nn.Linear(64 * POOLED_PER_CHANNEL[self.pool], config.vision_dim))
+        self.zoom = config.vision_zoom
+        views = 2 if self.zoom else 1
+        self.proj = tanh_layer_init(nn.Linear(64 * POOLED_PER_CHANNEL[self.pool] * views, config.vision_dim))
 
     def forward(self, rgbd: torch.Tensor) -> torch.Tensor:
-        h = self.features(rgbd - 0.5)          # (B, 64, H/8, W/8); centring the [0, 1] input
-        return torch.tanh(self.proj(pool_vision(h, self.pool)))  # (B, vision_dim)
+        if not self.zoom:
+            h = self.features(rgbd - 0.5)      # (B, 64, H/8, W/8); centring the [0, 1] input
+            return torch.tanh(self.proj(pool_vision(h, self.pool)))  # (B, vision_dim)
+        b = rgbd.shape[0]
+        h = self.features(torch.cat([rgbd, zoom_view(rgbd)]) - 0.5)  # the view and its zoom as one batch
+        return torch.tanh(self.proj(torch.cat([pool_vision(h[:b], self.pool), pool_vision(h[b:], self.pool)], 1)))
 
 
 class JointAngleMLP(nn.Module):

@@ -25,6 +25,7 @@ from .encoders import (
     SpectroCNN,
     VisionBackbone,
     pool_vision,
+    zoom_view,
 )
 from .sensors import GateInputs
 
@@ -112,6 +113,7 @@ class FastEncoder:
         self.vision = _ConvStack(perception.vision.features)
         self.vision_proj = _linear(perception.vision.proj)
         self.vision_pool = perception.vision.pool
+        self.vision_zoom = perception.vision.zoom
         self.audio = self.spectrogram = self.audio_proj = self.silence = None
         if perception.audio is not None:  # audio_dim 0: no microphone branch
             self.spectrogram = perception.audio.spectrogram
@@ -139,9 +141,15 @@ class FastEncoder:
 
     def __call__(self, inputs: GateInputs) -> torch.Tensor:
         rgbd = inputs.rgbd
-        x = torch.empty_like(rgbd, memory_format=torch.channels_last).copy_(rgbd).sub_(self.half)  # centred
+        view = torch.cat([rgbd, zoom_view(rgbd)]) if self.vision_zoom else rgbd     # the zoom in the same batch
+        x = torch.empty_like(view, memory_format=torch.channels_last).copy_(view).sub_(self.half)  # centred
         h = self.vision(x)
-        y_vis = torch.addmm(self.vision_proj[0], pool_vision(h, self.vision_pool), self.vision_proj[1]).tanh_()
+        if self.vision_zoom:
+            b = rgbd.shape[0]
+            pooled = torch.cat([pool_vision(h[:b], self.vision_pool), pool_vision(h[b:], self.vision_pool)], dim=1)
+        else:
+            pooled = pool_vision(h, self.vision_pool)
+        y_vis = torch.addmm(self.vision_proj[0], pooled, self.vision_proj[1]).tanh_()
         latents = [y_vis]
         if self.audio is not None and inputs.audio is None:
             latents.append(self.silence.expand(rgbd.shape[0], -1))

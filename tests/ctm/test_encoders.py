@@ -75,6 +75,27 @@ def test_the_fovea_pools_the_centre_of_the_view_apart(config, make_config) -> No
     assert enc.vision(GateInputs.random(config, 2).rgbd).shape == (2, config.vision_dim)
 
 
+def test_the_zoom_shows_the_centre_of_the_view_at_twice_the_scale(config, make_config) -> None:
+    # vision_zoom: the central half of the view, upsampled to the full size, goes through the same CNN beside the
+    # view; what lies outside the central half cannot reach it.
+    from ctm_mcp.ctm.encoders import zoom_view
+    s = 16
+    ramp = torch.arange(s, dtype=torch.float32).expand(1, 1, s, s).clone()    # column index
+    z = zoom_view(ramp)
+    assert z.shape == (1, 1, s, s)
+    assert z.min() >= s // 4 - 0.5 and z.max() <= s - s // 4 - 0.5          # only columns 4..11 of 0..15
+    assert torch.allclose(z[0, 0, 0, 1:] - z[0, 0, 0, :-1], torch.full((s - 1,), 0.5), atol=0.26)  # twice the scale
+    zoomed = PerceptionEncoder(make_config(vision_pool="fovea", vision_zoom=True))
+    assert zoomed.vision.proj.in_features == 2 * 3 * 64
+    x = GateInputs.random(config, 2).rgbd
+    assert zoomed.vision(x).shape == (2, config.vision_dim)
+    outside = x.clone()
+    outside[..., :, : s // 4 - 1] = 0.0                                        # change only the left quarter
+    h = zoomed.vision.features(torch.cat([x, zoom_view(x)]) - 0.5)
+    h2 = zoomed.vision.features(torch.cat([outside, zoom_view(outside)]) - 0.5)
+    assert torch.equal(h[2:], h2[2:]) and not torch.equal(h[:2], h2[:2])
+
+
 def test_the_microphone_branch_can_be_dropped(config, make_config) -> None:
     # audio_dim=0: no microphone branch (the simulation makes no sound, so it only ever saw a constant); a buffer
     # given anyway changes nothing.

@@ -183,6 +183,7 @@ def test_encoder_matches_the_modules(shipped) -> None:
     {"n_branches": 5, "max_slabs": 4, "ticks_per_slab": 3},
     {"epsilon0": 0.05, "epsilon_cap": 0.1},   # low thresholds: every decision halts early
     {"vision_pool": "fovea"},
+    {"vision_pool": "fovea", "vision_zoom": True},
     {"audio_dim": 0},
 ])
 def test_random_models_give_the_reference_verdicts(make_config, overrides) -> None:
