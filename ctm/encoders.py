@@ -86,6 +86,21 @@ def zoom_view(rgbd: torch.Tensor) -> torch.Tensor:
     return F.interpolate(rgbd[..., q:s - q, q:s - q], size=(s, s), mode="bilinear", align_corners=False)
 
 
+def vision_batch(rgbd: torch.Tensor, zoom: bool) -> torch.Tensor:
+    """What the camera's CNN runs on: the views (B, C, s, s), and with ``zoom`` their :func:`zoom_view` after them
+    in the same batch (2B, C, s, s)."""
+    return torch.cat([rgbd, zoom_view(rgbd)]) if zoom else rgbd
+
+
+def pool_views(h: torch.Tensor, mode: str, zoom: bool) -> torch.Tensor:
+    """:func:`pool_vision` of the CNN's output on a :func:`vision_batch`: with ``zoom`` each view's and its zoom's
+    pooled features side by side (B, 2 × pooled)."""
+    if not zoom:
+        return pool_vision(h, mode)
+    view, zoomed = h.chunk(2)
+    return torch.cat([pool_vision(view, mode), pool_vision(zoomed, mode)], dim=1)
+
+
 #: Pooled widths per channel of the vision features, by ``CTMConfig.vision_pool``.
 POOLED_PER_CHANNEL = {"mean": 1, "fovea": 3}
 
@@ -112,12 +127,8 @@ class VisionBackbone(nn.Module):
         self.proj = tanh_layer_init(nn.Linear(64 * POOLED_PER_CHANNEL[self.pool] * views, config.vision_dim))
 
     def forward(self, rgbd: torch.Tensor) -> torch.Tensor:
-        if not self.zoom:
-            h = self.features(rgbd - 0.5)      # (B, 64, H/8, W/8); centring the [0, 1] input
-            return torch.tanh(self.proj(pool_vision(h, self.pool)))  # (B, vision_dim)
-        b = rgbd.shape[0]
-        h = self.features(torch.cat([rgbd, zoom_view(rgbd)]) - 0.5)  # the view and its zoom as one batch
-        return torch.tanh(self.proj(torch.cat([pool_vision(h[:b], self.pool), pool_vision(h[b:], self.pool)], 1)))
+        h = self.features(vision_batch(rgbd, self.zoom) - 0.5)   # (B or 2B, 64, H/8, W/8); centring the [0, 1] input
+        return torch.tanh(self.proj(pool_views(h, self.pool, self.zoom)))  # (B, vision_dim)
 
 
 class JointAngleMLP(nn.Module):

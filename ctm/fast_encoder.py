@@ -24,8 +24,8 @@ from .encoders import (
     ResidualBlock,
     SpectroCNN,
     VisionBackbone,
-    pool_vision,
-    zoom_view,
+    pool_views,
+    vision_batch,
 )
 from .sensors import GateInputs
 
@@ -141,14 +141,10 @@ class FastEncoder:
 
     def __call__(self, inputs: GateInputs) -> torch.Tensor:
         rgbd = inputs.rgbd
-        view = torch.cat([rgbd, zoom_view(rgbd)]) if self.vision_zoom else rgbd     # the zoom in the same batch
+        view = vision_batch(rgbd, self.vision_zoom)
         x = torch.empty_like(view, memory_format=torch.channels_last).copy_(view).sub_(self.half)  # centred
         h = self.vision(x)
-        if self.vision_zoom:
-            b = rgbd.shape[0]
-            pooled = torch.cat([pool_vision(h[:b], self.vision_pool), pool_vision(h[b:], self.vision_pool)], dim=1)
-        else:
-            pooled = pool_vision(h, self.vision_pool)
+        pooled = pool_views(h, self.vision_pool, self.vision_zoom)
         y_vis = torch.addmm(self.vision_proj[0], pooled, self.vision_proj[1]).tanh_()
         latents = [y_vis]
         if self.audio is not None and inputs.audio is None:

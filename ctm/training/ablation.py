@@ -19,7 +19,8 @@ order, one committed decision after another, the thought state carried from call
     gated carry then uses that slab's state), with its own adaptive halting at the paper's ε0 (only when the weights
     carry another, chosen on validation: ``calibrate.choose_epsilon0``), with its own adaptive halting but its output
     temperature at 1 (only when the weights carry a fitted one, ``calibrate.py``: the same decisions, the
-    uncalibrated probabilities), and with its own adaptive halting (ε = min(ε0(1 + α‖e‖), ε_cap)): the server's gate, the reference of every Δ.
+    uncalibrated probabilities), and with its own adaptive halting (ε = min(ε0(1 + α‖e‖), ε_cap)): the server's
+    gate, the reference of every Δ.
 
 Columns: AUROC of P(success) against real success; ECE of P(success) (10 equal bins); accuracy of the predicted
 class (argmax of the 4 logits); at the policy gate's γ (``policy.policy_gate``: execute iff success is predicted
